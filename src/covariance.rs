@@ -1,0 +1,1 @@
+//! Marginal covariances of poses and inverse depths.

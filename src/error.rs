@@ -1,0 +1,45 @@
+//! The library's top-level error: one variant per boundary, each carrying its context.
+//!
+//! Module errors (`FrontendError`, `EurocError`, `PlyError`, …) name the file and the
+//! field, tensor, frame or edge at fault; this enum only gathers them so that the binary
+//! can print one line and exit with code 2.
+
+use std::path::PathBuf;
+
+/// Result alias of the library.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Any error the library reports.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// The front-end export is malformed or violates the contract.
+    #[error(transparent)]
+    Frontend(#[from] crate::io::frontend::FrontendError),
+    /// A EuRoC dataset file is malformed or missing.
+    #[error(transparent)]
+    Euroc(#[from] crate::io::euroc::EurocError),
+    /// A PLY file is malformed.
+    #[error(transparent)]
+    Ply(#[from] crate::io::ply::PlyError),
+    /// A plain I/O failure on a named file.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file involved.
+        path: PathBuf,
+        /// The underlying error.
+        source: std::io::Error,
+    },
+    /// Invalid user-supplied parameters or inconsistent inputs.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl Error {
+    /// Wraps an I/O error with the path it concerns.
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}

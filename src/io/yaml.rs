@@ -1,0 +1,1 @@
+//! Minimal YAML reader for EuRoC sensor.yaml.

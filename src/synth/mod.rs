@@ -1,0 +1,1 @@
+//! Synthetic EuRoC-style sequences with an emulated learned front end.
