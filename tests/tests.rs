@@ -1,1 +1,5 @@
+//! The one integration-test binary (ripgrep style): every test drives the real `pvfusion`
+//! binary or the library's public API end to end.
 
+mod cli;
+mod util;

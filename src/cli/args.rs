@@ -1,0 +1,152 @@
+//! Raw command-line arguments (clap derive). Validation into library parameters happens in
+//! `commands`.
+
+use std::path::PathBuf;
+
+use clap::{Args, Parser, Subcommand};
+
+/// pvfusion: probabilistic volumetric fusion for dense monocular SLAM, on CPU.
+///
+/// Turns a learned dense SLAM front end's export (DROID-SLAM style: flow targets,
+/// confidence weights, poses, inverse depths) into a mesh whose every part has a known
+/// uncertainty: dense bundle adjustment, per-pixel inverse-depth covariance,
+/// uncertainty-weighted TSDF fusion and meshing at an uncertainty bound.
+#[derive(Debug, Parser)]
+#[command(name = "pvfusion", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    /// Options shared by every subcommand.
+    #[command(flatten)]
+    pub global: GlobalArgs,
+    /// The subcommand.
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Options shared by every subcommand.
+#[derive(Debug, Args)]
+pub struct GlobalArgs {
+    /// Print nothing but errors (no progress bars, no summary).
+    #[arg(short, long, global = true, conflicts_with = "verbose")]
+    pub quiet: bool,
+    /// Print more detail (repeat for even more).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    /// Number of worker threads (default: all cores). Results do not depend on it.
+    #[arg(long, global = true, value_name = "N")]
+    pub threads: Option<usize>,
+}
+
+/// The subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the pipeline on a EuRoC-style dataset folder and its front-end export.
+    Reconstruct(ReconstructArgs),
+    /// Re-extract a mesh from a saved volume at another uncertainty bound.
+    Remesh(RemeshArgs),
+    /// Score a mesh or point cloud against a ground-truth cloud.
+    Evaluate(EvaluateArgs),
+    /// Write a synthetic EuRoC-style sequence with its front-end export and ground truth.
+    Synth(SynthArgs),
+    /// Validate a dataset folder and its front-end export and print a summary.
+    Check(CheckArgs),
+}
+
+/// `pvfusion reconstruct`.
+#[derive(Debug, Args)]
+pub struct ReconstructArgs {
+    /// EuRoC-style dataset folder (containing mav0/).
+    pub dataset: PathBuf,
+    /// Front-end export (default: DATASET/frontend.safetensors).
+    #[arg(long, value_name = "FILE")]
+    pub frontend: Option<PathBuf>,
+    /// Output folder (created if missing).
+    #[arg(long, short = 'o', value_name = "DIR")]
+    pub out: PathBuf,
+    /// Number of leading keyframes held fixed (the gauge).
+    #[arg(long, default_value_t = 1, value_name = "K")]
+    pub fix_poses: usize,
+    /// Maximum number of Gauss-Newton iterations of the bundle adjustment.
+    #[arg(long, default_value_t = 20, value_name = "N")]
+    pub ba_iters: usize,
+    /// Stop when the relative cost decrease of an iteration falls below this.
+    #[arg(long, default_value_t = 1e-6, value_name = "TOL")]
+    pub ba_rel_tol: f64,
+    /// Linear solver for the reduced camera system.
+    #[arg(long, default_value = "auto", value_parser = ["auto", "dense", "sparse"])]
+    pub solver: String,
+    /// Reproduce DROID-SLAM's back-substitution quirk (the first free pose's contribution
+    /// to the depth update is skipped). Off by default: the correct update is used.
+    #[arg(long)]
+    pub droid_skip_first_pose_backsub: bool,
+    /// Information of a flow component per unit weight (DROID: 0.001).
+    #[arg(long, default_value_t = 0.001, value_name = "S")]
+    pub weight_scale: f64,
+    /// Scale of the learned damping added to the depth diagonal (DROID: 0.2).
+    #[arg(long, default_value_t = 0.2, value_name = "S")]
+    pub eta_scale: f64,
+    /// Also write depths.safetensors: the final state and its covariance.
+    #[arg(long)]
+    pub save_depths: bool,
+}
+
+/// `pvfusion remesh`.
+#[derive(Debug, Args)]
+pub struct RemeshArgs {
+    /// A volume written by `reconstruct` (volume.safetensors).
+    pub volume: PathBuf,
+    /// The paper's bound: every corner's 1/W must be at most B (`inf` keeps everything).
+    #[arg(long, value_name = "B")]
+    pub max_uncertainty: Vec<String>,
+    /// Output mesh file.
+    #[arg(short = 'o', long, value_name = "FILE")]
+    pub output: Option<PathBuf>,
+}
+
+/// `pvfusion evaluate`.
+#[derive(Debug, Args)]
+pub struct EvaluateArgs {
+    /// Mesh or point cloud to score (PLY or OBJ).
+    pub input: PathBuf,
+    /// Ground-truth point cloud (PLY).
+    #[arg(long, value_name = "GT.ply")]
+    pub gt: PathBuf,
+}
+
+/// `pvfusion synth`.
+#[derive(Debug, Args)]
+pub struct SynthArgs {
+    /// Output folder (created if missing).
+    #[arg(long, short = 'o', value_name = "DIR")]
+    pub out: PathBuf,
+    /// Size of the sequence.
+    #[arg(long, default_value = "small", value_parser = ["tiny", "small", "euroc"])]
+    pub preset: String,
+    /// Random seed; the same seed gives byte-identical files.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Number of keyframes (default: the preset's).
+    #[arg(long, value_name = "N")]
+    pub keyframes: Option<usize>,
+    /// Front-end image size HxW, multiples of 8 (default: the preset's), e.g. 384x512.
+    #[arg(long, value_name = "HxW")]
+    pub resolution: Option<String>,
+    /// Multiplier of the emulated flow noise.
+    #[arg(long, default_value_t = 1.0, value_name = "S")]
+    pub noise: f64,
+    /// Multiplier of the emulated gross-outlier rate.
+    #[arg(long, default_value_t = 1.0, value_name = "S")]
+    pub outliers: f64,
+}
+
+/// `pvfusion check`.
+#[derive(Debug, Args)]
+pub struct CheckArgs {
+    /// EuRoC-style dataset folder (containing mav0/).
+    pub dataset: PathBuf,
+    /// Front-end export (default: DATASET/frontend.safetensors).
+    #[arg(long, value_name = "FILE")]
+    pub frontend: Option<PathBuf>,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    pub json: bool,
+}

@@ -1,0 +1,25 @@
+//! Subcommand implementations: validate arguments, call the library, report.
+
+use std::process::ExitCode;
+
+use anyhow::Result;
+
+use super::args::{Cli, Command};
+use super::EXIT_FAILURE;
+
+/// Runs the chosen subcommand.
+pub fn run(cli: &Cli) -> Result<ExitCode> {
+    match &cli.command {
+        Command::Reconstruct(_) => not_implemented("reconstruct"),
+        Command::Remesh(_) => not_implemented("remesh"),
+        Command::Evaluate(_) => not_implemented("evaluate"),
+        Command::Synth(_) => not_implemented("synth"),
+        Command::Check(_) => not_implemented("check"),
+    }
+}
+
+/// Subcommands whose issue has not landed yet say so and exit 2.
+fn not_implemented(name: &str) -> Result<ExitCode> {
+    eprintln!("error: `pvfusion {name}` is not implemented yet");
+    Ok(ExitCode::from(EXIT_FAILURE))
+}

@@ -1,0 +1,35 @@
+//! Command-line behaviour: help, exit codes, unimplemented subcommands.
+
+use crate::util::{pvfusion, stderr, stdout};
+
+#[test]
+fn help_lists_every_subcommand() {
+    let o = pvfusion().arg("--help").output().unwrap();
+    assert!(o.status.success());
+    let out = stdout(&o);
+    for sub in ["reconstruct", "remesh", "evaluate", "synth", "check"] {
+        assert!(out.contains(sub), "missing {sub} in help:\n{out}");
+    }
+}
+
+#[test]
+fn unknown_flag_exits_2() {
+    let o = pvfusion().arg("--no-such-flag").output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+}
+
+#[test]
+fn unimplemented_subcommands_exit_2_and_say_so() {
+    for args in [
+        &["remesh", "v.safetensors"][..],
+        &["evaluate", "m.ply", "--gt", "g.ply"][..],
+    ] {
+        let o = pvfusion().args(args).output().unwrap();
+        assert_eq!(o.status.code(), Some(2), "{args:?}");
+        assert!(
+            stderr(&o).contains("not implemented yet"),
+            "{args:?}: {}",
+            stderr(&o)
+        );
+    }
+}
