@@ -221,11 +221,38 @@ pub struct UndistortMap {
 }
 
 impl UndistortMap {
+    /// Largest accepted output size `H · W` (pixels), bounding the map's memory (16 B per
+    /// pixel).
+    pub const MAX_PIXELS: usize = 1 << 26;
+
     /// Builds the map for raw camera `raw`, output size `[H, W]` and output intrinsics
     /// (pixels of the output image).
+    ///
+    /// # Panics
+    /// If `H · W` exceeds [`UndistortMap::MAX_PIXELS`]; use [`UndistortMap::try_new`] for
+    /// sizes read from untrusted files.
     pub fn new(raw: &PinholeRadTan, out_size: [usize; 2], out_intrinsics: Intrinsics) -> Self {
+        match Self::try_new(raw, out_size, out_intrinsics) {
+            Some(m) => m,
+            None => panic!(
+                "UndistortMap: output size {out_size:?} exceeds {} pixels",
+                Self::MAX_PIXELS
+            ),
+        }
+    }
+
+    /// As [`UndistortMap::new`], but `None` when `H · W` overflows or exceeds
+    /// [`UndistortMap::MAX_PIXELS`].
+    pub fn try_new(
+        raw: &PinholeRadTan,
+        out_size: [usize; 2],
+        out_intrinsics: Intrinsics,
+    ) -> Option<Self> {
         use rayon::prelude::*;
         let [h, w] = out_size;
+        if h.checked_mul(w)? > Self::MAX_PIXELS {
+            return None;
+        }
         let [rw, rh] = raw.resolution;
         let (umax, vmax) = (rw as f64 - 1.0, rh as f64 - 1.0);
         let mut src = vec![[f64::NAN; 2]; h * w];
@@ -240,11 +267,11 @@ impl UndistortMap {
                 }
             });
         }
-        UndistortMap {
+        Some(UndistortMap {
             out_size,
             raw_size: raw.resolution,
             src,
-        }
+        })
     }
 
     /// The map for a DROID-style export: output intrinsics `8 × coarse_intrinsics`
@@ -534,6 +561,8 @@ mod tests {
         }
         assert!(inside > 1000 && outside > 1000, "{inside} {outside}");
         assert!(map.source(400, 0).is_none());
+        assert!(UndistortMap::try_new(&c, [usize::MAX, 2], k).is_none());
+        assert!(UndistortMap::try_new(&c, [1 << 14, 1 << 13], k).is_none());
         // A smaller image than the map expects never panics; sources beyond it give 0.
         let tiny = image::GrayImage::from_pixel(10, 10, image::Luma([9]));
         let o = map.remap_gray(&tiny);

@@ -789,6 +789,32 @@ impl EurocDataset {
         })
     }
 
+    /// Assembles a dataset from parts already read or synthesised (`images` must have
+    /// strictly increasing stamps; checked).
+    pub fn from_parts(
+        mav0: PathBuf,
+        cam0: CameraCalib,
+        images: Vec<(u64, PathBuf)>,
+        groundtruth: Option<GroundTruth>,
+        pointcloud: Option<PathBuf>,
+    ) -> Result<EurocDataset, EurocError> {
+        if let Some(i) = images.windows(2).position(|w| w[1].0 <= w[0].0) {
+            return Err(EurocError::Field {
+                path: mav0.join("cam0").join("data.csv"),
+                line: None,
+                key: format!("image {}", i + 1),
+                msg: "timestamps must strictly increase".into(),
+            });
+        }
+        Ok(EurocDataset {
+            mav0,
+            cam0,
+            images,
+            groundtruth,
+            pointcloud,
+        })
+    }
+
     /// The `mav0` folder.
     pub fn mav0_dir(&self) -> &Path {
         &self.mav0
@@ -860,6 +886,13 @@ mod tests {
 
     #[test]
     fn opens_mini_fixture_from_sequence_and_mav0() {
+        // The fixture carries the real quirks (checked so that the test keeps covering them).
+        let csv = std::fs::read(mini().join("mav0/cam0/data.csv")).unwrap();
+        assert!(csv.windows(2).any(|w| w == b"\r\n"));
+        let gt = std::fs::read_to_string(mini().join("mav0/state_groundtruth_estimate0/data.csv"))
+            .unwrap();
+        assert!(gt.starts_with(GROUNDTRUTH_HEADER) && !gt.contains('\r'));
+        assert!(cam0_yaml().starts_with("%YAML:1.0\n"));
         for root in [mini(), mini().join("mav0")] {
             let ds = EurocDataset::open(&root).unwrap();
             assert_eq!(ds.images().len(), 3);
@@ -1214,13 +1247,11 @@ mod tests {
         );
         let gt = GroundTruth::parse(&gt_text, "gt.csv").unwrap();
         let calib = CameraCalib::parse(&cam0_yaml(), "sensor.yaml").unwrap();
-        let ds = EurocDataset {
-            mav0: PathBuf::from("mem"),
-            cam0: calib,
-            images: vec![],
-            groundtruth: Some(gt),
-            pointcloud: None,
-        };
+        let ds =
+            EurocDataset::from_parts(PathBuf::from("mem"), calib, vec![], Some(gt), None).unwrap();
+        let bad = vec![(2, PathBuf::from("a")), (2, PathBuf::from("b"))];
+        let e = EurocDataset::from_parts(PathBuf::from("m"), calib, bad, None, None).unwrap_err();
+        assert!(e.to_string().contains("image 1"), "{e}");
         let t = 1403636580853555456 + 1_000_000; // 1 ms off: matched by tolerance.
         let wc = ds.world_from_cam_at(t, StampMatch::default()).unwrap();
         let p = wc.translation;
