@@ -67,12 +67,13 @@ class RawCamera:
             raise CalibError(f"{path}: `distortion_model`: {model!r}, only radial-tangential "
                              "is supported")
         k = _yaml_list(text, "intrinsics", path)
+        if len(k) != 4 or not (k[0] > 0 and k[1] > 0):
+            raise CalibError(f"{path}: `intrinsics`: {len(k)} numbers, expected 4 "
+                             "[fu, fv, cu, cv] with positive focal lengths")
         d = _yaml_list(text, "distortion_coefficients", path)
-        r = _yaml_list(text, "resolution", path)
-        if len(k) != 4:
-            raise CalibError(f"{path}: `intrinsics`: {len(k)} numbers, expected 4")
         if len(d) != 4:
             raise CalibError(f"{path}: `distortion_coefficients`: {len(d)} numbers, expected 4")
+        r = _yaml_list(text, "resolution", path)
         if len(r) != 2 or any(v <= 0 or v != int(v) for v in r):
             raise CalibError(f"{path}: `resolution`: expected [width, height] positive integers")
         return RawCamera(tuple(k), tuple(d), (int(r[0]), int(r[1])))
