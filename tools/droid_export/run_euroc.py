@@ -28,10 +28,12 @@ _HERE = os.path.dirname(os.path.abspath(__file__))
 if __package__ in (None, ""):
     sys.path.insert(0, os.path.dirname(_HERE))
 
-from droid_export.hooks import DroidHooks  # noqa: E402
-from droid_export.preprocess import Preprocessing, RawCamera, remap  # noqa: E402
-from droid_export.timestamps import read_cam0_stamps  # noqa: E402
-from droid_export.writer import write_frontend, write_npz, write_reference  # noqa: E402
+from droid_export.hooks import DroidHooks, DroidVersionError  # noqa: E402
+from droid_export.png import PngError  # noqa: E402
+from droid_export.preprocess import CalibError, Preprocessing, RawCamera, remap  # noqa: E402
+from droid_export.timestamps import StampError, read_cam0_stamps  # noqa: E402
+from droid_export.writer import (ExportError, write_frontend, write_npz,  # noqa: E402
+                                 write_reference)
 
 #: DROID's EuRoC settings (evaluation_scripts/test_euroc.py of 2025), the runner's defaults.
 EUROC_DEFAULTS = {
@@ -39,6 +41,10 @@ EUROC_DEFAULTS = {
     "frontend_thresh": 17.5, "frontend_window": 20, "frontend_radius": 2, "frontend_nms": 1,
     "backend_thresh": 24.0, "backend_radius": 2, "backend_nms": 2,
 }
+
+
+class RunnerError(RuntimeError):
+    """A condition the runner reports as one `error:` line (exit code 2)."""
 
 
 def parse_size(s: str):
@@ -104,16 +110,31 @@ def droid_revision(root: str) -> str:
 
 
 def read_gray(path: str):
-    import cv2
+    """8-bit gray cam0 image; OpenCV when installed, the package's own PNG decoder
+    otherwise."""
+    try:
+        import cv2
+    except ImportError:
+        from droid_export.png import read_gray as read_png
 
+        return read_png(path)
     img = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
     if img is None:
-        raise SystemExit(f"error: {path}: cannot read image")
+        raise ExportError(f"{path}: cannot read image")
     return img
 
 
 def main(argv=None) -> int:
     a = build_parser().parse_args(argv)
+    try:
+        return run(a)
+    except (RunnerError, DroidVersionError, ExportError, StampError, CalibError,
+            PngError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def run(a) -> int:
     seq = os.path.abspath(a.sequence)
     name = os.path.basename(os.path.normpath(seq))
     if name == "mav0":
@@ -121,7 +142,7 @@ def main(argv=None) -> int:
     mav0 = seq if os.path.basename(seq) == "mav0" else os.path.join(seq, "mav0")
     out = a.out or os.path.join(seq, "frontend.safetensors")
     if a.stride < 1 or a.start < 0:
-        raise SystemExit("error: --stride must be >= 1 and --start >= 0")
+        raise RunnerError("--stride must be >= 1 and --start >= 0")
 
     rows = read_cam0_stamps(seq)
     stamps = [ns for ns, _ in rows]
@@ -136,7 +157,7 @@ def main(argv=None) -> int:
     if a.max_frames is not None:
         track_rows = track_rows[:a.max_frames]
     if len(track_rows) < 2:
-        raise SystemExit("error: fewer than 2 images to track")
+        raise RunnerError("fewer than 2 images to track")
     last = track_rows[-1]
 
     droid_dir = os.path.abspath(a.droid)
@@ -145,18 +166,16 @@ def main(argv=None) -> int:
     import torch
 
     if not torch.cuda.is_available():
-        raise SystemExit("error: DROID-SLAM needs a CUDA GPU (torch.cuda.is_available() is "
-                         "False)")
+        raise RunnerError("DROID-SLAM needs a CUDA GPU (torch.cuda.is_available() is False)")
     hooks = DroidHooks(capture_disps_up=a.reference and a.upsample,
                        log=lambda m: print(m, flush=True)).install()
     from droid import Droid  # DROID's own module
 
-    k_t = torch.as_tensor(prep.out_k, dtype=torch.float32)
-
     def frame(i):
         g = remap(read_gray(rows[i][1]), umap)
         bgr = np.ascontiguousarray(np.repeat(g[None], 3, axis=0))  # [3, H, W] gray as BGR
-        return torch.from_numpy(bgr)[None], k_t.clone()
+        # [1, 3, H, W] uint8 (one camera) and the full-resolution [fx, fy, cx, cy]
+        return torch.from_numpy(bgr)[None], torch.as_tensor(prep.out_k, dtype=torch.float32)
 
     def stream(indices):
         for i in indices:
@@ -183,8 +202,8 @@ def main(argv=None) -> int:
         all_rows = list(range(a.start, last + 1))
         traj = droid.terminate(stream(all_rows))
     except AttributeError as e:
-        raise SystemExit(f"error: DROID-SLAM failed with {e!r}; if it wants another "
-                         "attribute of its args, pass --droid-arg NAME=VALUE") from None
+        raise RunnerError(f"DROID-SLAM failed with {e!r}; if it wants another attribute "
+                          "of its args, pass --droid-arg NAME=VALUE") from None
     finally:
         hooks.uninstall()
     print(f"DROID finished in {time.time() - t_start:.0f} s", flush=True)
@@ -201,8 +220,8 @@ def main(argv=None) -> int:
     # K_out must be what DROID stored, ×8 (checked before anything is written).
     stored = 8.0 * np.asarray(cap.intrinsics, dtype=np.float64)[0]
     if not np.allclose(stored, prep.out_k, rtol=1e-6, atol=0):
-        raise SystemExit(f"error: DROID's intrinsics ×8 = {stored.tolist()} differ from the "
-                         f"preprocessing's K_out = {list(prep.out_k)}")
+        raise ExportError(f"DROID's intrinsics x 8 = {stored.tolist()} differ from the "
+                          f"preprocessing's K_out = {list(prep.out_k)}")
     rep = write_frontend(out, cap, stamps, sequence=name, metadata=meta,
                          include_upmask=not a.no_upmask)
     print(f"wrote {out}: {rep['n']} keyframes, {rep['e']} edges, grid {rep['h']}x{rep['w']}",

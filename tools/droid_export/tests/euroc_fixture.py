@@ -19,8 +19,28 @@ T0_NS = 1403636579763555584
 DT_NS = 50_000_000
 
 
-def png_gray(img: np.ndarray) -> bytes:
-    """An 8-bit grayscale PNG of ``img`` ([h, w] uint8)."""
+def _paeth(a, b, c):
+    p = a + b - c
+    pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+    if pa <= pb and pa <= pc:
+        return a
+    return b if pb <= pc else c
+
+
+def _filter_row(row, prev, f):
+    """PNG row filter ``f`` (0 none, 1 sub, 2 up, 3 average, 4 Paeth), one byte per pixel."""
+    out = bytearray()
+    for x, v in enumerate(row):
+        left = row[x - 1] if x > 0 else 0
+        up = prev[x]
+        ul = prev[x - 1] if x > 0 else 0
+        pred = [0, left, up, (left + up) // 2, _paeth(left, up, ul)][f]
+        out.append((v - pred) % 256)
+    return bytes([f]) + bytes(out)
+
+
+def png_gray(img: np.ndarray, filter_type: int = 0) -> bytes:
+    """An 8-bit grayscale PNG of ``img`` ([h, w] uint8), every row with ``filter_type``."""
     img = np.ascontiguousarray(img, dtype=np.uint8)
     h, w = img.shape
 
@@ -28,7 +48,9 @@ def png_gray(img: np.ndarray) -> bytes:
         return (struct.pack(">I", len(data)) + tag + data
                 + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF))
 
-    raw = b"".join(b"\x00" + img[r].tobytes() for r in range(h))
+    rows = [[int(v) for v in img[r]] for r in range(h)]
+    raw = b"".join(_filter_row(rows[r], rows[r - 1] if r else [0] * w, filter_type)
+                   for r in range(h))
     return (b"\x89PNG\r\n\x1a\n"
             + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0))
             + chunk(b"IDAT", zlib.compress(raw, 9))

@@ -40,17 +40,29 @@ class FakeVideo:
         self.tstamp[:n] = tstamps
         self.poses = np.zeros((buffer, 7), dtype=np.float32)
         self.poses[:, 6] = 1.0
-        for k in range(n):
-            self.poses[k, :3] = [-0.1 * k, 0.02 * k, 0.0]
-            self.poses[k, 3:] = quat_z(0.01 * k)
         self.disps = np.ones((buffer, h, w), dtype=np.float32)
-        v, u = np.mgrid[0:h, 0:w]
-        for k in range(n):
-            self.disps[k] = 0.5 + 0.01 * u + 0.02 * v + 0.001 * k
         self.disps_sens = np.zeros((buffer, h, w), dtype=np.float32)
         self.intrinsics = np.zeros((buffer, 4), dtype=np.float32)
-        self.intrinsics[:n] = coarse_k
+        for k in range(n):
+            self._init_frame(k, coarse_k)
         self.ba_log = []  # (pre, post, args) of every BA call
+
+    def _init_frame(self, k, coarse_k):
+        h, w = self.disps.shape[1:]
+        v, u = np.mgrid[0:h, 0:w]
+        self.poses[k, :3] = [-0.1 * k, 0.02 * k, 0.0]
+        self.poses[k, 3:] = quat_z(0.01 * k)
+        self.disps[k] = 0.5 + 0.01 * u + 0.02 * v + 0.001 * k
+        self.intrinsics[k] = coarse_k
+
+    def append(self, tstamp, coarse_k):
+        """A new keyframe (what DROID's motion filter does through ``video.append``)."""
+        k = self.counter.value
+        if k >= self.tstamp.size:
+            raise IndexError("video buffer full")
+        self.tstamp[k] = tstamp
+        self._init_frame(k, coarse_k)
+        self.counter.value = k + 1
 
     def ba(self, target, weight, eta, ii, jj, t0=1, t1=None, itrs=2, lm=1e-4, ep=0.1,
            motion_only=False):
