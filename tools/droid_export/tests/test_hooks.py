@@ -149,3 +149,25 @@ def test_to_numpy_copies():
     a[0, 0] = 42
     assert b[0, 0] == 0 and b.shape == (1, 3)
     assert to_numpy([1, 2], dtype=np.int64).dtype == np.int64
+
+
+class OpaqueGraph(FakeFactorGraph):
+    """A DROID variant whose update_lowmem signature hides ``steps``."""
+
+    def update_lowmem(self, *args, **kwargs):
+        return super().update_lowmem(*args, **kwargs)
+
+
+def test_unknown_step_count_still_yields_the_last_step():
+    video = _video(n=6, tstamps=range(6))
+    droid = FakeDroid(video, graph_cls=OpaqueGraph)
+    with DroidHooks(OpaqueGraph) as hooks:
+        droid.terminate()
+    c = hooks.result()
+    pre, _, args = video.ba_log[-1]
+    np.testing.assert_array_equal(c.poses, pre["poses"])
+    np.testing.assert_array_equal(c.target, args["target"].transpose(0, 2, 3, 1))
+    assert c.steps is None and c.step == 11 and c.backend_call == 1
+    last_calls = set(droid.graphs[-1].step_calls[-1])
+    assert all(int(m[1, 0, 0]) in last_calls for m in c.upmask.values())
+    assert sorted(c.upmask) == list(range(6))

@@ -167,3 +167,16 @@ def test_a_good_capture_passes_the_same_checks(run, tmp_path):
     # control for the parametrised refusals: the unmodified capture is accepted
     _write(run, tmp_path)
     assert os.listdir(_out(tmp_path)) == ["frontend.safetensors"]
+
+
+def test_reference_file_holds_droids_before_and_after(run, tmp_path):
+    from droid_export.writer import write_reference
+
+    path = str(_out(tmp_path) / "droid_reference.npz")
+    write_reference(path, run.capture)
+    pre, post, _ = run.video.ba_log[-1]
+    with np.load(path) as z:
+        np.testing.assert_array_equal(z["poses_before"], pre["poses"])
+        np.testing.assert_array_equal(z["poses_after"], post["poses"])
+        np.testing.assert_array_equal(z["disps_after"], post["disps"])
+        assert json.loads(str(z["__metadata__"][()]))["droid_ba"]
