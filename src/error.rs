@@ -21,6 +21,9 @@ pub enum Error {
     /// A PLY file is malformed.
     #[error(transparent)]
     Ply(#[from] crate::io::ply::PlyError),
+    /// A trajectory file is malformed.
+    #[error(transparent)]
+    Trajectory(#[from] crate::io::trajectory::TrajectoryError),
     /// A plain I/O failure on a named file.
     #[error("{}: {source}", path.display())]
     Io {
