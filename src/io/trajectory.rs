@@ -243,7 +243,8 @@ fn invalid(msg: String) -> std::io::Error {
 }
 
 fn write_pose_line<W: Write>(w: &mut W, ns: i64, pose: &Se3, index: usize) -> std::io::Result<()> {
-    let v = pose.to_txyz_qxyzw();
+    // `+ 0.0` turns −0 (e.g. from flipping the quaternion to qw ≥ 0) into 0.
+    let v = pose.to_txyz_qxyzw().map(|x| x + 0.0);
     if !v.iter().all(|x| x.is_finite()) {
         return Err(invalid(format!(
             "pose {index} has a non-finite value: {v:?}"
@@ -295,4 +296,203 @@ pub fn write_tum_ns_file(path: &Path, poses: &[(i64, Se3)]) -> crate::Result<()>
     crate::io::atomic::write_atomic(path, |w| {
         write_tum_ns(&mut *w, poses).map_err(|e| crate::Error::io(path, e))
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{UnitQuaternion, Vector3};
+    use rand::{Rng, SeedableRng};
+
+    fn parse(text: &str) -> Result<Vec<(i64, Se3)>, TrajectoryError> {
+        parse_tum(text, Path::new("traj.txt"))
+    }
+
+    #[test]
+    fn ns_formatting_is_exact() {
+        assert_eq!(format_ns(0), "0.000000000");
+        assert_eq!(format_ns(1), "0.000000001");
+        assert_eq!(format_ns(-1), "-0.000000001");
+        assert_eq!(format_ns(1_403_636_579_763_555_584), "1403636579.763555584");
+        assert_eq!(format_ns(-2_500_000_000), "-2.500000000");
+        assert_eq!(format_ns(i64::MIN), "-9223372036.854775808");
+        assert_eq!(format_ns(i64::MAX), "9223372036.854775807");
+    }
+
+    #[test]
+    fn seconds_parse_exactly() {
+        let ok = |s: &str| parse_seconds_to_ns(s).unwrap();
+        assert_eq!(ok("1403636579.763555584"), 1_403_636_579_763_555_584);
+        // Through f64 this would be off by tens of ns.
+        assert_eq!(ok("1403636579.763555555"), 1_403_636_579_763_555_555);
+        assert_ne!(
+            ("1403636579.763555555".parse::<f64>().unwrap() * 1e9).round() as i64,
+            1_403_636_579_763_555_555
+        );
+        assert_eq!(ok("1.5"), 1_500_000_000);
+        assert_eq!(ok("+2"), 2_000_000_000);
+        assert_eq!(ok("-0.5"), -500_000_000);
+        assert_eq!(ok(".25"), 250_000_000);
+        assert_eq!(ok("7."), 7_000_000_000);
+        assert_eq!(ok("0.000000001"), 1);
+        assert_eq!(ok("1.0000000005"), 1_000_000_001);
+        assert_eq!(ok("1.00000000049999"), 1_000_000_000);
+        assert_eq!(ok("-1.0000000005"), -1_000_000_001);
+        assert_eq!(ok("1.5e3"), 1_500_000_000_000);
+        assert_eq!(ok("9223372036.854775807"), i64::MAX);
+        assert_eq!(ok("-9223372036.854775808"), i64::MIN);
+        for bad in [
+            "",
+            ".",
+            "-",
+            "abc",
+            "1.2.3",
+            "9223372036.854775808",
+            "1e30",
+            "nan",
+            "1,5",
+        ] {
+            assert!(parse_seconds_to_ns(bad).is_err(), "{bad:?} accepted");
+        }
+    }
+
+    fn random_poses(n: usize, seed: u64) -> Vec<(i64, Se3)> {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut t = 1_403_636_579_763_555_584i64;
+        (0..n)
+            .map(|_| {
+                t += rng.random_range(1..100_000_000);
+                let axis = Vector3::new(
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                );
+                let q = UnitQuaternion::from_scaled_axis(axis * 2.0);
+                let tr = Vector3::new(
+                    rng.random_range(-10.0..10.0),
+                    rng.random_range(-10.0..10.0),
+                    rng.random_range(-10.0..10.0),
+                );
+                (t, Se3::new(q, tr))
+            })
+            .collect()
+    }
+
+    #[test]
+    fn round_trip_ns_exact_and_pose_to_rounding() {
+        let poses = random_poses(50, 7);
+        let mut out = Vec::new();
+        write_tum_ns(&mut out, &poses).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        assert_eq!(text.lines().count(), 50);
+        let back = parse(&text).unwrap();
+        assert_eq!(back.len(), poses.len());
+        for ((t0, p0), (t1, p1)) in poses.iter().zip(&back) {
+            assert_eq!(t0, t1);
+            assert_eq!(p0.translation, p1.translation);
+            assert!(p0.rotation.angle_to(&p1.rotation) < 1e-12);
+        }
+        // Atomic file variant + read_tum.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.txt");
+        write_tum_ns_file(&p, &poses).unwrap();
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), text);
+        assert_eq!(read_tum(&p).unwrap().len(), 50);
+    }
+
+    #[test]
+    fn write_tum_line_format() {
+        let s = std::f64::consts::FRAC_1_SQRT_2;
+        // qw < 0 is written with the opposite sign (same rotation).
+        let pose = Se3::from_txyz_qxyzw(&[1.0, -2.5, 0.125, 0.0, 0.0, -s, -s]);
+        let mut out = Vec::new();
+        write_tum(&mut out, &[(1.5, pose), (2.0000000004, Se3::identity())]).unwrap();
+        let text = String::from_utf8(out).unwrap();
+        let expected_q = format!("0 0 {s} {s}");
+        assert_eq!(
+            text,
+            format!("1.500000000 1 -2.5 0.125 {expected_q}\n2.000000000 0 0 0 0 0 0 1\n")
+        );
+        assert!(write_tum(Vec::new(), &[(f64::NAN, pose)]).is_err());
+        assert!(write_tum(Vec::new(), &[(1e20, pose)]).is_err());
+    }
+
+    #[test]
+    fn comments_blank_lines_tabs_crlf() {
+        let text = "\u{feff}# timestamp tx ty tz qx qy qz qw\r\n\
+                    \r\n\
+                    1.000000000\t0 0 0  0 0 0 1\r\n\
+                    \t # indented comment\n\
+                    2.5 1 2 3 0 0 0.0005 1.0000\n";
+        let v = parse(text).unwrap();
+        assert_eq!(v.len(), 2);
+        assert_eq!(v[0].0, 1_000_000_000);
+        assert_eq!(v[1].0, 2_500_000_000);
+        assert_eq!(v[1].1.translation, Vector3::new(1.0, 2.0, 3.0));
+        // Slightly off-norm quaternion renormalised.
+        assert!((v[1].1.rotation.quaternion().norm() - 1.0).abs() < 1e-15);
+    }
+
+    fn err(text: &str) -> String {
+        parse(text).unwrap_err().to_string()
+    }
+
+    #[test]
+    fn errors_name_file_and_line() {
+        let good = "# header\n1.0 0 0 0 0 0 0 1\n";
+        let e = err(&format!("{good}2.0 0 0 0 0 0 1\n"));
+        assert!(
+            e.contains("traj.txt: line 3") && e.contains("found 7"),
+            "{e}"
+        );
+        let e = err(&format!("{good}2.0 0 0 0 0 0 0 1 9\n"));
+        assert!(e.contains("line 3") && e.contains("found 9"), "{e}");
+        let e = err(&format!("{good}2.0 0 x 0 0 0 0 1\n"));
+        assert!(
+            e.contains("line 3") && e.contains("'ty'") && e.contains("'x'"),
+            "{e}"
+        );
+        let e = err(&format!("{good}2.0 0 0 0 0 0 0 inf\n"));
+        assert!(e.contains("'qw'"), "{e}");
+        let e = err(&format!("{good}two 0 0 0 0 0 0 1\n"));
+        assert!(e.contains("line 3") && e.contains("timestamp 'two'"), "{e}");
+        let e = err(&format!("{good}2.0 0 0 0 0 0 0 1.01\n"));
+        assert!(e.contains("line 3") && e.contains("norm 1.01"), "{e}");
+        assert!(matches!(
+            parse(&format!("{good}2.0 0 0 0 0 0 0 0.998\n")),
+            Err(TrajectoryError::Quaternion { line: 3, .. })
+        ));
+        let e = err(&format!("{good}\n1.0 0 0 0 0 0 0 1\n"));
+        assert!(
+            e.contains("line 4") && e.contains("1.000000000 s is not after"),
+            "{e}"
+        );
+        assert!(matches!(
+            parse(&format!("{good}0.5 0 0 0 0 0 0 1\n")),
+            Err(TrajectoryError::NotIncreasing {
+                line: 3,
+                ns: 500_000_000,
+                previous_ns: 1_000_000_000,
+                ..
+            })
+        ));
+        // Through the crate error the message is unchanged.
+        let top: crate::Error = parse("1 0 0 0 0 0 0\n").unwrap_err().into();
+        assert!(top.to_string().starts_with("traj.txt: line 1"), "{top}");
+    }
+
+    #[test]
+    fn read_tum_io_and_text_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("none.txt");
+        let e = read_tum(&missing).unwrap_err();
+        assert!(matches!(e, TrajectoryError::Io { .. }));
+        assert!(e.to_string().contains("none.txt"));
+        let p = dir.path().join("bin.txt");
+        std::fs::write(&p, b"1.0 0 0 0 0 0 0 1\n\xff\xfe\n").unwrap();
+        assert!(matches!(
+            read_tum(&p),
+            Err(TrajectoryError::BadText { line: 2, .. })
+        ));
+    }
 }
