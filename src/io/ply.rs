@@ -81,8 +81,8 @@ pub enum PlyError {
     },
     /// Element counts claim more data than the file holds (refused before allocating).
     #[error(
-        "{}: element '{element}' declares {count} records needing at least {needed} {unit}, \
-         but the body has only {available}",
+        "{}: element '{element}' declares {count} records: the body would need at least \
+         {needed} {unit} up to and including this element, but has only {available}",
         path.display()
     )]
     TooLarge {
