@@ -1,1 +1,1018 @@
-//! NumPy `.npz` container.
+//! NumPy `.npz` container: a zip archive of `<name>.npy` files, as `np.savez` (STORED
+//! entries) and `np.savez_compressed` (DEFLATE entries) write it.
+//!
+//! # `.npy` entries
+//! Each entry starts with the `.npy` preamble: magic `\x93NUMPY`, version byte pair (1.0, 2.0
+//! or 3.0), header length (u16 LE for v1, u32 LE for v2/v3), then a Python dict literal such as
+//! `{'descr': '<f4', 'fortran_order': False, 'shape': (3, 2), }` (latin-1 for v1/v2, UTF-8 for
+//! v3), padded with spaces and ended by `\n`. The raw array data follows, C order.
+//!
+//! Accepted `descr`: floats `f2 f4 f8`, signed `i1 i2 i4 i8`, unsigned `u1 u2 u4 u8`, bool
+//! `b1`, with byte order `<` (little), `>` (big, converted when decoding), `|` (not
+//! applicable) or `=` (native, taken as little-endian). `fortran_order: True`, object arrays,
+//! structured dtypes and other kinds are rejected with a message naming the entry.
+//!
+//! # Lazy reading
+//! The file is memory-mapped. STORED entries are used in place: the zip local header gives
+//! the data start, so [`TensorView::row`] decodes one slice of the first axis (one keyframe
+//! of `upmask`) without reading the rest. DEFLATE entries (`np.savez_compressed`) cannot be
+//! sliced: only their `.npy` preamble is inflated at open time; the whole entry is inflated on
+//! the first [`TensorSource::view`] of that tensor and then kept in memory (cached) for the
+//! life of the [`NpzFile`]. The declared uncompressed size is checked against the maximum
+//! DEFLATE ratio before anything is allocated. CRC-32 is verified for inflated entries (by
+//! the zip reader) but not for STORED entries read in place.
+//!
+//! Entries whose name does not end in `.npy` and directories are ignored.
+//!
+//! # Metadata convention
+//! The string → string metadata (safetensors' `__metadata__`) is stored as an entry
+//! `__metadata__.npy` holding a 0-d NumPy unicode array (`'<U…'`, UTF-32LE) whose value is a
+//! JSON object of strings, i.e. what
+//! `np.savez(f, __metadata__=json.dumps({"format": "pvfusion-frontend", "version": "1"}), poses=…)`
+//! writes. It does not appear among the tensor names.
+//!
+//! # Writer
+//! [`write_npz`] writes STORED entries (metadata first, then the tensors in the order given)
+//! with v1.0 `.npy` headers byte-identical to NumPy's (keys sorted, 21-digit growth room after
+//! the first dimension, padded with spaces so that the preamble is a multiple of 64 bytes and
+//! ends with `\n`), streaming each tensor from a callback. Zip timestamps are fixed at
+//! 1980-01-01, so the output is deterministic. The file is written atomically.
+
+use std::collections::BTreeMap;
+use std::io::{Cursor, Read, Write};
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use memmap2::Mmap;
+
+use crate::io::safetensors::{
+    checked_nbytes, file_len, map_file, write_atomic_typed, ByteOrder, ContainerError, Dtype,
+    TensorSink, TensorSource, TensorSpec, TensorView,
+};
+
+/// `.npy` magic string.
+pub const NPY_MAGIC: &[u8; 6] = b"\x93NUMPY";
+/// Name (without `.npy`) of the metadata entry.
+pub const METADATA_ENTRY: &str = "__metadata__";
+/// Largest `.npy` header accepted.
+const MAX_NPY_HEADER: u64 = 1 << 20;
+/// Upper bound of the DEFLATE compression ratio (the format's theoretical maximum is about
+/// 1032:1), used to refuse a declared size that no real stream could inflate to.
+const MAX_DEFLATE_RATIO: u64 = 1100;
+
+/// Element type of an `.npy` entry.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum NpyType {
+    Numeric(Dtype),
+    /// Unicode string of this many UTF-32 code units.
+    Unicode(usize),
+}
+
+impl NpyType {
+    fn item_size(self) -> Option<usize> {
+        match self {
+            NpyType::Numeric(d) => Some(d.size()),
+            NpyType::Unicode(n) => n.checked_mul(4),
+        }
+    }
+}
+
+/// A parsed `.npy` preamble.
+#[derive(Clone, Debug, PartialEq, Eq)]
+struct NpyHeader {
+    ty: NpyType,
+    order: ByteOrder,
+    shape: Vec<usize>,
+    /// Bytes of magic + version + length + header.
+    preamble_len: u64,
+}
+
+/// A parsed Python literal of the header dict.
+#[derive(Clone, Debug, PartialEq)]
+enum Py {
+    Str(String),
+    Bool(bool),
+    Int(u64),
+    None,
+    Seq(Vec<Py>),
+    Dict(Vec<(Py, Py)>),
+}
+
+struct PyParser<'a> {
+    s: &'a [u8],
+    i: usize,
+}
+
+impl PyParser<'_> {
+    fn ws(&mut self) {
+        while self.s.get(self.i).is_some_and(|c| c.is_ascii_whitespace()) {
+            self.i += 1;
+        }
+    }
+    fn peek(&mut self) -> Option<u8> {
+        self.ws();
+        self.s.get(self.i).copied()
+    }
+    fn eat(&mut self, c: u8) -> bool {
+        if self.peek() == Some(c) {
+            self.i += 1;
+            true
+        } else {
+            false
+        }
+    }
+    fn value(&mut self, depth: usize) -> Result<Py, String> {
+        if depth > 16 {
+            return Err("header literal nested too deeply".into());
+        }
+        match self.peek() {
+            Some(b'{') => {
+                self.i += 1;
+                let mut items = Vec::new();
+                loop {
+                    if self.eat(b'}') {
+                        return Ok(Py::Dict(items));
+                    }
+                    let k = self.value(depth + 1)?;
+                    if !self.eat(b':') {
+                        return Err(format!("expected ':' at byte {}", self.i));
+                    }
+                    let v = self.value(depth + 1)?;
+                    items.push((k, v));
+                    if !self.eat(b',') && self.peek() != Some(b'}') {
+                        return Err(format!("expected ',' or '}}' at byte {}", self.i));
+                    }
+                }
+            }
+            Some(open @ (b'(' | b'[')) => {
+                let close = if open == b'(' { b')' } else { b']' };
+                self.i += 1;
+                let mut items = Vec::new();
+                loop {
+                    if self.eat(close) {
+                        return Ok(Py::Seq(items));
+                    }
+                    items.push(self.value(depth + 1)?);
+                    if !self.eat(b',') && self.peek() != Some(close) {
+                        return Err(format!("expected ',' at byte {}", self.i));
+                    }
+                }
+            }
+            Some(q @ (b'\'' | b'"')) => {
+                self.i += 1;
+                let mut out = String::new();
+                loop {
+                    let c = *self
+                        .s
+                        .get(self.i)
+                        .ok_or_else(|| "unterminated string".to_string())?;
+                    self.i += 1;
+                    if c == q {
+                        return Ok(Py::Str(out));
+                    }
+                    if c == b'\\' {
+                        let e = *self
+                            .s
+                            .get(self.i)
+                            .ok_or_else(|| "unterminated string".to_string())?;
+                        self.i += 1;
+                        out.push(e as char);
+                    } else {
+                        out.push(c as char);
+                    }
+                }
+            }
+            Some(c) if c.is_ascii_digit() => {
+                let start = self.i;
+                while self.s.get(self.i).is_some_and(|c| c.is_ascii_digit()) {
+                    self.i += 1;
+                }
+                let digits = std::str::from_utf8(&self.s[start..self.i]).unwrap_or("");
+                let v = digits
+                    .parse::<u64>()
+                    .map_err(|_| format!("integer '{digits}' out of range"))?;
+                if self.s.get(self.i) == Some(&b'L') {
+                    self.i += 1; // Python 2 long suffix
+                }
+                Ok(Py::Int(v))
+            }
+            Some(_) => {
+                for (word, v) in [
+                    ("True", Py::Bool(true)),
+                    ("False", Py::Bool(false)),
+                    ("None", Py::None),
+                ] {
+                    if self.s[self.i..].starts_with(word.as_bytes()) {
+                        self.i += word.len();
+                        return Ok(v);
+                    }
+                }
+                Err(format!("unexpected character at byte {}", self.i))
+            }
+            None => Err("unexpected end of header".into()),
+        }
+    }
+}
+
+/// Parses a `descr` string such as `<f4`.
+fn parse_descr(d: &str) -> Result<(NpyType, ByteOrder), String> {
+    let b = d.as_bytes();
+    let (order, rest) = match b.first() {
+        Some(b'<') | Some(b'|') | Some(b'=') => (ByteOrder::Little, &d[1..]),
+        Some(b'>') => (ByteOrder::Big, &d[1..]),
+        _ => (ByteOrder::Little, d),
+    };
+    let mut chars = rest.chars();
+    let kind = chars.next().ok_or_else(|| format!("empty dtype '{d}'"))?;
+    let size: usize = chars
+        .as_str()
+        .parse()
+        .map_err(|_| format!("unsupported dtype '{d}'"))?;
+    let dt = match (kind, size) {
+        ('f', 2) => Dtype::F16,
+        ('f', 4) => Dtype::F32,
+        ('f', 8) => Dtype::F64,
+        ('i', 1) => Dtype::I8,
+        ('i', 2) => Dtype::I16,
+        ('i', 4) => Dtype::I32,
+        ('i', 8) => Dtype::I64,
+        ('u', 1) => Dtype::U8,
+        ('u', 2) => Dtype::U16,
+        ('u', 4) => Dtype::U32,
+        ('u', 8) => Dtype::U64,
+        ('b', 1) => Dtype::Bool,
+        ('U', n) => return Ok((NpyType::Unicode(n), order)),
+        _ => return Err(format!("unsupported dtype '{d}'")),
+    };
+    Ok((NpyType::Numeric(dt), order))
+}
+
+/// Reads and parses a `.npy` preamble from `r`; `entry_len` bounds the header length.
+fn read_npy_header(r: &mut impl Read, entry_len: u64) -> Result<NpyHeader, String> {
+    let mut fixed = [0u8; 8];
+    r.read_exact(&mut fixed)
+        .map_err(|_| format!("entry of {entry_len} bytes is too short for a .npy preamble"))?;
+    if &fixed[..6] != NPY_MAGIC {
+        return Err("not a .npy entry (wrong magic)".into());
+    }
+    let major = fixed[6];
+    let (hlen, fixed_len) = match major {
+        1 => {
+            let mut l = [0u8; 2];
+            r.read_exact(&mut l)
+                .map_err(|_| "truncated .npy header length".to_string())?;
+            (u64::from(u16::from_le_bytes(l)), 10u64)
+        }
+        2 | 3 => {
+            let mut l = [0u8; 4];
+            r.read_exact(&mut l)
+                .map_err(|_| "truncated .npy header length".to_string())?;
+            (u64::from(u32::from_le_bytes(l)), 12u64)
+        }
+        v => return Err(format!("unsupported .npy version {v}.{}", fixed[7])),
+    };
+    if hlen > entry_len.saturating_sub(fixed_len) || hlen > MAX_NPY_HEADER {
+        return Err(format!(
+            ".npy header claims {hlen} bytes but the entry has {}",
+            entry_len.saturating_sub(fixed_len)
+        ));
+    }
+    let mut text = vec![0u8; hlen as usize];
+    r.read_exact(&mut text)
+        .map_err(|_| "truncated .npy header".to_string())?;
+    let text: String = if major == 3 {
+        String::from_utf8(text).map_err(|_| ".npy v3 header is not UTF-8".to_string())?
+    } else {
+        text.iter().map(|&c| c as char).collect() // latin-1
+    };
+    let mut p = PyParser {
+        s: text.as_bytes(),
+        i: 0,
+    };
+    let Py::Dict(items) = p.value(0)? else {
+        return Err(".npy header is not a dict".into());
+    };
+    let get = |key: &str| {
+        items
+            .iter()
+            .find(|(k, _)| *k == Py::Str(key.to_string()))
+            .map(|(_, v)| v)
+    };
+    let (ty, order) = match get("descr") {
+        Some(Py::Str(d)) => parse_descr(d)?,
+        Some(_) => return Err("structured dtypes are not supported".into()),
+        None => return Err(".npy header has no 'descr'".into()),
+    };
+    match get("fortran_order") {
+        Some(Py::Bool(false)) => {}
+        Some(Py::Bool(true)) => {
+            return Err("fortran_order is True; save with np.ascontiguousarray".into())
+        }
+        _ => return Err(".npy header has no boolean 'fortran_order'".into()),
+    }
+    let shape = match get("shape") {
+        Some(Py::Seq(dims)) => dims
+            .iter()
+            .map(|d| match d {
+                Py::Int(v) => usize::try_from(*v).ok(),
+                _ => None,
+            })
+            .collect::<Option<Vec<usize>>>()
+            .ok_or_else(|| "'shape' has a non-integer entry".to_string())?,
+        _ => return Err(".npy header has no tuple 'shape'".into()),
+    };
+    Ok(NpyHeader {
+        ty,
+        order,
+        shape,
+        preamble_len: fixed_len + hlen,
+    })
+}
+
+#[derive(Debug)]
+enum Storage {
+    /// Absolute byte range of the array data in the mapped file.
+    Mapped { begin: usize, end: usize },
+    /// DEFLATE entry `index` of the archive, inflated on first use.
+    Deflated {
+        index: usize,
+        preamble_len: u64,
+        data_len: u64,
+        cache: OnceLock<Vec<u8>>,
+    },
+}
+
+#[derive(Debug)]
+struct NpzEntry {
+    dtype: Dtype,
+    order: ByteOrder,
+    shape: Vec<usize>,
+    storage: Storage,
+}
+
+/// A memory-mapped `.npz` archive (see the module docs).
+pub struct NpzFile {
+    path: PathBuf,
+    map: Mmap,
+    metadata: BTreeMap<String, String>,
+    entries: BTreeMap<String, NpzEntry>,
+}
+
+impl std::fmt::Debug for NpzFile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("NpzFile")
+            .field("path", &self.path)
+            .field("metadata", &self.metadata)
+            .field("tensors", &self.entries.keys().collect::<Vec<_>>())
+            .finish()
+    }
+}
+
+fn zip_err(path: &Path, e: impl std::fmt::Display) -> ContainerError {
+    ContainerError::WrongFormat {
+        path: path.to_path_buf(),
+        expected: "zip (.npz)",
+        message: e.to_string(),
+    }
+}
+
+impl NpzFile {
+    /// Opens and maps `path`, reading the zip directory and every `.npy` preamble.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self, ContainerError> {
+        let path = path.as_ref().to_path_buf();
+        let len = file_len(&path)?;
+        if len < 22 {
+            return Err(ContainerError::TooShort {
+                path,
+                len,
+                what: "zip archive",
+            });
+        }
+        let map = map_file(&path)?;
+        if !(map.starts_with(b"PK\x03\x04") || map.starts_with(b"PK\x05\x06")) {
+            return Err(ContainerError::WrongFormat {
+                path,
+                expected: "zip (.npz)",
+                message: "wrong magic (expected 'PK')".into(),
+            });
+        }
+        let mut archive =
+            zip::ZipArchive::new(Cursor::new(&map[..])).map_err(|e| zip_err(&path, e))?;
+        let mut entries = BTreeMap::new();
+        let mut metadata = BTreeMap::new();
+        for index in 0..archive.len() {
+            let raw = archive.by_index_raw(index).map_err(|e| zip_err(&path, e))?;
+            let full = raw.name().to_string();
+            if raw.is_dir() {
+                continue;
+            }
+            let Some(name) = full.strip_suffix(".npy").map(str::to_string) else {
+                continue;
+            };
+            let bad = |message: String| ContainerError::BadTensor {
+                path: path.clone(),
+                tensor: name.clone(),
+                message,
+            };
+            if raw.encrypted() {
+                return Err(bad("encrypted zip entries are not supported".into()));
+            }
+            let method = raw.compression();
+            let size = raw.size();
+            let csize = raw.compressed_size();
+            let data_start = raw.data_start();
+            drop(raw);
+            let (header, storage) = match method {
+                zip::CompressionMethod::Stored => {
+                    let begin = data_start;
+                    let end = begin
+                        .checked_add(csize)
+                        .filter(|&e| e <= len)
+                        .ok_or_else(|| ContainerError::DataOutOfRange {
+                            path: path.clone(),
+                            tensor: name.clone(),
+                            begin,
+                            end: begin.saturating_add(csize),
+                            available: len,
+                        })?;
+                    if csize != size {
+                        return Err(bad(format!(
+                            "STORED entry with compressed size {csize} != size {size}"
+                        )));
+                    }
+                    let bytes = &map[begin as usize..end as usize];
+                    let h = read_npy_header(&mut Cursor::new(bytes), size).map_err(bad)?;
+                    let storage = Storage::Mapped {
+                        begin: (begin + h.preamble_len) as usize,
+                        end: end as usize,
+                    };
+                    (h, storage)
+                }
+                zip::CompressionMethod::Deflated => {
+                    if size > csize.saturating_mul(MAX_DEFLATE_RATIO).saturating_add(1024) {
+                        return Err(bad(format!(
+                            "declared size {size} is impossible for {csize} compressed bytes"
+                        )));
+                    }
+                    let mut f = archive.by_index(index).map_err(|e| zip_err(&path, e))?;
+                    let h = read_npy_header(&mut f, size).map_err(bad)?;
+                    let storage = Storage::Deflated {
+                        index,
+                        preamble_len: h.preamble_len,
+                        data_len: size - h.preamble_len,
+                        cache: OnceLock::new(),
+                    };
+                    (h, storage)
+                }
+                other => {
+                    return Err(ContainerError::Unsupported {
+                        path: path.clone(),
+                        tensor: name.clone(),
+                        message: format!("zip compression method {other}"),
+                    })
+                }
+            };
+            let data_len = size - header.preamble_len;
+            let item = header
+                .ty
+                .item_size()
+                .ok_or_else(|| bad("dtype size overflows".into()))?;
+            let expected = checked_nbytes(&header.shape, item);
+            let actual_dtype = match header.ty {
+                NpyType::Numeric(d) => Some(d),
+                NpyType::Unicode(_) => None,
+            };
+            if expected != Some(data_len) {
+                return Err(ContainerError::SizeMismatch {
+                    path: path.clone(),
+                    tensor: name.clone(),
+                    shape: header.shape.clone(),
+                    dtype: actual_dtype.unwrap_or(Dtype::U8),
+                    expected: expected.unwrap_or(u64::MAX),
+                    actual: data_len,
+                });
+            }
+            if name == METADATA_ENTRY {
+                let NpyType::Unicode(_) = header.ty else {
+                    return Err(bad("metadata entry is not a NumPy unicode string".into()));
+                };
+                if header.shape.iter().product::<usize>() != 1 {
+                    return Err(bad(format!(
+                        "metadata entry has shape {:?}, expected a 0-d string",
+                        header.shape
+                    )));
+                }
+                let bytes = match &storage {
+                    Storage::Mapped { begin, end } => map[*begin..*end].to_vec(),
+                    Storage::Deflated { .. } => {
+                        let mut f = archive.by_index(index).map_err(|e| zip_err(&path, e))?;
+                        let mut v = Vec::new();
+                        f.read_to_end(&mut v).map_err(|e| bad(e.to_string()))?;
+                        v.get(header.preamble_len as usize..)
+                            .map(<[u8]>::to_vec)
+                            .unwrap_or_default()
+                    }
+                };
+                metadata = decode_metadata(&bytes, header.order).map_err(bad)?;
+                continue;
+            }
+            let Some(dtype) = actual_dtype else {
+                return Err(ContainerError::Unsupported {
+                    path: path.clone(),
+                    tensor: name.clone(),
+                    message: "string arrays are only allowed for __metadata__".into(),
+                });
+            };
+            entries.insert(
+                name,
+                NpzEntry {
+                    dtype,
+                    order: header.order,
+                    shape: header.shape,
+                    storage,
+                },
+            );
+        }
+        drop(archive);
+        Ok(NpzFile {
+            path,
+            map,
+            metadata,
+            entries,
+        })
+    }
+
+    /// The file path.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The metadata decoded from `__metadata__.npy` (empty if absent).
+    pub fn metadata(&self) -> &BTreeMap<String, String> {
+        &self.metadata
+    }
+
+    /// Tensor names (entry names without `.npy`, metadata excluded), sorted.
+    pub fn names(&self) -> Vec<&str> {
+        self.entries.keys().map(String::as_str).collect()
+    }
+
+    /// A view of tensor `name`, `Ok(None)` if absent. STORED entries are views into the map;
+    /// DEFLATE entries are inflated (and cached) on the first call.
+    pub fn tensor(&self, name: &str) -> Result<Option<TensorView<'_>>, ContainerError> {
+        let Some(e) = self.entries.get(name) else {
+            return Ok(None);
+        };
+        let bytes: &[u8] = match &e.storage {
+            Storage::Mapped { begin, end } => &self.map[*begin..*end],
+            Storage::Deflated {
+                index,
+                preamble_len,
+                data_len,
+                cache,
+            } => {
+                if cache.get().is_none() {
+                    let v = self.inflate(name, *index, *preamble_len, *data_len)?;
+                    let _ = cache.set(v);
+                }
+                cache.get().map(Vec::as_slice).unwrap_or(&[])
+            }
+        };
+        Ok(Some(TensorView::new(
+            e.dtype,
+            e.shape.clone(),
+            bytes,
+            e.order,
+        )))
+    }
+
+    fn inflate(
+        &self,
+        name: &str,
+        index: usize,
+        preamble_len: u64,
+        data_len: u64,
+    ) -> Result<Vec<u8>, ContainerError> {
+        let bad = |message: String| ContainerError::BadTensor {
+            path: self.path.clone(),
+            tensor: name.to_string(),
+            message,
+        };
+        let mut archive =
+            zip::ZipArchive::new(Cursor::new(&self.map[..])).map_err(|e| zip_err(&self.path, e))?;
+        let mut f = archive
+            .by_index(index)
+            .map_err(|e| zip_err(&self.path, e))?;
+        std::io::copy(&mut (&mut f).take(preamble_len), &mut std::io::sink())
+            .map_err(|e| bad(e.to_string()))?;
+        let cap = usize::try_from(data_len).map_err(|_| bad("entry too large".into()))?;
+        let mut v = Vec::with_capacity(cap);
+        (&mut f)
+            .take(data_len)
+            .read_to_end(&mut v)
+            .map_err(|e| bad(format!("inflating: {e}")))?;
+        // Drain to the end so that the zip reader verifies the CRC-32.
+        let mut rest = Vec::new();
+        f.read_to_end(&mut rest)
+            .map_err(|e| bad(format!("inflating: {e}")))?;
+        if v.len() as u64 != data_len || !rest.is_empty() {
+            return Err(bad(format!(
+                "inflated {} data bytes, expected {data_len}",
+                v.len() as u64 + rest.len() as u64
+            )));
+        }
+        Ok(v)
+    }
+}
+
+impl TensorSource for NpzFile {
+    fn path(&self) -> &Path {
+        &self.path
+    }
+    fn metadata(&self) -> &BTreeMap<String, String> {
+        &self.metadata
+    }
+    fn names(&self) -> Vec<&str> {
+        NpzFile::names(self)
+    }
+    fn info(&self, name: &str) -> Option<(Dtype, &[usize])> {
+        self.entries
+            .get(name)
+            .map(|e| (e.dtype, e.shape.as_slice()))
+    }
+    fn view(&self, name: &str) -> Result<Option<TensorView<'_>>, ContainerError> {
+        self.tensor(name)
+    }
+}
+
+/// Decodes the UTF-32 JSON metadata string.
+fn decode_metadata(bytes: &[u8], order: ByteOrder) -> Result<BTreeMap<String, String>, String> {
+    let mut s = String::with_capacity(bytes.len() / 4);
+    for c in bytes.chunks_exact(4) {
+        let a = [c[0], c[1], c[2], c[3]];
+        let u = match order {
+            ByteOrder::Little => u32::from_le_bytes(a),
+            ByteOrder::Big => u32::from_be_bytes(a),
+        };
+        s.push(char::from_u32(u).ok_or_else(|| format!("invalid code point {u:#x} in metadata"))?);
+    }
+    let s = s.trim_end_matches('\0');
+    let v: serde_json::Value =
+        serde_json::from_str(s).map_err(|e| format!("metadata is not JSON: {e}"))?;
+    let serde_json::Value::Object(m) = v else {
+        return Err("metadata JSON is not an object".into());
+    };
+    m.into_iter()
+        .map(|(k, v)| match v {
+            serde_json::Value::String(s) => Ok((k, s)),
+            other => Err(format!("metadata value of '{k}' is not a string: {other}")),
+        })
+        .collect()
+}
+
+/// NumPy's `descr` for a dtype (`None` for BF16, which NumPy lacks).
+pub fn npy_descr(dtype: Dtype) -> Option<&'static str> {
+    Some(match dtype {
+        Dtype::Bool => "|b1",
+        Dtype::U8 => "|u1",
+        Dtype::I8 => "|i1",
+        Dtype::U16 => "<u2",
+        Dtype::I16 => "<i2",
+        Dtype::U32 => "<u4",
+        Dtype::I32 => "<i4",
+        Dtype::U64 => "<u8",
+        Dtype::I64 => "<i8",
+        Dtype::F16 => "<f2",
+        Dtype::F32 => "<f4",
+        Dtype::F64 => "<f8",
+        Dtype::BF16 => return None,
+    })
+}
+
+/// The `.npy` preamble NumPy's `np.save` writes for a C-order array (`format.write_array`):
+/// version 1.0 unless the header needs more than 65535 bytes (then 2.0).
+pub fn npy_preamble(descr: &str, shape: &[usize]) -> Vec<u8> {
+    let shape_repr = match shape {
+        [] => "()".to_string(),
+        [d] => format!("({d},)"),
+        _ => format!(
+            "({})",
+            shape
+                .iter()
+                .map(|d| d.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    };
+    let mut header =
+        format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_repr}, }}");
+    // Room for the first axis to grow to 21 digits in place (NumPy's GROWTH_AXIS_MAX_DIGITS).
+    if let Some(d0) = shape.first() {
+        let digits = d0.to_string().len();
+        header.push_str(&" ".repeat(21usize.saturating_sub(digits)));
+    }
+    let hlen = header.len() + 1; // + '\n'
+    let pad_v1 = 64 - (6 + 2 + 2 + hlen) % 64;
+    let (version, len_bytes, pad) = if hlen + pad_v1 <= usize::from(u16::MAX) {
+        (1u8, 2usize, pad_v1)
+    } else {
+        (2u8, 4usize, 64 - (6 + 2 + 4 + hlen) % 64)
+    };
+    let total_header = hlen + pad;
+    let mut out = Vec::with_capacity(6 + 2 + len_bytes + total_header);
+    out.extend_from_slice(NPY_MAGIC);
+    out.extend_from_slice(&[version, 0]);
+    if version == 1 {
+        out.extend_from_slice(&(total_header as u16).to_le_bytes());
+    } else {
+        out.extend_from_slice(&(total_header as u32).to_le_bytes());
+    }
+    out.extend_from_slice(header.as_bytes());
+    out.extend(std::iter::repeat_n(b' ', pad));
+    out.push(b'\n');
+    out
+}
+
+fn zip_write_err(path: &Path, tensor: &str, e: impl std::fmt::Display) -> ContainerError {
+    ContainerError::Write {
+        path: path.to_path_buf(),
+        tensor: tensor.to_string(),
+        message: e.to_string(),
+    }
+}
+
+/// Writes an `.npz` atomically: `__metadata__.npy` (if `metadata` is not empty, see the module
+/// docs), then one STORED `<name>.npy` per spec, in order. `fill(i, sink)` must write exactly
+/// the data of `specs[i]` (row-major); it is called once per tensor, in order, so a large
+/// tensor can be streamed chunk by chunk.
+pub fn write_npz<E, F>(
+    path: &Path,
+    metadata: &BTreeMap<String, String>,
+    specs: &[TensorSpec],
+    mut fill: F,
+) -> Result<(), E>
+where
+    E: From<ContainerError>,
+    F: FnMut(usize, &mut TensorSink<'_>) -> Result<(), E>,
+{
+    let mut seen = std::collections::BTreeSet::new();
+    for s in specs {
+        if s.name == METADATA_ENTRY || !seen.insert(s.name.as_str()) {
+            return Err(zip_write_err(path, &s.name, "duplicate or reserved tensor name").into());
+        }
+        if npy_descr(s.dtype).is_none() {
+            return Err(zip_write_err(path, &s.name, format!("NumPy has no {}", s.dtype)).into());
+        }
+        if s.nbytes().is_none() {
+            return Err(zip_write_err(path, &s.name, "byte size overflows").into());
+        }
+    }
+    let options = |nbytes: u64| {
+        zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored)
+            .last_modified_time(zip::DateTime::default())
+            .unix_permissions(0o644)
+            .large_file(nbytes >= u64::from(u32::MAX) - 4096)
+    };
+    write_atomic_typed(path, |w| {
+        let mut zw = zip::ZipWriter::new(&mut *w);
+        if !metadata.is_empty() {
+            let json = serde_json::to_string(metadata)
+                .map_err(|e| zip_write_err(path, METADATA_ENTRY, e))?;
+            let n = json.chars().count().max(1);
+            let mut bytes = npy_preamble(&format!("<U{n}"), &[]);
+            for c in json.chars() {
+                bytes.extend_from_slice(&(c as u32).to_le_bytes());
+            }
+            if json.is_empty() {
+                bytes.extend_from_slice(&[0; 4]);
+            }
+            zw.start_file(format!("{METADATA_ENTRY}.npy"), options(bytes.len() as u64))
+                .map_err(|e| zip_write_err(path, METADATA_ENTRY, e))?;
+            zw.write_all(&bytes)
+                .map_err(|e| zip_write_err(path, METADATA_ENTRY, e))?;
+        }
+        for (i, spec) in specs.iter().enumerate() {
+            let descr = npy_descr(spec.dtype).unwrap_or("");
+            let pre = npy_preamble(descr, &spec.shape);
+            let total = spec
+                .nbytes()
+                .unwrap_or(u64::MAX)
+                .saturating_add(pre.len() as u64);
+            zw.start_file(format!("{}.npy", spec.name), options(total))
+                .map_err(|e| zip_write_err(path, &spec.name, e))?;
+            zw.write_all(&pre)
+                .map_err(|e| zip_write_err(path, &spec.name, e))?;
+            let mut sink = TensorSink::new(&mut zw, path, spec);
+            fill(i, &mut sink)?;
+            sink.finish()?;
+        }
+        let inner = zw.finish().map_err(|e| zip_write_err(path, "", e))?;
+        inner.flush().map_err(|e| ContainerError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        })?;
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write_simple(path: &Path, meta: &BTreeMap<String, String>) {
+        let specs = vec![
+            TensorSpec::new("a", Dtype::F32, &[2, 3]),
+            TensorSpec::new("i", Dtype::I64, &[3]),
+            TensorSpec::new("s", Dtype::F64, &[]),
+        ];
+        let r: Result<(), ContainerError> = write_npz(path, meta, &specs, |i, s| match i {
+            0 => {
+                s.write_f32s(&[1.0, 2.0, 3.0])?;
+                s.write_f32s(&[4.0, 5.0, 6.5])
+            }
+            1 => s.write_i64s(&[-1, 0, 7]),
+            _ => s.write_f64s(&[0.25]),
+        });
+        r.unwrap();
+    }
+
+    #[test]
+    fn preamble_matches_numpy_layout() {
+        // Bytes np.save writes for np.zeros((2, 3), '<f4') (NumPy 1.x and 2.x).
+        let p = npy_preamble("<f4", &[2, 3]);
+        let expect_dict = "{'descr': '<f4', 'fortran_order': False, 'shape': (2, 3), }";
+        assert_eq!(p.len() % 64, 0);
+        assert_eq!(p.len(), 128);
+        assert_eq!(&p[..8], b"\x93NUMPY\x01\x00");
+        assert_eq!(u16::from_le_bytes([p[8], p[9]]) as usize, p.len() - 10);
+        assert_eq!(&p[10..10 + expect_dict.len()], expect_dict.as_bytes());
+        assert_eq!(*p.last().unwrap(), b'\n');
+        assert!(p[10 + expect_dict.len()..p.len() - 1]
+            .iter()
+            .all(|&c| c == b' '));
+        // 0-d: no growth padding; 1-d repr has a trailing comma. Expected bytes are what
+        // NumPy 2.4's np.save wrote for np.array('hello') and np.zeros(7, '<i8').
+        let numpy = |dict: &str| {
+            let mut v = b"\x93NUMPY\x01\x00v\x00".to_vec();
+            v.extend_from_slice(dict.as_bytes());
+            v.resize(127, b' ');
+            v.push(b'\n');
+            v
+        };
+        assert_eq!(
+            npy_preamble("<U5", &[]),
+            numpy("{'descr': '<U5', 'fortran_order': False, 'shape': (), }")
+        );
+        assert_eq!(
+            npy_preamble("<i8", &[7]),
+            numpy("{'descr': '<i8', 'fortran_order': False, 'shape': (7,), }")
+        );
+        assert_eq!(p, numpy(expect_dict));
+        let h = read_npy_header(&mut Cursor::new(&p), p.len() as u64 + 24).unwrap();
+        assert_eq!(h.shape, vec![2, 3]);
+        assert_eq!(h.ty, NpyType::Numeric(Dtype::F32));
+        assert_eq!(h.preamble_len, 128);
+    }
+
+    #[test]
+    fn header_parser_accepts_variants_and_rejects_faults() {
+        let mk = |major: u8, dict: &str| {
+            let mut v = NPY_MAGIC.to_vec();
+            v.extend_from_slice(&[major, 0]);
+            if major == 1 {
+                v.extend_from_slice(&(dict.len() as u16).to_le_bytes());
+            } else {
+                v.extend_from_slice(&(dict.len() as u32).to_le_bytes());
+            }
+            v.extend_from_slice(dict.as_bytes());
+            v
+        };
+        let ok = |major, dict: &str| {
+            let b = mk(major, dict);
+            read_npy_header(&mut Cursor::new(&b), b.len() as u64)
+        };
+        let h = ok(
+            2,
+            "{\"shape\": (4L, 5), \"fortran_order\": False, \"descr\": \">f8\"}\n",
+        )
+        .unwrap();
+        assert_eq!(
+            (h.ty, h.order, h.shape),
+            (NpyType::Numeric(Dtype::F64), ByteOrder::Big, vec![4, 5])
+        );
+        let h = ok(3, "{'descr': '|b1', 'fortran_order': False, 'shape': ()}").unwrap();
+        assert_eq!(h.ty, NpyType::Numeric(Dtype::Bool));
+        let e = ok(1, "{'descr': '<f4', 'fortran_order': True, 'shape': (2,)}").unwrap_err();
+        assert!(e.contains("fortran_order"), "{e}");
+        assert!(
+            ok(1, "{'descr': '|O', 'fortran_order': False, 'shape': (2,)}")
+                .unwrap_err()
+                .contains("unsupported dtype '|O'")
+        );
+        assert!(ok(
+            1,
+            "{'descr': [('a', '<f4')], 'fortran_order': False, 'shape': (2,)}"
+        )
+        .unwrap_err()
+        .contains("structured"));
+        assert!(ok(4, "{}").unwrap_err().contains("version 4"));
+        assert!(ok(1, "{'descr': '<f4', 'shape': (2,)}").is_err());
+        assert!(ok(1, "{'descr': '<f4', 'fortran_order': False, 'shape': (2,").is_err());
+        // Header length beyond the entry.
+        let mut b = mk(1, "{}");
+        b[8] = 0xff;
+        assert!(read_npy_header(&mut Cursor::new(&b), b.len() as u64)
+            .unwrap_err()
+            .contains("claims"));
+        assert!(read_npy_header(&mut Cursor::new(b"\x93NUM"), 4).is_err());
+        assert!(read_npy_header(&mut Cursor::new(b"PK\x03\x04abcdef"), 10)
+            .unwrap_err()
+            .contains("magic"));
+    }
+
+    #[test]
+    fn write_read_round_trip_with_metadata() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("x.npz");
+        let mut meta = BTreeMap::new();
+        meta.insert("format".to_string(), "pvfusion-frontend".to_string());
+        meta.insert("note".to_string(), "ünïcode ✓".to_string());
+        write_simple(&p, &meta);
+        let f = NpzFile::open(&p).unwrap();
+        assert_eq!(f.metadata(), &meta);
+        assert_eq!(f.names(), vec!["a", "i", "s"]);
+        let a = f.tensor("a").unwrap().unwrap();
+        assert_eq!(a.shape(), &[2, 3]);
+        assert_eq!(a.slice_first_axis(1).unwrap(), vec![4.0, 5.0, 6.5]);
+        assert_eq!(
+            f.tensor("i").unwrap().unwrap().to_i64_vec().unwrap(),
+            vec![-1, 0, 7]
+        );
+        let s = f.tensor("s").unwrap().unwrap();
+        assert_eq!((s.shape().len(), s.to_f64_vec()), (0, vec![0.25]));
+        assert!(f.tensor("zz").unwrap().is_none());
+        // Deterministic bytes.
+        let p2 = dir.path().join("y.npz");
+        write_simple(&p2, &meta);
+        assert_eq!(std::fs::read(&p).unwrap(), std::fs::read(&p2).unwrap());
+    }
+
+    #[test]
+    fn rejects_bad_archives() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let p = d.join("empty.npz");
+        std::fs::write(&p, b"").unwrap();
+        let e = NpzFile::open(&p).unwrap_err().to_string();
+        assert!(
+            e.starts_with(&p.display().to_string()) && e.contains("0 bytes"),
+            "{e}"
+        );
+        let p = d.join("magic.npz");
+        std::fs::write(&p, [7u8; 64]).unwrap();
+        assert!(NpzFile::open(&p)
+            .unwrap_err()
+            .to_string()
+            .contains("wrong magic"));
+        // Truncated archive: the central directory is gone.
+        let good = d.join("good.npz");
+        write_simple(&good, &BTreeMap::new());
+        let bytes = std::fs::read(&good).unwrap();
+        let p = d.join("trunc.npz");
+        std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
+        assert!(matches!(
+            NpzFile::open(&p),
+            Err(ContainerError::WrongFormat { .. })
+        ));
+        // Data shorter than the shape says: patch shape (2, 3) -> (2, 4) in place.
+        let mut patched = bytes.clone();
+        let at = patched.windows(6).position(|w| w == b"(2, 3)").unwrap();
+        patched[at + 4] = b'4';
+        let p = d.join("short.npz");
+        std::fs::write(&p, &patched).unwrap();
+        let e = NpzFile::open(&p).unwrap_err();
+        assert!(
+            matches!(&e, ContainerError::SizeMismatch { tensor, expected: 32, actual: 24, .. } if tensor == "a"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn rejects_bad_metadata() {
+        assert!(decode_metadata(&[0xff, 0xff, 0xff, 0xff], ByteOrder::Little).is_err());
+        let enc = |s: &str| {
+            s.chars()
+                .flat_map(|c| (c as u32).to_le_bytes())
+                .collect::<Vec<u8>>()
+        };
+        assert!(decode_metadata(&enc("{\"version\": 1}"), ByteOrder::Little)
+            .unwrap_err()
+            .contains("'version'"));
+        assert!(decode_metadata(&enc("[1]"), ByteOrder::Little).is_err());
+        let mut padded = enc("{\"a\": \"b\"}");
+        padded.extend_from_slice(&[0; 8]);
+        let m = decode_metadata(&padded, ByteOrder::Little).unwrap();
+        assert_eq!(m.get("a").map(String::as_str), Some("b"));
+    }
+}
