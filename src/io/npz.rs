@@ -1015,4 +1015,71 @@ mod tests {
         let m = decode_metadata(&padded, ByteOrder::Little).unwrap();
         assert_eq!(m.get("a").map(String::as_str), Some("b"));
     }
+
+    #[test]
+    fn preambles_equal_those_numpy_wrote() {
+        // fixtures/frontend/tiny.npz was written by np.savez (make_frontend_fixtures.py).
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/frontend/tiny.npz");
+        let bytes = std::fs::read(&path).unwrap();
+        let mut zip = zip::ZipArchive::new(Cursor::new(&bytes[..])).unwrap();
+        let mut checked = 0;
+        for i in 0..zip.len() {
+            let mut f = zip.by_index(i).unwrap();
+            let mut entry = Vec::new();
+            f.read_to_end(&mut entry).unwrap();
+            let h = read_npy_header(&mut Cursor::new(&entry), entry.len() as u64).unwrap();
+            let descr = match h.ty {
+                NpyType::Numeric(d) => npy_descr(d).unwrap().to_string(),
+                NpyType::Unicode(n) => format!("<U{n}"),
+            };
+            let ours = npy_preamble(&descr, &h.shape);
+            assert_eq!(ours, entry[..h.preamble_len as usize], "{}", f.name());
+            checked += 1;
+        }
+        assert_eq!(checked, 12);
+        // And the reader sees the metadata and the tensors, STORED entries mapped in place.
+        let npz = NpzFile::open(&path).unwrap();
+        assert_eq!(npz.metadata().get("version").map(String::as_str), Some("1"));
+        assert_eq!(npz.names().len(), 11);
+        let w = npz.tensor("weight").unwrap().unwrap();
+        assert_eq!((w.dtype(), w.shape()), (Dtype::F16, &[4usize, 2, 3, 2][..]));
+        assert!(matches!(
+            npz.entries.get("upmask").map(|e| &e.storage),
+            Some(Storage::Mapped { .. })
+        ));
+        let c = NpzFile::open(path.with_file_name("tiny_compressed.npz")).unwrap();
+        assert!(matches!(
+            c.entries.get("upmask").map(|e| &e.storage),
+            Some(Storage::Deflated { .. })
+        ));
+        assert_eq!(
+            c.tensor("upmask").unwrap().unwrap().bytes(),
+            npz.tensor("upmask").unwrap().unwrap().bytes()
+        );
+    }
+
+    #[test]
+    fn deflate_bomb_declaration_is_refused() {
+        // A DEFLATE entry whose local and central headers claim a huge uncompressed size.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("bomb.npz");
+        let mut buf = Cursor::new(Vec::new());
+        {
+            let mut zw = zip::ZipWriter::new(&mut buf);
+            let o = zip::write::SimpleFileOptions::default()
+                .compression_method(zip::CompressionMethod::Deflated);
+            zw.start_file("a.npy", o).unwrap();
+            zw.write_all(&npy_preamble("<f4", &[4])).unwrap();
+            zw.write_all(&[0u8; 16]).unwrap();
+            zw.finish().unwrap();
+        }
+        let mut bytes = buf.into_inner();
+        // Patch every "uncompressed size" field (local header offset 22, central offset 24).
+        let cd = bytes.windows(4).rposition(|w| w == b"PK\x01\x02").unwrap();
+        bytes[22..26].copy_from_slice(&u32::MAX.to_le_bytes());
+        bytes[cd + 24..cd + 28].copy_from_slice(&u32::MAX.to_le_bytes());
+        std::fs::write(&p, &bytes).unwrap();
+        let e = NpzFile::open(&p).unwrap_err().to_string();
+        assert!(e.contains("tensor 'a'") && e.contains("impossible"), "{e}");
+    }
 }
