@@ -1,5 +1,4 @@
-//! The front-end export (contract v1, `/work/shared/spec/frontend-format.md`, mirrored in
-//! `docs/formats.md`): the in-memory form shared by the readers (`.safetensors`, `.npz`), the
+//! The front-end export (contract v1, see `docs/formats.md`): the in-memory form shared by the readers (`.safetensors`, `.npz`), the
 //! writer, synth and the bundle adjustment.
 //!
 //! Notation: N keyframes, E edges, coarse grid h × w, full image H × W = 8h × 8w.
@@ -681,6 +680,23 @@ impl Validator<'_> {
         Ok(Some((dtype, shape.to_vec())))
     }
 
+    /// [`Self::header`] for a required tensor: its shape, after the dtype and rank checks.
+    fn required(
+        &self,
+        name: &str,
+        allowed: &[Dtype],
+        ranks: &[usize],
+        layout: &str,
+    ) -> Result<Vec<usize>, FrontendError> {
+        match self.header(name, true, allowed, ranks, layout)? {
+            Some((_, shape)) => Ok(shape),
+            None => Err(FrontendError::MissingTensor {
+                path: self.path.clone(),
+                tensor: name.into(),
+            }),
+        }
+    }
+
     fn expect_shape(
         &self,
         name: &str,
@@ -792,9 +808,7 @@ pub fn from_source(source: Arc<dyn TensorSource>) -> Result<FrontendExport, Fron
         tensor: tensor.into(),
         message,
     };
-    let (pose_dtype, pose_shape) = v
-        .header("poses", true, &[F32, F64], &[2], "[N, 7]")?
-        .unwrap_or((F64, vec![]));
+    let pose_shape = v.required("poses", &[F32, F64], &[2], "[N, 7]")?;
     let n = pose_shape[0];
     if pose_shape[1] != 7 {
         v.expect_shape("poses", &pose_shape, &[n, 7], "[N, 7]")?;
@@ -802,48 +816,31 @@ pub fn from_source(source: Arc<dyn TensorSource>) -> Result<FrontendExport, Fron
     if n == 0 {
         return Err(invalid("poses", "no keyframes (N = 0)".into()));
     }
-    let _ = pose_dtype;
-    let (_, ds) = v
-        .header("disps", true, &[F32], &[3], "[N, h, w]")?
-        .unwrap_or((F32, vec![]));
+    let ds = v.required("disps", &[F32], &[3], "[N, h, w]")?;
     let (h, w) = (ds[1], ds[2]);
     v.expect_shape("disps", &ds, &[n, h, w], "[N, h, w] with N from 'poses'")?;
     if h == 0 || w == 0 {
         return Err(invalid("disps", format!("empty coarse grid {h} × {w}")));
     }
-    let (_, is) = v
-        .header("intrinsics", true, &[F32, F64], &[1, 2], "[4] or [N, 4]")?
-        .unwrap_or((F64, vec![]));
+    let is = v.required("intrinsics", &[F32, F64], &[1, 2], "[4] or [N, 4]")?;
     if is.len() == 1 {
         v.expect_shape("intrinsics", &is, &[4], "[4]")?;
     } else {
         v.expect_shape("intrinsics", &is, &[n, 4], "[N, 4] with N from 'poses'")?;
     }
-    let (_, ims) = v
-        .header("image_size", true, &[I32, I64], &[1], "[2]")?
-        .unwrap_or((I64, vec![]));
+    let ims = v.required("image_size", &[I32, I64], &[1], "[2]")?;
     v.expect_shape("image_size", &ims, &[2], "[H, W]")?;
-    let (_, ts) = v
-        .header("timestamps", true, &[I64], &[1], "[N]")?
-        .unwrap_or((I64, vec![]));
+    let ts = v.required("timestamps", &[I64], &[1], "[N]")?;
     v.expect_shape("timestamps", &ts, &[n], "[N] with N from 'poses'")?;
-    let (_, iis) = v
-        .header("ii", true, &[I32, I64], &[1], "[E]")?
-        .unwrap_or((I64, vec![]));
+    let iis = v.required("ii", &[I32, I64], &[1], "[E]")?;
     let e = iis[0];
-    let (_, jjs) = v
-        .header("jj", true, &[I32, I64], &[1], "[E]")?
-        .unwrap_or((I64, vec![]));
+    let jjs = v.required("jj", &[I32, I64], &[1], "[E]")?;
     v.expect_shape("jj", &jjs, &[e], "[E] with E from 'ii'")?;
     let edge_shape = [e, h, w, 2];
     let how = "[E, h, w, 2] with E from 'ii', h and w from 'disps'";
-    let (_, tgs) = v
-        .header("target", true, &[F32], &[4], "[E, h, w, 2]")?
-        .unwrap_or((F32, vec![]));
+    let tgs = v.required("target", &[F32], &[4], "[E, h, w, 2]")?;
     v.expect_shape("target", &tgs, &edge_shape, how)?;
-    let (_, wts) = v
-        .header("weight", true, &[F32, F16], &[4], "[E, h, w, 2]")?
-        .unwrap_or((F32, vec![]));
+    let wts = v.required("weight", &[F32, F16], &[4], "[E, h, w, 2]")?;
     v.expect_shape("weight", &wts, &edge_shape, how)?;
     let has_damping = match v.header("damping", false, &[F32], &[3], "[N, h, w]")? {
         Some((_, s)) => {
@@ -1603,46 +1600,192 @@ mod tests {
 
     /// Every contract violation, with the text its message must contain.
     fn violations() -> Vec<(&'static str, Mutation, &'static str)> {
-        let edge = |e: usize, v: usize, u: usize, c: usize| ((e * H + v) * W + u) * 2 + c;
-        let _ = edge;
         vec![
-            ("no-target", |r| r.tensors.retain(|(s, _)| s.name != "target"), "missing required tensor 'target'"),
-            ("no-version", |r| { r.meta.remove("version"); }, "missing required metadata key 'version'"),
-            ("no-format", |r| { r.meta.remove("format"); }, "missing required metadata key 'format'"),
-            ("bad-format", |r| { r.meta.insert("format".into(), "droid".into()); }, "metadata 'format' is 'droid', expected 'pvfusion-frontend'"),
-            ("version-2", |r| { r.meta.insert("version".into(), "2".into()); }, "unknown version '2'"),
-            ("disps-f64", |r| r.get("disps").0.dtype = Dtype::F64, "tensor 'disps': dtype F64 not allowed, expected F32"),
-            ("ts-i32", |r| { r.get("timestamps").0.dtype = Dtype::I32; *r.i("timestamps") = vec![1, 2, 3]; }, "tensor 'timestamps': dtype I32 not allowed, expected I64"),
-            ("weight-f64", |r| r.get("weight").0.dtype = Dtype::F64, "tensor 'weight': dtype F64 not allowed, expected F32 or F16"),
-            ("ii-f32", |r| r.get("ii").0.dtype = Dtype::F32, "tensor 'ii': dtype F32 not allowed, expected I32 or I64"),
-            ("disps-rank", |r| r.get("disps").0.shape = vec![3, 6], "tensor 'disps': rank 2 (shape [3, 6]), expected [N, h, w]"),
-            ("poses-shape", |r| r.get("poses").0.shape = vec![7, 3], "tensor 'poses': shape [7, 3] disagrees with [N, 7]"),
-            ("disps-n", |r| { r.get("disps").0.shape = vec![2, 3, 3]; }, "tensor 'disps': shape [2, 3, 3] disagrees with [N, h, w]"),
-            ("target-hw", |r| r.get("target").0.shape = vec![4, 3, 2, 2], "tensor 'target': shape [4, 3, 2, 2] disagrees with [E, h, w, 2]"),
-            ("jj-e", |r| { r.get("jj").0.shape = vec![3]; r.i("jj").pop(); }, "tensor 'jj': shape [3] disagrees with [E] = [4] (E from 'ii')"),
-            ("ts-n", |r| { r.get("timestamps").0.shape = vec![2]; r.i("timestamps").pop(); }, "tensor 'timestamps': shape [2] disagrees"),
-            ("damping-n", |r| { r.get("damping").0.shape = vec![2, 2, 3]; r.f("damping").truncate(12); }, "tensor 'damping': shape [2, 2, 3] disagrees"),
-            ("upmask-c", |r| { r.get("upmask").0.shape = vec![3, 575, 2, 3]; r.f("upmask").truncate(3 * 575 * 6); }, "tensor 'upmask': shape [3, 575, 2, 3] disagrees"),
-            ("intr-shape", |r| { r.get("intrinsics").0.shape = vec![2, 4]; r.f("intrinsics").extend([2.5, 2.0, 1.5, 1.0]); }, "tensor 'intrinsics': shape [2, 4] disagrees with [N, 4]"),
-            ("image-size", |r| r.i("image_size")[1] = 25, "tensor 'image_size': [H, W] = [16, 25] but the coarse grid h × w = 2 × 3 needs [8h, 8w] = [16, 24]"),
-            ("ii-range", |r| r.i("ii")[1] = 3, "tensor 'ii': keyframe index 3 outside 0..3 at [edge 1]"),
-            ("jj-negative", |r| r.i("jj")[2] = -1, "tensor 'jj': keyframe index -1 outside 0..3 at [edge 2]"),
-            ("self-edge", |r| r.i("jj")[3] = 2, "self-edge at [edge 3] (ii = jj = 2)"),
-            ("target-nan", |r| { let t = r.f("target"); t[((2 * H + 1) * W + 1) * 2] = f64::NAN; t[((W + 2) * 2) + 1 + H * W * 2] = f64::NAN; }, "tensor 'target': non-finite value NaN at [edge 1, v 1, u 2, c 1]"),
-            ("weight-high", |r| r.f("weight")[((3 * H + 1) * W + 2) * 2] = 1.5, "tensor 'weight': value 1.5 outside [0, 1] at [edge 3, v 1, u 2, c 0]"),
-            ("weight-low", |r| r.f("weight")[1] = -0.25, "tensor 'weight': value -0.25 outside [0, 1] at [edge 0, v 0, u 0, c 1]"),
-            ("weight-inf", |r| r.f("weight")[3] = f64::INFINITY, "tensor 'weight': non-finite value inf at [edge 0, v 0, u 1, c 1]"),
-            ("disps-zero", |r| r.f("disps")[H * W + W] = 0.0, "tensor 'disps': non-positive inverse depth 0 at [keyframe 1, v 1, u 0]"),
-            ("disps-negative", |r| r.f("disps")[5] = -0.5, "tensor 'disps': non-positive inverse depth -0.5 at [keyframe 0, v 1, u 2]"),
-            ("disps-nan", |r| r.f("disps")[17] = f64::NAN, "tensor 'disps': non-finite value NaN at [keyframe 2, v 1, u 2]"),
-            ("damping-inf", |r| r.f("damping")[7] = f64::NEG_INFINITY, "tensor 'damping': non-finite value -inf at [keyframe 1, v 0, u 1]"),
-            ("quat-norm", |r| { for c in 3..7 { r.f("poses")[7 + c] *= 1.002; } }, "at [keyframe 1] is off by more than 1e-3"),
-            ("pose-nan", |r| r.f("poses")[14] = f64::NAN, "tensor 'poses': non-finite value NaN at [keyframe 2, component 0]"),
-            ("ts-equal", |r| { let t = r.i("timestamps"); t[2] = t[1]; }, "tensor 'timestamps': not strictly increasing at [keyframe 2]"),
-            ("ts-decreasing", |r| r.i("timestamps")[1] = 0, "not strictly increasing at [keyframe 1]: 0 after 1403715273262142976"),
-            ("intr-rows", |r| { r.get("intrinsics").0.shape = vec![3, 4]; let f = r.f("intrinsics"); let row = f.clone(); f.extend(&row); f.extend([2.5, 2.0, 1.5, 1.25]); }, "tensor 'intrinsics': row 2 [2.5, 2.0, 1.5, 1.25] differs from row 0"),
-            ("intr-fx", |r| r.f("intrinsics")[0] = 0.0, "tensor 'intrinsics': non-positive focal length"),
-            ("intr-inf", |r| r.f("intrinsics")[2] = f64::INFINITY, "tensor 'intrinsics': non-finite value inf at [component 2]"),
+            (
+                "no-target",
+                |r| r.tensors.retain(|(s, _)| s.name != "target"),
+                "missing required tensor 'target'",
+            ),
+            (
+                "no-version",
+                |r| { r.meta.remove("version"); },
+                "missing required metadata key 'version'",
+            ),
+            (
+                "no-format",
+                |r| { r.meta.remove("format"); },
+                "missing required metadata key 'format'",
+            ),
+            (
+                "bad-format",
+                |r| { r.meta.insert("format".into(), "droid".into()); },
+                "metadata 'format' is 'droid', expected 'pvfusion-frontend'",
+            ),
+            (
+                "version-2",
+                |r| { r.meta.insert("version".into(), "2".into()); },
+                "unknown version '2'",
+            ),
+            (
+                "disps-f64",
+                |r| r.get("disps").0.dtype = Dtype::F64,
+                "tensor 'disps': dtype F64 not allowed, expected F32",
+            ),
+            (
+                "ts-i32",
+                |r| { r.get("timestamps").0.dtype = Dtype::I32; *r.i("timestamps") = vec![1, 2, 3]; },
+                "tensor 'timestamps': dtype I32 not allowed, expected I64",
+            ),
+            (
+                "weight-f64",
+                |r| r.get("weight").0.dtype = Dtype::F64,
+                "tensor 'weight': dtype F64 not allowed, expected F32 or F16",
+            ),
+            (
+                "ii-f32",
+                |r| r.get("ii").0.dtype = Dtype::F32,
+                "tensor 'ii': dtype F32 not allowed, expected I32 or I64",
+            ),
+            (
+                "disps-rank",
+                |r| r.get("disps").0.shape = vec![3, 6],
+                "tensor 'disps': rank 2 (shape [3, 6]), expected [N, h, w]",
+            ),
+            (
+                "poses-shape",
+                |r| r.get("poses").0.shape = vec![7, 3],
+                "tensor 'poses': shape [7, 3] disagrees with [N, 7]",
+            ),
+            (
+                "disps-n",
+                |r| { r.get("disps").0.shape = vec![2, 3, 3]; },
+                "tensor 'disps': shape [2, 3, 3] disagrees with [N, h, w]",
+            ),
+            (
+                "target-hw",
+                |r| r.get("target").0.shape = vec![4, 3, 2, 2],
+                "tensor 'target': shape [4, 3, 2, 2] disagrees with [E, h, w, 2]",
+            ),
+            (
+                "jj-e",
+                |r| { r.get("jj").0.shape = vec![3]; r.i("jj").pop(); },
+                "tensor 'jj': shape [3] disagrees with [E] = [4] (E from 'ii')",
+            ),
+            (
+                "ts-n",
+                |r| { r.get("timestamps").0.shape = vec![2]; r.i("timestamps").pop(); },
+                "tensor 'timestamps': shape [2] disagrees",
+            ),
+            (
+                "damping-n",
+                |r| { r.get("damping").0.shape = vec![2, 2, 3]; r.f("damping").truncate(12); },
+                "tensor 'damping': shape [2, 2, 3] disagrees",
+            ),
+            (
+                "upmask-c",
+                |r| { r.get("upmask").0.shape = vec![3, 575, 2, 3]; r.f("upmask").truncate(3 * 575 * 6); },
+                "tensor 'upmask': shape [3, 575, 2, 3] disagrees",
+            ),
+            (
+                "intr-shape",
+                |r| { r.get("intrinsics").0.shape = vec![2, 4]; r.f("intrinsics").extend([2.5, 2.0, 1.5, 1.0]); },
+                "tensor 'intrinsics': shape [2, 4] disagrees with [N, 4]",
+            ),
+            (
+                "image-size",
+                |r| r.i("image_size")[1] = 25,
+                "tensor 'image_size': [H, W] = [16, 25] but the coarse grid h × w = 2 × 3 needs [8h, 8w] = [16, 24]",
+            ),
+            (
+                "ii-range",
+                |r| r.i("ii")[1] = 3,
+                "tensor 'ii': keyframe index 3 outside 0..3 at [edge 1]",
+            ),
+            (
+                "jj-negative",
+                |r| r.i("jj")[2] = -1,
+                "tensor 'jj': keyframe index -1 outside 0..3 at [edge 2]",
+            ),
+            (
+                "self-edge",
+                |r| r.i("jj")[3] = 2,
+                "self-edge at [edge 3] (ii = jj = 2)",
+            ),
+            (
+                "target-nan",
+                |r| { let t = r.f("target"); t[((2 * H + 1) * W + 1) * 2] = f64::NAN; t[((W + 2) * 2) + 1 + H * W * 2] = f64::NAN; },
+                "tensor 'target': non-finite value NaN at [edge 1, v 1, u 2, c 1]",
+            ),
+            (
+                "weight-high",
+                |r| r.f("weight")[((3 * H + 1) * W + 2) * 2] = 1.5,
+                "tensor 'weight': value 1.5 outside [0, 1] at [edge 3, v 1, u 2, c 0]",
+            ),
+            (
+                "weight-low",
+                |r| r.f("weight")[1] = -0.25,
+                "tensor 'weight': value -0.25 outside [0, 1] at [edge 0, v 0, u 0, c 1]",
+            ),
+            (
+                "weight-inf",
+                |r| r.f("weight")[3] = f64::INFINITY,
+                "tensor 'weight': non-finite value inf at [edge 0, v 0, u 1, c 1]",
+            ),
+            (
+                "disps-zero",
+                |r| r.f("disps")[H * W + W] = 0.0,
+                "tensor 'disps': non-positive inverse depth 0 at [keyframe 1, v 1, u 0]",
+            ),
+            (
+                "disps-negative",
+                |r| r.f("disps")[5] = -0.5,
+                "tensor 'disps': non-positive inverse depth -0.5 at [keyframe 0, v 1, u 2]",
+            ),
+            (
+                "disps-nan",
+                |r| r.f("disps")[17] = f64::NAN,
+                "tensor 'disps': non-finite value NaN at [keyframe 2, v 1, u 2]",
+            ),
+            (
+                "damping-inf",
+                |r| r.f("damping")[7] = f64::NEG_INFINITY,
+                "tensor 'damping': non-finite value -inf at [keyframe 1, v 0, u 1]",
+            ),
+            (
+                "quat-norm",
+                |r| { for c in 3..7 { r.f("poses")[7 + c] *= 1.002; } },
+                "at [keyframe 1] is off by more than 1e-3",
+            ),
+            (
+                "pose-nan",
+                |r| r.f("poses")[14] = f64::NAN,
+                "tensor 'poses': non-finite value NaN at [keyframe 2, component 0]",
+            ),
+            (
+                "ts-equal",
+                |r| { let t = r.i("timestamps"); t[2] = t[1]; },
+                "tensor 'timestamps': not strictly increasing at [keyframe 2]",
+            ),
+            (
+                "ts-decreasing",
+                |r| r.i("timestamps")[1] = 0,
+                "not strictly increasing at [keyframe 1]: 0 after 1403715273262142976",
+            ),
+            (
+                "intr-rows",
+                |r| { r.get("intrinsics").0.shape = vec![3, 4]; let f = r.f("intrinsics"); let row = f.clone(); f.extend(&row); f.extend([2.5, 2.0, 1.5, 1.25]); },
+                "tensor 'intrinsics': row 2 [2.5, 2.0, 1.5, 1.25] differs from row 0",
+            ),
+            (
+                "intr-fx",
+                |r| r.f("intrinsics")[0] = 0.0,
+                "tensor 'intrinsics': non-positive focal length",
+            ),
+            (
+                "intr-inf",
+                |r| r.f("intrinsics")[2] = f64::INFINITY,
+                "tensor 'intrinsics': non-finite value inf at [component 2]",
+            ),
         ]
     }
 

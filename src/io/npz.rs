@@ -807,7 +807,9 @@ where
             fill(i, &mut sink)?;
             sink.finish()?;
         }
-        let inner = zw.finish().map_err(|e| zip_write_err(path, "", e))?;
+        let inner = zw
+            .finish()
+            .map_err(|e| zip_write_err(path, "(zip directory)", e))?;
         inner.flush().map_err(|e| ContainerError::Io {
             path: path.to_path_buf(),
             source: e,
