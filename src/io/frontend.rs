@@ -1782,6 +1782,24 @@ mod tests {
                 "tensor 'intrinsics': non-positive focal length",
             ),
             (
+                "no-keyframes",
+                |r| {
+                    r.get("poses").0.shape = vec![0, 7];
+                    r.f("poses").clear();
+                },
+                "tensor 'poses': no keyframes (N = 0)",
+            ),
+            (
+                "upmask-f64",
+                |r| r.get("upmask").0.dtype = Dtype::F64,
+                "tensor 'upmask': dtype F64 not allowed, expected F16 or F32",
+            ),
+            (
+                "damping-rank",
+                |r| r.get("damping").0.shape = vec![18],
+                "tensor 'damping': rank 1 (shape [18]), expected [N, h, w]",
+            ),
+            (
                 "intr-inf",
                 |r| r.f("intrinsics")[2] = f64::INFINITY,
                 "tensor 'intrinsics': non-finite value inf at [component 2]",
