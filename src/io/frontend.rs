@@ -141,7 +141,10 @@ impl FrontendExport {
 }
 
 /// `upmask` left in an opened container (`[N, 576, h, w]`, F16 or F32); the container (and
-/// its memory map) stays alive as long as any clone of this handle.
+/// its memory map) stays alive as long as any clone of this handle. From `.safetensors` and
+/// `np.savez` (STORED) files one keyframe is decoded per call straight from the map; from
+/// `np.savez_compressed` files the whole entry is inflated once, on the first frame, and cached
+/// (see [`crate::io::npz`]).
 #[derive(Clone)]
 pub struct MappedUpmask {
     source: Arc<dyn TensorSource>,
