@@ -18,6 +18,9 @@ pub enum Error {
     /// A EuRoC dataset file is malformed or missing.
     #[error(transparent)]
     Euroc(#[from] crate::io::euroc::EurocError),
+    /// A tensor container (safetensors or npz) is malformed.
+    #[error(transparent)]
+    Container(#[from] crate::io::safetensors::ContainerError),
     /// A PLY file is malformed.
     #[error(transparent)]
     Ply(#[from] crate::io::ply::PlyError),

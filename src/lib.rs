@@ -22,6 +22,7 @@ pub mod error;
 pub mod geom;
 pub mod io;
 pub mod mesh;
+pub mod pipeline;
 pub mod synth;
 
 pub use error::{Error, Result};

@@ -1,5 +1,6 @@
 //! The one integration-test binary (ripgrep style): every test drives the real `pvfusion`
 //! binary or the library's public API end to end.
 
+mod check;
 mod cli;
 mod util;

@@ -27,3 +27,76 @@ pub fn stderr(o: &Output) -> String {
 pub fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
+
+use pvfusion::geom::Se3;
+use pvfusion::io::frontend::{write_export, FrontendExport, WriteOptions};
+
+/// The cam0 timestamps of the mini EuRoC fixture (fixtures/euroc/mini).
+pub const MINI_STAMPS: [i64; 3] = [
+    1403636579763555584,
+    1403636579813555456,
+    1403636579863555584,
+];
+
+/// Copies the mini EuRoC fixture into a fresh temporary folder and returns it.
+pub fn mini_dataset() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    copy_dir(&fixtures().join("euroc/mini"), dir.path());
+    dir
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let target = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &target);
+        } else {
+            std::fs::copy(e.path(), target).unwrap();
+        }
+    }
+}
+
+/// A small valid export of 3 keyframes on a 2 × 3 coarse grid, stamped like the mini
+/// fixture's images, with edges 0↔1 and 1↔2.
+pub fn small_export() -> FrontendExport {
+    let (n, h, w) = (3usize, 2usize, 3usize);
+    let ii = vec![0, 1, 1, 2];
+    let jj = vec![1, 0, 2, 1];
+    let e = ii.len();
+    let mut target = Vec::with_capacity(e * h * w * 2);
+    for _ in 0..e {
+        for v in 0..h {
+            for u in 0..w {
+                target.push(u as f32 + 0.1);
+                target.push(v as f32 - 0.1);
+            }
+        }
+    }
+    FrontendExport {
+        metadata: Default::default(),
+        n,
+        e,
+        h,
+        w,
+        poses: (0..n)
+            .map(|k| Se3::from_txyz_qxyzw(&[0.1 * k as f64, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))
+            .collect(),
+        disps: vec![1.0; n * h * w],
+        intrinsics: [2.0, 2.0, 1.0, 0.5],
+        image_size: [8 * h, 8 * w],
+        timestamps: MINI_STAMPS.to_vec(),
+        ii,
+        jj,
+        target,
+        weight: vec![0.5; e * h * w * 2],
+        damping: None,
+        upmask: None,
+    }
+}
+
+/// Writes `export` to `path` with the default options for its extension.
+pub fn write(path: &Path, export: &FrontendExport) {
+    write_export(path, export, &WriteOptions::for_path(path)).unwrap();
+}

@@ -4,17 +4,18 @@ use std::process::ExitCode;
 
 use anyhow::Result;
 
-use super::args::{Cli, Command};
+use super::args::{CheckArgs, Cli, Command};
 use super::EXIT_FAILURE;
 
 /// Runs the chosen subcommand.
 pub fn run(cli: &Cli) -> Result<ExitCode> {
+    let quiet = cli.global.quiet;
     match &cli.command {
         Command::Reconstruct(_) => not_implemented("reconstruct"),
         Command::Remesh(_) => not_implemented("remesh"),
         Command::Evaluate(_) => not_implemented("evaluate"),
         Command::Synth(_) => not_implemented("synth"),
-        Command::Check(_) => not_implemented("check"),
+        Command::Check(a) => check(a, quiet),
     }
 }
 
@@ -22,4 +23,22 @@ pub fn run(cli: &Cli) -> Result<ExitCode> {
 fn not_implemented(name: &str) -> Result<ExitCode> {
     eprintln!("error: `pvfusion {name}` is not implemented yet");
     Ok(ExitCode::from(EXIT_FAILURE))
+}
+
+/// `pvfusion check`: the summary on stdout; every problem on stderr; exit 2 when unusable.
+fn check(a: &CheckArgs, quiet: bool) -> Result<ExitCode> {
+    let report = pvfusion::pipeline::check(&a.dataset, a.frontend.as_deref());
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else if !quiet {
+        print!("{}", report.to_text());
+    }
+    if report.is_usable() {
+        Ok(ExitCode::SUCCESS)
+    } else {
+        for p in &report.problems {
+            eprintln!("error: {p}");
+        }
+        Ok(ExitCode::from(EXIT_FAILURE))
+    }
 }

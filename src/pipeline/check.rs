@@ -1,0 +1,371 @@
+//! `pvfusion check`: validates a dataset folder and its front-end export together.
+//!
+//! Every problem found is collected (not only the first), so that one run tells the user
+//! everything that stands between them and a reconstruction. A *problem* makes the pair
+//! unusable (exit 2); a *warning* is reported but does not stop a reconstruction.
+
+use std::path::{Path, PathBuf};
+
+use serde::Serialize;
+
+use crate::io::euroc::{EurocDataset, StampMatch};
+use crate::io::frontend::{read_export, FrontendExport};
+use crate::pipeline::memory::{self, MemoryEstimate};
+
+/// Tolerance for matching a keyframe's timestamp to a cam0 image. The contract says the
+/// keyframe stamp *is* the image's stamp, so anything above float-rounding noise is a
+/// mismatch; we accept up to 1 ms (a 20 Hz camera's frames are 50 ms apart).
+pub const IMAGE_MATCH_TOLERANCE_NS: u64 = 1_000_000;
+
+/// The summary `pvfusion check` prints.
+#[derive(Clone, Debug, Serialize)]
+pub struct CheckReport {
+    /// The dataset folder.
+    pub dataset: PathBuf,
+    /// The export file that was checked.
+    pub frontend: PathBuf,
+    /// Export dimensions, when the export could be read.
+    pub export: Option<ExportSummary>,
+    /// Dataset contents, when the dataset could be read.
+    pub data: Option<DatasetSummary>,
+    /// Keyframes whose timestamp matches a cam0 image (within 1 ms).
+    pub keyframes_with_image: usize,
+    /// Keyframes with a ground-truth camera pose (nearest GT sample within 2.5 ms).
+    pub keyframes_with_groundtruth: usize,
+    /// The memory a reconstruction will need (see [`crate::pipeline::memory`]).
+    pub memory: Option<MemoryEstimate>,
+    /// Reasons the pair is not usable.
+    pub problems: Vec<String>,
+    /// Things worth knowing that do not stop a reconstruction.
+    pub warnings: Vec<String>,
+}
+
+/// Dimensions and contents of a valid export.
+#[derive(Clone, Debug, Serialize)]
+pub struct ExportSummary {
+    /// Keyframes N.
+    pub keyframes: usize,
+    /// Edges E.
+    pub edges: usize,
+    /// Coarse grid `[h, w]`.
+    pub coarse: [usize; 2],
+    /// Front-end image size `[H, W]`.
+    pub image_size: [usize; 2],
+    /// First and last keyframe timestamps, ns.
+    pub timestamp_span_ns: [i64; 2],
+    /// Duration covered by the keyframes, seconds.
+    pub duration_s: f64,
+    /// Fewest, mean and most edges touching a keyframe (as source or target).
+    pub edges_per_keyframe: [f64; 3],
+    /// Whether the optional `damping` tensor is present.
+    pub has_damping: bool,
+    /// Whether the optional `upmask` tensor is present.
+    pub has_upmask: bool,
+    /// Keyframes that no edge touches (left out of the reconstruction).
+    pub isolated_keyframes: Vec<usize>,
+    /// The export's metadata.
+    pub metadata: std::collections::BTreeMap<String, String>,
+}
+
+/// What the dataset folder holds.
+#[derive(Clone, Debug, Serialize)]
+pub struct DatasetSummary {
+    /// Images listed in cam0/data.csv.
+    pub images: usize,
+    /// Listed images whose file is missing.
+    pub missing_images: usize,
+    /// Ground-truth samples (0 when absent).
+    pub groundtruth_samples: usize,
+    /// Whether mav0/pointcloud0/data.ply exists.
+    pub has_pointcloud: bool,
+    /// cam0's raw resolution `[width, height]`.
+    pub camera_resolution: [usize; 2],
+}
+
+impl CheckReport {
+    /// True when a reconstruction can run on this pair.
+    pub fn is_usable(&self) -> bool {
+        self.problems.is_empty()
+    }
+
+    /// The human-readable summary, one fact a line.
+    pub fn to_text(&self) -> String {
+        use std::fmt::Write;
+        let mut s = String::new();
+        let _ = writeln!(s, "dataset:   {}", self.dataset.display());
+        let _ = writeln!(s, "frontend:  {}", self.frontend.display());
+        if let Some(x) = &self.export {
+            let _ = writeln!(s, "keyframes: {}", x.keyframes);
+            let [lo, mean, hi] = x.edges_per_keyframe;
+            let _ = writeln!(
+                s,
+                "edges:     {} ({lo:.0}–{hi:.0} per keyframe, mean {mean:.1})",
+                x.edges
+            );
+            let _ = writeln!(s, "coarse:    {} x {} (h x w)", x.coarse[0], x.coarse[1]);
+            let _ = writeln!(
+                s,
+                "image:     {} x {} (H x W)",
+                x.image_size[0], x.image_size[1]
+            );
+            let _ = writeln!(
+                s,
+                "time span: {} .. {} ns ({:.2} s)",
+                x.timestamp_span_ns[0], x.timestamp_span_ns[1], x.duration_s
+            );
+            let yes = |b: bool| if b { "present" } else { "absent" };
+            let _ = writeln!(s, "damping:   {}", yes(x.has_damping));
+            let _ = writeln!(s, "upmask:    {}", yes(x.has_upmask));
+            if !x.isolated_keyframes.is_empty() {
+                let _ = writeln!(
+                    s,
+                    "isolated:  {:?} (no edge; left out)",
+                    x.isolated_keyframes
+                );
+            }
+            let _ = writeln!(
+                s,
+                "with image:        {} of {}",
+                self.keyframes_with_image, x.keyframes
+            );
+            let _ = writeln!(
+                s,
+                "with ground truth: {} of {}",
+                self.keyframes_with_groundtruth, x.keyframes
+            );
+        }
+        if let Some(d) = &self.data {
+            let _ = writeln!(
+                s,
+                "cam0:      {} images ({} missing), {} x {} px",
+                d.images, d.missing_images, d.camera_resolution[0], d.camera_resolution[1]
+            );
+            let _ = writeln!(s, "ground truth: {} samples", d.groundtruth_samples);
+            let _ = writeln!(
+                s,
+                "point cloud:  {}",
+                if d.has_pointcloud {
+                    "present"
+                } else {
+                    "absent"
+                }
+            );
+        }
+        if let Some(m) = &self.memory {
+            let _ = writeln!(
+                s,
+                "memory:    {} estimated for a reconstruction",
+                memory::human_bytes(m.total)
+            );
+        }
+        for w in &self.warnings {
+            let _ = writeln!(s, "warning: {w}");
+        }
+        for p in &self.problems {
+            let _ = writeln!(s, "problem: {p}");
+        }
+        let _ = writeln!(
+            s,
+            "{}",
+            if self.is_usable() {
+                "usable: yes"
+            } else {
+                "usable: no"
+            }
+        );
+        s
+    }
+}
+
+/// The export a dataset uses when none is given: `DATASET/frontend.safetensors`.
+pub fn default_frontend(dataset: &Path) -> PathBuf {
+    dataset.join("frontend.safetensors")
+}
+
+/// Checks `dataset` and its export (`frontend`, default [`default_frontend`]).
+pub fn check(dataset: &Path, frontend: Option<&Path>) -> CheckReport {
+    let frontend = frontend
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| default_frontend(dataset));
+    let mut report = CheckReport {
+        dataset: dataset.to_path_buf(),
+        frontend: frontend.clone(),
+        export: None,
+        data: None,
+        keyframes_with_image: 0,
+        keyframes_with_groundtruth: 0,
+        memory: None,
+        problems: Vec::new(),
+        warnings: Vec::new(),
+    };
+
+    let ds = match EurocDataset::open(dataset) {
+        Ok(ds) => Some(ds),
+        Err(e) => {
+            report.problems.push(e.to_string());
+            None
+        }
+    };
+    let export = match read_export(&frontend) {
+        Ok(x) => Some(x),
+        Err(e) => {
+            report.problems.push(e.to_string());
+            None
+        }
+    };
+
+    if let Some(ds) = &ds {
+        let missing = ds.missing_images();
+        if let Some(first) = missing.first() {
+            report.warnings.push(format!(
+                "{} of {} images listed in cam0/data.csv are missing (first: {})",
+                missing.len(),
+                ds.images().len(),
+                first.display()
+            ));
+        }
+        if ds.groundtruth().is_none() {
+            report.warnings.push("no ground truth (mav0/state_groundtruth_estimate0/data.csv): evaluation will need --align none".into());
+        }
+        report.data = Some(DatasetSummary {
+            images: ds.images().len(),
+            missing_images: missing.len(),
+            groundtruth_samples: ds.groundtruth().map_or(0, |g| g.len()),
+            has_pointcloud: ds.pointcloud_path().is_some(),
+            camera_resolution: ds.cam0().camera.resolution,
+        });
+    }
+
+    if let Some(x) = &export {
+        report.export = Some(summarize(x));
+        report.memory = Some(memory::estimate(x.n, x.e, x.h, x.w));
+        if let Some(s) = &report.export {
+            if !s.isolated_keyframes.is_empty() {
+                report.warnings.push(format!(
+                    "{} keyframe(s) touched by no edge will be left out: {:?}",
+                    s.isolated_keyframes.len(),
+                    s.isolated_keyframes
+                ));
+            }
+        }
+    }
+
+    if let (Some(ds), Some(x)) = (&ds, &export) {
+        match_keyframes(ds, x, &mut report);
+    }
+    report
+}
+
+fn summarize(x: &FrontendExport) -> ExportSummary {
+    let mut degree = vec![0usize; x.n];
+    for (&i, &j) in x.ii.iter().zip(&x.jj) {
+        degree[i] += 1;
+        degree[j] += 1;
+    }
+    let lo = degree.iter().copied().min().unwrap_or(0) as f64;
+    let hi = degree.iter().copied().max().unwrap_or(0) as f64;
+    let mean = if x.n > 0 {
+        degree.iter().sum::<usize>() as f64 / x.n as f64
+    } else {
+        0.0
+    };
+    let first = x.timestamps.first().copied().unwrap_or(0);
+    let last = x.timestamps.last().copied().unwrap_or(0);
+    ExportSummary {
+        keyframes: x.n,
+        edges: x.e,
+        coarse: [x.h, x.w],
+        image_size: x.image_size,
+        timestamp_span_ns: [first, last],
+        duration_s: (last - first) as f64 * 1e-9,
+        edges_per_keyframe: [lo, mean, hi],
+        has_damping: x.damping.is_some(),
+        has_upmask: x.upmask.is_some(),
+        isolated_keyframes: x.isolated_keyframes(),
+        metadata: x.metadata.clone(),
+    }
+}
+
+/// Matches keyframes to cam0 images (nearest within 1 ms) and to ground-truth poses.
+fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckReport) {
+    let stamps: Vec<u64> = ds.images().iter().map(|(t, _)| *t).collect();
+    let mut unmatched = Vec::new();
+    for (k, &t) in x.timestamps.iter().enumerate() {
+        let Ok(t) = u64::try_from(t) else {
+            unmatched.push(k);
+            continue;
+        };
+        if nearest_within(&stamps, t, IMAGE_MATCH_TOLERANCE_NS).is_some() {
+            report.keyframes_with_image += 1;
+        } else {
+            unmatched.push(k);
+        }
+        if ds.world_from_cam_at(t, StampMatch::default()).is_some() {
+            report.keyframes_with_groundtruth += 1;
+        }
+    }
+    if x.n > 0 && report.keyframes_with_image * 2 < x.n {
+        report.problems.push(format!(
+            "{}: only {} of {} keyframe timestamps match an image of cam0/data.csv: is this the export of another sequence?",
+            report.frontend.display(),
+            report.keyframes_with_image,
+            x.n
+        ));
+    } else if !unmatched.is_empty() {
+        report.warnings.push(format!(
+            "{} keyframe(s) have no cam0 image (they will be grey): first keyframe {}",
+            unmatched.len(),
+            unmatched[0]
+        ));
+    }
+    if ds.groundtruth().is_some() && report.keyframes_with_groundtruth < x.n {
+        report.warnings.push(format!(
+            "{} of {} keyframes lie outside the ground truth's time span (2.5 ms tolerance)",
+            x.n - report.keyframes_with_groundtruth,
+            x.n
+        ));
+    }
+    let [w, h] = ds.cam0().camera.resolution;
+    if let Some((_, path)) = ds.images().iter().find(|(_, p)| p.is_file()) {
+        match image::image_dimensions(path) {
+            Ok((iw, ih)) if (iw as usize, ih as usize) != (w, h) => report.warnings.push(format!(
+                "{}: image is {iw} x {ih} but cam0/sensor.yaml says resolution [{w}, {h}]",
+                path.display()
+            )),
+            Ok(_) => {}
+            Err(e) => report
+                .problems
+                .push(format!("{}: cannot read image: {e}", path.display())),
+        }
+    }
+}
+
+/// Index of the element of sorted `stamps` nearest to `t`, if within `tol`.
+fn nearest_within(stamps: &[u64], t: u64, tol: u64) -> Option<usize> {
+    let i = stamps.partition_point(|&s| s < t);
+    let mut best: Option<(u64, usize)> = None;
+    for k in [i.checked_sub(1), Some(i)].into_iter().flatten() {
+        if let Some(&s) = stamps.get(k) {
+            let d = s.abs_diff(t);
+            if d <= tol && best.is_none_or(|(bd, _)| d < bd) {
+                best = Some((d, k));
+            }
+        }
+    }
+    best.map(|(_, k)| k)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_within_tolerance() {
+        let s = [100, 200, 300];
+        assert_eq!(nearest_within(&s, 205, 10), Some(1));
+        assert_eq!(nearest_within(&s, 250, 10), None);
+        assert_eq!(nearest_within(&s, 0, 100), Some(0));
+        assert_eq!(nearest_within(&s, 399, 100), Some(2));
+        assert_eq!(nearest_within(&[], 5, 100), None);
+    }
+}

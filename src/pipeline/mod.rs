@@ -1,0 +1,7 @@
+//! High-level entry points, one per subcommand, that tie the stages together. They take
+//! validated parameters and an optional progress callback, so the library needs no terminal.
+
+pub mod check;
+pub mod memory;
+
+pub use check::{check, CheckReport};
