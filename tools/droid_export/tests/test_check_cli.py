@@ -8,6 +8,7 @@ where a missing binary is a failure.
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 
@@ -63,9 +64,19 @@ def test_check_accepts_the_export_in_the_sequence_folder(run, pvfusion):
                    metadata={"preprocessing": run.prep.metadata()})
     r = check(pvfusion, run.root, path)
     assert r.returncode == 0, _explain(r)
-    # the default location, as `pvfusion reconstruct SEQUENCE` will use it
-    r = check(pvfusion, run.root)
+    # the default location, as `pvfusion reconstruct SEQUENCE` will use it; the summary
+    # must describe the export the stand-in run produced
+    r = check(pvfusion, run.root, None, "--json")
     assert r.returncode == 0, _explain(r)
+    s = json.loads(r.stdout)
+    c = run.capture
+    assert s["export"]["keyframes"] == c.n and s["export"]["edges"] == c.ii.size
+    assert s["export"]["coarse"] == [4, 6] and s["export"]["image_size"] == [32, 48]
+    assert s["export"]["has_damping"] and s["export"]["has_upmask"]
+    assert s["export"]["isolated_keyframes"] == []
+    assert s["export"]["metadata"]["source"] == "droid-slam"
+    assert s["keyframes_with_image"] == c.n  # every keyframe stamp is a cam0 image
+    assert s["problems"] == []
 
 
 def test_check_accepts_the_npz(run, pvfusion):
@@ -92,7 +103,7 @@ def test_check_refuses_a_self_edge_that_bypassed_the_exporter(run, pvfusion):
     save_safetensors(path, tensors, meta)
     r = check(pvfusion, run.root, path)
     assert r.returncode == 2, _explain(r)
-    assert r.stderr.strip(), _explain(r)
+    assert "self-edge" in r.stderr and "edge 3" in r.stderr, _explain(r)
 
 
 def test_check_refuses_stamps_missing_from_the_dataset(run, pvfusion):
@@ -104,3 +115,4 @@ def test_check_refuses_stamps_missing_from_the_dataset(run, pvfusion):
     save_safetensors(path, tensors, meta)
     r = check(pvfusion, run.root, path)
     assert r.returncode == 2, _explain(r)
+    assert "timestamps match" in r.stderr, _explain(r)
