@@ -161,7 +161,14 @@ def run(a) -> int:
     last = track_rows[-1]
 
     droid_dir = os.path.abspath(a.droid)
-    sys.path.insert(0, os.path.join(droid_dir, "droid_slam"))
+    if not os.path.isfile(os.path.join(droid_dir, "droid_slam", "droid.py")):
+        raise RunnerError(f"{droid_dir}: not a DROID-SLAM checkout (no droid_slam/droid.py)")
+    weights = os.path.abspath(a.weights)
+    if not os.path.isfile(weights):
+        raise RunnerError(f"{weights}: weights file not found (download droid.pth)")
+    # DROID's scripts run from the checkout root with droid_slam/ on the path; some modules
+    # import through the root (e.g. thirdparty.lietorch), so both go on sys.path.
+    sys.path[:0] = [os.path.join(droid_dir, "droid_slam"), droid_dir]
     import numpy as np
     import torch
 
@@ -183,7 +190,7 @@ def run(a) -> int:
             yield i, img, k
 
     args = argparse.Namespace(
-        weights=a.weights, image_size=[H, W], disable_vis=not a.vis, stereo=False,
+        weights=weights, image_size=[H, W], disable_vis=not a.vis, stereo=False,
         upsample=a.upsample, asynchronous=False, frontend_device="cuda", backend_device="cuda",
         **{k: getattr(a, k) for k in EUROC_DEFAULTS})
     for k, v in a.droid_arg:

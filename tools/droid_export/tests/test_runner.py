@@ -31,7 +31,10 @@ def run_runner(seq, *extra, env_extra=None):
     env.update(env_extra or {})
     env["PYTHONPATH"] = os.pathsep.join([FAKE_ENV, TOOLS])
     env["PYTHONDONTWRITEBYTECODE"] = "1"
-    cmd = [sys.executable, RUNNER, seq, "--droid", FAKE_DROID, "--weights", "none.pth",
+    weights = os.path.join(os.path.dirname(seq), "droid.pth")  # the stand-in never reads it
+    with open(weights, "wb"):
+        pass
+    cmd = [sys.executable, RUNNER, seq, "--droid", FAKE_DROID, "--weights", weights,
            "--size", "32x48", "--stride", "2", "--buffer", "16"] + list(extra)
     return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
 
@@ -85,6 +88,16 @@ def test_runner_reports_a_missing_sequence_in_one_line(tmp_path):
     assert r.returncode == 2
     assert r.stderr.startswith("error: ") and "data.csv" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_runner_reports_a_wrong_droid_folder(seq, tmp_path):
+    root, _ = seq
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([FAKE_ENV, TOOLS]))
+    r = subprocess.run([sys.executable, RUNNER, root, "--droid", str(tmp_path), "--weights",
+                        "x.pth", "--size", "32x48"], capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert r.returncode == 2, _explain(r)
+    assert "not a DROID-SLAM checkout" in r.stderr
 
 
 def test_png_decoder_reads_the_fixture_and_all_filters(tmp_path):
