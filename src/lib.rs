@@ -19,6 +19,7 @@
 pub mod ba;
 pub mod covariance;
 pub mod error;
+pub mod eval;
 pub mod geom;
 pub mod io;
 pub mod mesh;

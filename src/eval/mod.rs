@@ -1,0 +1,622 @@
+//! Evaluation of a reconstruction against a ground-truth cloud or mesh: area-uniform
+//! sampling, Sim(3) alignment, optional point-to-plane ICP, accuracy / completeness /
+//! F-score, error clouds and sweep plots. Definitions: `docs/evaluation.md`.
+//!
+//! Frames: the estimate lives in its own world frame (`est`, arbitrary scale for a
+//! monocular system); the ground truth in `gt` (metres). `gt_from_est` (Sim(3)) maps the
+//! first into the second; every distance is in ground-truth metres.
+
+pub mod error_cloud;
+pub mod icp;
+pub mod knn;
+pub mod metrics;
+pub mod plot;
+pub mod sample;
+pub mod umeyama;
+
+pub use error_cloud::{error_cloud, ErrorCloudOptions};
+pub use icp::{icp_point_to_plane, IcpOptions, IcpResult};
+pub use knn::{nearest_distances, KdTree};
+pub use metrics::{Cap, DistanceStats, MetricOptions, Metrics};
+pub use plot::{sweep_plots, write_sweep_csv, SweepRow};
+pub use sample::{points_of, sample_mesh};
+pub use umeyama::{align_trajectories, umeyama, AlignKind, Alignment};
+
+use crate::geom::{Se3, Sim3};
+use crate::mesh::TriMesh;
+use nalgebra::Vector3;
+
+/// Errors of the evaluation.
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    /// A user parameter is out of range.
+    #[error("invalid {name} {value}: {reason}")]
+    InvalidOption {
+        /// Parameter name.
+        name: &'static str,
+        /// Its value.
+        value: f64,
+        /// What is required.
+        reason: &'static str,
+    },
+    /// An input has no point.
+    #[error("{what} is empty")]
+    Empty {
+        /// Which input.
+        what: &'static str,
+    },
+    /// A vertex coordinate is NaN or infinite.
+    #[error("{what}: vertex {index} has a non-finite coordinate")]
+    NonFinite {
+        /// Which input.
+        what: &'static str,
+        /// Vertex index.
+        index: usize,
+    },
+    /// A face refers to a vertex that does not exist.
+    #[error("{what}: face {face} refers to vertex {vertex}, but there are {vertices} vertices")]
+    BadFace {
+        /// Which input.
+        what: &'static str,
+        /// Face index.
+        face: usize,
+        /// The offending vertex index.
+        vertex: u32,
+        /// Number of vertices.
+        vertices: usize,
+    },
+    /// Two inputs that must have the same length do not.
+    #[error("{what}: lengths differ ({left} vs {right})")]
+    Mismatch {
+        /// What is compared.
+        what: &'static str,
+        /// First length.
+        left: usize,
+        /// Second length.
+        right: usize,
+    },
+    /// Sampling would produce too many points.
+    #[error("sampling would produce {expected:.0} points (limit {limit}); lower the density")]
+    TooManySamples {
+        /// Expected number of samples (area × density).
+        expected: f64,
+        /// The limit.
+        limit: u64,
+    },
+    /// Too few poses could be matched by timestamp.
+    #[error(
+        "only {matched} of {est} estimated poses matched a ground-truth pose ({gt} poses) \
+         within {tolerance_ns} ns; need at least 3"
+    )]
+    TooFewMatches {
+        /// Matched pairs.
+        matched: usize,
+        /// Estimated poses.
+        est: usize,
+        /// Ground-truth poses.
+        gt: usize,
+        /// Matching tolerance (ns).
+        tolerance_ns: i64,
+    },
+    /// The alignment problem is degenerate.
+    #[error("degenerate alignment: {0}")]
+    Degenerate(String),
+    /// ICP could not proceed.
+    #[error("ICP failed at iteration {iteration}: {reason}")]
+    IcpDegenerate {
+        /// Iteration (0-based) at which it failed.
+        iteration: usize,
+        /// Why.
+        reason: String,
+    },
+}
+
+/// A transform in a serialisable form: `p_b = scale · R p_a + translation`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TransformReport {
+    /// Scale `s` (1 for a rigid transform).
+    pub scale: f64,
+    /// Rotation as a unit quaternion `[qx, qy, qz, qw]`.
+    pub rotation_xyzw: [f64; 4],
+    /// Translation (m, target frame).
+    pub translation: [f64; 3],
+    /// Row-major 4×4 matrix `[[sR, t], [0, 1]]`.
+    pub matrix: [[f64; 4]; 4],
+}
+
+impl From<&Sim3> for TransformReport {
+    fn from(s: &Sim3) -> Self {
+        let m = s.to_matrix();
+        let q = s.rotation.as_ref();
+        TransformReport {
+            scale: s.scale,
+            rotation_xyzw: [q.i, q.j, q.k, q.w],
+            translation: [s.translation[0], s.translation[1], s.translation[2]],
+            matrix: std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)])),
+        }
+    }
+}
+
+/// Sim(3) of a rigid transform.
+pub fn sim3_of(t: &Se3) -> Sim3 {
+    Sim3 {
+        scale: 1.0,
+        rotation: t.rotation,
+        translation: t.translation,
+    }
+}
+
+/// Trajectory-alignment summary for the report (filled by the caller that aligned).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrajectoryReport {
+    /// Matched pose pairs.
+    pub matched: usize,
+    /// ATE RMSE before alignment (m).
+    pub rmse_before: f64,
+    /// ATE RMSE after alignment (m).
+    pub rmse_after: f64,
+    /// The fitted `gt_from_est`.
+    pub gt_from_est: TransformReport,
+}
+
+impl From<&Alignment> for TrajectoryReport {
+    fn from(a: &Alignment) -> Self {
+        TrajectoryReport {
+            matched: a.matched,
+            rmse_before: a.rmse_before,
+            rmse_after: a.rmse_after,
+            gt_from_est: (&a.gt_from_est).into(),
+        }
+    }
+}
+
+/// ICP summary for the report.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct IcpReport {
+    /// Options used.
+    pub options: IcpOptions,
+    /// Where the target normals came from: `"mesh"`, `"cloud"` (the cloud's own normals)
+    /// or `"pca"`.
+    pub normals: String,
+    /// Gauss-Newton updates.
+    pub iterations: usize,
+    /// Converged below the threshold.
+    pub converged: bool,
+    /// Final inlier point-to-point RMSE (m).
+    pub inlier_rmse: f64,
+    /// Final fraction of estimated points with a correspondence.
+    pub fitness: f64,
+    /// Final number of correspondences.
+    pub inliers: usize,
+    /// The ICP correction (rigid, ground-truth frame), applied after `initial_gt_from_est`.
+    pub correction: TransformReport,
+}
+
+/// The evaluation result (serialised as the `--json` output; schema in
+/// `docs/evaluation.md`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EvalReport {
+    /// Schema identifier, `"pvfusion-eval/1"`.
+    pub schema: String,
+    /// Number of estimated points evaluated.
+    pub est_points: usize,
+    /// Number of ground-truth points.
+    pub gt_points: usize,
+    /// Whether the estimate was a mesh (sampled) or a cloud (used as is).
+    pub est_sampled: bool,
+    /// Whether the ground truth was a mesh (sampled) or a cloud.
+    pub gt_sampled: bool,
+    /// Sampling density (points/m² in the ground-truth frame).
+    pub density_per_m2: f64,
+    /// Sampling seed (the ground truth uses `seed + 1`).
+    pub seed: u64,
+    /// Metric parameters.
+    pub metrics_options: MetricOptions,
+    /// Estimated → ground truth.
+    pub accuracy: DistanceStats,
+    /// Ground truth → estimated.
+    pub completeness: DistanceStats,
+    /// Fraction of estimated points within `tau` (strictly below).
+    pub precision: f64,
+    /// Fraction of ground-truth points within `tau` (strictly below).
+    pub recall: f64,
+    /// `2PR / (P + R)`.
+    pub fscore: f64,
+    /// Trajectory alignment, when the caller computed one (`None` from [`evaluate`]).
+    pub trajectory: Option<TrajectoryReport>,
+    /// The transform given in the options (before ICP).
+    pub initial_gt_from_est: TransformReport,
+    /// ICP summary when ICP ran.
+    pub icp: Option<IcpReport>,
+    /// The final transform applied to the estimate: `correction · initial`.
+    pub gt_from_est: TransformReport,
+}
+
+/// Evaluation parameters.
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvalOptions {
+    /// Sampling density for meshes, points per m² of the **ground-truth** frame
+    /// (default 10⁴, as the paper).
+    pub density_per_m2: f64,
+    /// Sampling seed (estimate: `seed`, ground truth: `seed + 1`).
+    pub seed: u64,
+    /// The alignment of the estimate into the ground-truth frame (identity for
+    /// `--align none`; from [`align_trajectories`] otherwise).
+    pub gt_from_est: Sim3,
+    /// Point-to-plane ICP refinement after the alignment.
+    pub icp: Option<IcpOptions>,
+    /// Metric parameters.
+    pub metrics: MetricOptions,
+}
+
+impl Default for EvalOptions {
+    fn default() -> Self {
+        EvalOptions {
+            density_per_m2: 1e4,
+            seed: 0,
+            gt_from_est: Sim3::identity(),
+            icp: None,
+            metrics: MetricOptions::default(),
+        }
+    }
+}
+
+/// The report plus the per-point data needed for an error cloud.
+#[derive(Clone, Debug)]
+pub struct Evaluation {
+    /// The report.
+    pub report: EvalReport,
+    /// Estimated points in the ground-truth frame (m), after alignment and ICP.
+    pub est_points: Vec<[f64; 3]>,
+    /// Their accuracy distances (m); `+∞` when farther than
+    /// `max(max_distance, tau)` from every ground-truth point.
+    pub accuracy_distances: Vec<f64>,
+    /// Ground-truth points (m).
+    pub gt_points: Vec<[f64; 3]>,
+    /// Their completeness distances (m), `+∞` likewise.
+    pub completeness_distances: Vec<f64>,
+}
+
+fn validate(mesh: &TriMesh, what: &'static str) -> Result<(), EvalError> {
+    if mesh.positions.is_empty() {
+        return Err(EvalError::Empty { what });
+    }
+    if let Some(index) = mesh
+        .positions
+        .iter()
+        .position(|p| !p.iter().all(|c| c.is_finite()))
+    {
+        return Err(EvalError::NonFinite { what, index });
+    }
+    let n = mesh.positions.len();
+    for (face, f) in mesh.faces.iter().enumerate() {
+        if let Some(&vertex) = f.iter().find(|&&v| v as usize >= n) {
+            return Err(EvalError::BadFace {
+                what,
+                face,
+                vertex,
+                vertices: n,
+            });
+        }
+    }
+    Ok(())
+}
+
+fn check_positive(name: &'static str, value: f64) -> Result<(), EvalError> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(EvalError::InvalidOption {
+            name,
+            value,
+            reason: "must be finite and > 0",
+        })
+    }
+}
+
+/// Evaluates `est` against `gt` (see [`evaluate_detailed`]) and returns the report.
+pub fn evaluate(est: &TriMesh, gt: &TriMesh, opts: &EvalOptions) -> Result<EvalReport, EvalError> {
+    evaluate_detailed(est, gt, opts).map(|e| e.report)
+}
+
+/// Full evaluation:
+/// 1. the estimate's vertices are mapped by `opts.gt_from_est`, then a mesh is sampled at
+///    `density_per_m2` in the ground-truth frame (seed `seed`); a cloud is used as is;
+/// 2. the ground truth likewise (seed `seed + 1`; no transform);
+/// 3. optional point-to-plane ICP of the estimate onto the ground truth, with the normals of
+///    the ground-truth mesh faces, else the cloud's normals, else PCA normals;
+/// 4. nearest-neighbour distances both ways (searched within `max(max_distance, tau)`) and
+///    the metrics.
+pub fn evaluate_detailed(
+    est: &TriMesh,
+    gt: &TriMesh,
+    opts: &EvalOptions,
+) -> Result<Evaluation, EvalError> {
+    validate(est, "estimated mesh")?;
+    validate(gt, "ground-truth mesh")?;
+    check_positive("density", opts.density_per_m2)?;
+    check_positive("max distance", opts.metrics.max_distance)?;
+    check_positive("tau", opts.metrics.tau)?;
+    let g = &opts.gt_from_est;
+    if !(g.scale.is_finite() && g.scale > 0.0 && g.translation.iter().all(|c| c.is_finite())) {
+        return Err(EvalError::InvalidOption {
+            name: "gt_from_est scale",
+            value: g.scale,
+            reason: "the alignment must have a finite scale > 0 and a finite translation",
+        });
+    }
+
+    // 1. Estimate in the ground-truth frame.
+    let est_vertices: Vec<[f64; 3]> = sample::positions_f64(est)
+        .iter()
+        .map(|p| {
+            let q = g.transform_point(&Vector3::new(p[0], p[1], p[2]));
+            [q[0], q[1], q[2]]
+        })
+        .collect();
+    let mut est_points = if est.faces.is_empty() {
+        est_vertices
+    } else {
+        sample::sample_triangles(&est_vertices, &est.faces, opts.density_per_m2, opts.seed)?.points
+    };
+    if est_points.is_empty() {
+        return Err(EvalError::Empty {
+            what: "estimated mesh samples (total area × density < 1)",
+        });
+    }
+
+    // 2. Ground truth.
+    let gt_vertices = sample::positions_f64(gt);
+    let (gt_points, gt_normals, normal_source) = if gt.faces.is_empty() {
+        let normals = gt
+            .normals
+            .as_ref()
+            .filter(|n| n.len() == gt.len())
+            .map(|n| {
+                n.iter()
+                    .map(|v| [v[0] as f64, v[1] as f64, v[2] as f64])
+                    .collect::<Vec<_>>()
+            });
+        (gt_vertices, normals, "cloud")
+    } else {
+        let s = sample::sample_triangles(
+            &gt_vertices,
+            &gt.faces,
+            opts.density_per_m2,
+            opts.seed.wrapping_add(1),
+        )?;
+        let normals = s
+            .faces
+            .iter()
+            .map(|&f| {
+                gt.faces
+                    .get(f as usize)
+                    .map_or([0.0; 3], |face| sample::face_normal(&gt_vertices, face))
+            })
+            .collect();
+        (s.points, Some(normals), "mesh")
+    };
+    if gt_points.is_empty() {
+        return Err(EvalError::Empty {
+            what: "ground-truth mesh samples (total area × density < 1)",
+        });
+    }
+    let gt_tree = KdTree::new(&gt_points);
+
+    // 3. ICP.
+    let mut final_t = *g;
+    let icp_report = match &opts.icp {
+        None => None,
+        Some(io) => {
+            let (normals, source) = match gt_normals {
+                Some(n) => (n, normal_source),
+                None => (
+                    icp::estimate_normals(&gt_tree, &gt_points, io.normal_neighbours),
+                    "pca",
+                ),
+            };
+            let r = icp_point_to_plane(&est_points, &gt_tree, &normals, &Se3::identity(), io)?;
+            est_points = icp::transform_all(&r.target_from_source, &est_points);
+            let corr = sim3_of(&r.target_from_source);
+            final_t = corr.compose(g);
+            Some(IcpReport {
+                options: *io,
+                normals: source.to_string(),
+                iterations: r.iterations,
+                converged: r.converged,
+                inlier_rmse: r.inlier_rmse,
+                fitness: r.fitness,
+                inliers: r.inliers,
+                correction: (&corr).into(),
+            })
+        }
+    };
+
+    // 4. Distances and metrics.
+    let radius = opts.metrics.max_distance.max(opts.metrics.tau);
+    let accuracy_distances = knn::nearest_distances_bounded_in(&gt_tree, &est_points, radius);
+    drop(gt_tree);
+    let est_tree = KdTree::new(&est_points);
+    let completeness_distances = knn::nearest_distances_bounded_in(&est_tree, &gt_points, radius);
+    drop(est_tree);
+    let m = metrics::compute_metrics(&accuracy_distances, &completeness_distances, &opts.metrics);
+    let report = EvalReport {
+        schema: "pvfusion-eval/1".into(),
+        est_points: est_points.len(),
+        gt_points: gt_points.len(),
+        est_sampled: !est.faces.is_empty(),
+        gt_sampled: !gt.faces.is_empty(),
+        density_per_m2: opts.density_per_m2,
+        seed: opts.seed,
+        metrics_options: opts.metrics,
+        accuracy: m.accuracy,
+        completeness: m.completeness,
+        precision: m.precision,
+        recall: m.recall,
+        fscore: m.fscore,
+        trajectory: None,
+        initial_gt_from_est: g.into(),
+        icp: icp_report,
+        gt_from_est: (&final_t).into(),
+    };
+    Ok(Evaluation {
+        report,
+        est_points,
+        accuracy_distances,
+        gt_points,
+        completeness_distances,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::UnitQuaternion;
+
+    /// A square plane `[0, a]²` at height `z`, two triangles.
+    fn plane(a: f32, z: f32) -> TriMesh {
+        TriMesh {
+            positions: vec![[0.0, 0.0, z], [a, 0.0, z], [a, a, z], [0.0, a, z]],
+            faces: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn plane_offset_by_delta_scores_delta_both_ways() {
+        // Two 1 m planes 1 cm apart, densely sampled (different seeds): every NN distance
+        // is between δ and sqrt(δ² + ℓ²), ℓ the lateral gap to the nearest sample of the
+        // other plane (~1 mm at 2.5·10⁵/m²).
+        let delta = 0.01f32;
+        let est = plane(1.0, delta);
+        let gt = plane(1.0, 0.0);
+        let opts = EvalOptions {
+            density_per_m2: 2.5e5,
+            ..Default::default()
+        };
+        let r = evaluate(&est, &gt, &opts).unwrap();
+        let d = delta as f64;
+        for s in [&r.accuracy, &r.completeness] {
+            for v in [s.rmse, s.mean, s.median] {
+                let v = v.unwrap();
+                assert!(v >= d - 1e-9 && v < d * 1.03, "{v} vs {d}");
+            }
+            assert_eq!(s.beyond, 0);
+        }
+        assert_eq!(r.precision, 1.0);
+        assert_eq!(r.recall, 1.0);
+        assert!((r.est_points as f64 - 2.5e5).abs() <= 1.0);
+        let json = serde_json::to_string(&r).unwrap();
+        let back: EvalReport = serde_json::from_str(&json).unwrap();
+        assert_eq!(serde_json::to_string(&back).unwrap(), json);
+        assert_eq!(back.accuracy.points, r.accuracy.points);
+    }
+
+    #[test]
+    fn alignment_is_applied_and_density_is_in_gt_units() {
+        // The estimate is the GT plane expressed in a frame scaled by 1/2 and rotated.
+        let t = Sim3 {
+            scale: 2.0,
+            rotation: UnitQuaternion::from_scaled_axis(Vector3::new(0.2, 0.1, -0.4)),
+            translation: Vector3::new(0.3, -0.2, 0.1),
+        };
+        let gt = plane(2.0, 0.0);
+        let inv = t.inverse();
+        let est = TriMesh {
+            positions: gt
+                .positions
+                .iter()
+                .map(|p| {
+                    let q =
+                        inv.transform_point(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+                    [q[0] as f32, q[1] as f32, q[2] as f32]
+                })
+                .collect(),
+            faces: gt.faces.clone(),
+            ..Default::default()
+        };
+        let opts = EvalOptions {
+            density_per_m2: 1e4,
+            gt_from_est: t,
+            ..Default::default()
+        };
+        let r = evaluate(&est, &gt, &opts).unwrap();
+        // 4 m² in the GT frame at 10⁴/m² (1 m² in the estimate's own units).
+        assert!((r.est_points as f64 - 4e4).abs() <= 1.0, "{}", r.est_points);
+        assert!(r.accuracy.rmse.unwrap() < 0.01);
+        assert_eq!(r.gt_from_est, (&t).into());
+        // Without the alignment the scores are bad.
+        let raw = evaluate(&est, &gt, &EvalOptions::default()).unwrap();
+        assert!(raw.accuracy.rmse.unwrap() > 0.05 || raw.accuracy.beyond > 0);
+    }
+
+    #[test]
+    fn icp_refines_inside_evaluate() {
+        let (pos, faces) = icp::tests::room();
+        let mesh = TriMesh {
+            positions: pos
+                .iter()
+                .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
+                .collect(),
+            faces,
+            ..Default::default()
+        };
+        let off = Sim3 {
+            scale: 1.0,
+            rotation: UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 2f64.to_radians())),
+            translation: Vector3::new(0.04, 0.0, -0.02),
+        };
+        let opts = EvalOptions {
+            density_per_m2: 1000.0,
+            gt_from_est: off,
+            icp: Some(IcpOptions::default()),
+            ..Default::default()
+        };
+        let r = evaluate(&mesh, &mesh, &opts).unwrap();
+        let icp = r.icp.as_ref().unwrap();
+        assert!(icp.converged);
+        assert_eq!(icp.normals, "mesh");
+        // Final transform ≈ identity.
+        let m = r.gt_from_est.matrix;
+        for (i, row) in m.iter().enumerate() {
+            for (j, v) in row.iter().enumerate() {
+                let e = if i == j { 1.0 } else { 0.0 };
+                assert!((v - e).abs() < 1e-3, "{m:?}");
+            }
+        }
+        let no_icp = evaluate(&mesh, &mesh, &EvalOptions { icp: None, ..opts }).unwrap();
+        assert!(r.accuracy.rmse.unwrap() < no_icp.accuracy.rmse.unwrap());
+    }
+
+    #[test]
+    fn bad_inputs_are_errors() {
+        let gt = plane(1.0, 0.0);
+        let mut bad = plane(1.0, 0.0);
+        bad.faces.push([0, 1, 7]);
+        assert!(matches!(
+            evaluate(&bad, &gt, &EvalOptions::default()),
+            Err(EvalError::BadFace {
+                face: 2,
+                vertex: 7,
+                ..
+            })
+        ));
+        let mut nan = plane(1.0, 0.0);
+        nan.positions[1][2] = f32::NAN;
+        assert!(matches!(
+            evaluate(&gt, &nan, &EvalOptions::default()),
+            Err(EvalError::NonFinite { index: 1, .. })
+        ));
+        assert!(matches!(
+            evaluate(&TriMesh::default(), &gt, &EvalOptions::default()),
+            Err(EvalError::Empty { .. })
+        ));
+        let mut o = EvalOptions::default();
+        o.metrics.tau = 0.0;
+        assert!(evaluate(&gt, &gt, &o).is_err());
+        let e = evaluate(&bad, &gt, &EvalOptions::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("estimated mesh") && e.contains("face 2"), "{e}");
+    }
+}
