@@ -508,8 +508,11 @@ mod tests {
         assert!((r.est_points as f64 - 2.5e5).abs() <= 1.0);
         let json = serde_json::to_string(&r).unwrap();
         let back: EvalReport = serde_json::from_str(&json).unwrap();
-        assert_eq!(serde_json::to_string(&back).unwrap(), json);
+        // serde_json parses floats to within one ulp (no `float_roundtrip` feature).
         assert_eq!(back.accuracy.points, r.accuracy.points);
+        assert_eq!(back.metrics_options, r.metrics_options);
+        let (a, b) = (back.accuracy.rmse.unwrap(), r.accuracy.rmse.unwrap());
+        assert!((a - b).abs() <= 1e-15 * b);
     }
 
     #[test]
