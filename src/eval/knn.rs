@@ -10,7 +10,8 @@
 //! The squared distance is always computed as `dx·dx + dy·dy + dz·dz` ([`dist2`]), so the
 //! tree returns bit-identical distances to a brute-force scan. Ties between equally near
 //! points are broken towards the **smallest original index**, as a brute-force scan in
-//! index order would.
+//! index order would. (The price of this exact tie rule: a query that coincides with many
+//! identical points visits all of them.)
 
 use rayon::prelude::*;
 
@@ -157,7 +158,11 @@ impl KdTree {
 
     /// The nearest point to `q` at distance `≤ radius` (inclusive), as
     /// `(original index, squared distance)`; `None` when there is none.
+    /// A negative or NaN radius finds nothing.
     pub fn nearest_within(&self, q: &[f64; 3], radius: f64) -> Option<(usize, f64)> {
+        if radius.is_nan() || radius < 0.0 {
+            return None;
+        }
         let mut best = Best {
             d2: radius * radius,
             index: usize::MAX,
@@ -414,6 +419,7 @@ mod tests {
                 }
                 // Bounded variant at a radius that splits hits and misses.
                 let r = 0.05;
+                assert_eq!(tree.nearest_within(q, -r), None);
                 let bounded = tree.nearest_within(q, r);
                 match b {
                     Some((bi, bd2)) if bd2 <= r * r => assert_eq!(bounded, Some((bi, bd2))),

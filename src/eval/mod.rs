@@ -592,6 +592,55 @@ mod tests {
     }
 
     #[test]
+    fn report_is_independent_of_thread_count() {
+        let (pos, faces) = icp::tests::room();
+        let gt = TriMesh {
+            positions: pos
+                .iter()
+                .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
+                .collect(),
+            faces,
+            ..Default::default()
+        };
+        // Estimate: the box lifted by 2 cm, so distances vary.
+        let mut est = gt.clone();
+        for p in est.positions.iter_mut().skip(12) {
+            p[2] += 0.02;
+        }
+        let opts = EvalOptions {
+            density_per_m2: 500.0,
+            seed: 3,
+            icp: Some(IcpOptions {
+                max_iterations: 3,
+                ..Default::default()
+            }),
+            ..Default::default()
+        };
+        let run = |threads: usize| {
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .expect("pool")
+                .install(|| evaluate_detailed(&est, &gt, &opts).unwrap())
+        };
+        let (a, b) = (run(1), run(3));
+        assert_eq!(a.report, b.report);
+        assert_eq!(a.accuracy_distances, b.accuracy_distances);
+        assert_eq!(a.completeness_distances, b.completeness_distances);
+        let row = plot::SweepRow::from_report(0.1, &a.report);
+        assert_eq!(row.acc_rmse, a.report.accuracy.rmse.unwrap());
+        assert_eq!(row.points, a.est_points.len());
+        // The error cloud has one coloured point per estimated point within the cap.
+        let cloud = error_cloud(
+            &a.est_points,
+            &a.accuracy_distances,
+            &ErrorCloudOptions::default(),
+        )
+        .unwrap();
+        assert_eq!(cloud.len(), a.est_points.len() - a.report.accuracy.beyond);
+    }
+
+    #[test]
     fn bad_inputs_are_errors() {
         let gt = plane(1.0, 0.0);
         let mut bad = plane(1.0, 0.0);

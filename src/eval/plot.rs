@@ -28,6 +28,19 @@ pub struct SweepRow {
     pub points: usize,
 }
 
+impl SweepRow {
+    /// The row of one evaluated bound (`NaN` for an empty statistic).
+    pub fn from_report(bound: f64, report: &super::EvalReport) -> SweepRow {
+        SweepRow {
+            bound,
+            acc_rmse: report.accuracy.rmse.unwrap_or(f64::NAN),
+            comp_rmse: report.completeness.rmse.unwrap_or(f64::NAN),
+            fscore: report.fscore,
+            points: report.est_points,
+        }
+    }
+}
+
 fn num(x: f64) -> String {
     if x.is_nan() {
         "nan".into()
