@@ -121,7 +121,22 @@ impl KdTree {
     }
 
     /// Depth-first search of the subtree `node` (at `level`, covering `entries[lo..hi]`).
-    fn search(&self, q: &[f64; 3], node: usize, level: u32, lo: usize, hi: usize, best: &mut Best) {
+    ///
+    /// `off[a]` is the signed distance along axis `a` from `q` to the subtree's cell (0 when
+    /// inside the slab), so `off·off` is a lower bound of the squared distance to any point
+    /// of the cell (Arya & Mount's incremental distance). It is recomputed as
+    /// `o₀·o₀ + o₁·o₁ + o₂·o₂` in the order of [`dist2`]; rounding is monotonic, so the
+    /// bound never exceeds a computed point distance and pruning stays exact.
+    fn search(
+        &self,
+        q: &[f64; 3],
+        node: usize,
+        level: u32,
+        lo: usize,
+        hi: usize,
+        off: &mut [f64; 3],
+        best: &mut Best,
+    ) {
         if level == self.depth {
             for e in &self.entries[lo..hi] {
                 best.offer(dist2(q, &e.p), e.index);
@@ -133,17 +148,19 @@ impl KdTree {
         let diff = q[dim] - self.split_val[node];
         let left = node + 1;
         let right = node + (1usize << (self.depth - level - 1));
-        if diff < 0.0 {
-            self.search(q, left, level + 1, lo, mid, best);
-            if diff * diff <= best.d2 {
-                self.search(q, right, level + 1, mid, hi, best);
-            }
+        let ((near, nlo, nhi), (far, flo, fhi)) = if diff < 0.0 {
+            ((left, lo, mid), (right, mid, hi))
         } else {
-            self.search(q, right, level + 1, mid, hi, best);
-            if diff * diff <= best.d2 {
-                self.search(q, left, level + 1, lo, mid, best);
-            }
+            ((right, mid, hi), (left, lo, mid))
+        };
+        self.search(q, near, level + 1, nlo, nhi, off, best);
+        let old = off[dim];
+        off[dim] = diff;
+        let rd = off[0] * off[0] + off[1] * off[1] + off[2] * off[2];
+        if rd <= best.d2 {
+            self.search(q, far, level + 1, flo, fhi, off, best);
         }
+        off[dim] = old;
     }
 
     /// The nearest point to `q`: `(original index, squared distance)`; `None` when empty.
@@ -152,7 +169,7 @@ impl KdTree {
             d2: f64::INFINITY,
             index: usize::MAX,
         };
-        self.search(q, 0, 0, 0, self.entries.len(), &mut best);
+        self.search(q, 0, 0, 0, self.entries.len(), &mut [0.0; 3], &mut best);
         (best.index != usize::MAX).then_some((best.index, best.d2))
     }
 
@@ -167,7 +184,7 @@ impl KdTree {
             d2: radius * radius,
             index: usize::MAX,
         };
-        self.search(q, 0, 0, 0, self.entries.len(), &mut best);
+        self.search(q, 0, 0, 0, self.entries.len(), &mut [0.0; 3], &mut best);
         (best.index != usize::MAX).then_some((best.index, best.d2))
     }
 
@@ -259,9 +276,7 @@ fn build(entries: &mut [Entry], dims: &mut [u8], vals: &mut [f64], depth: u32) {
         }
     }
     let mid = entries.len() / 2;
-    entries.select_nth_unstable_by(mid, |x, y| {
-        x.p[dim].total_cmp(&y.p[dim]).then(x.index.cmp(&y.index))
-    });
+    entries.select_nth_unstable_by(mid, |x, y| x.p[dim].total_cmp(&y.p[dim]));
     dims[0] = dim as u8;
     vals[0] = entries[mid].p[dim];
     let half = (1usize << (depth - 1)) - 1;
@@ -316,6 +331,12 @@ pub fn nearest_distances_bounded_in(tree: &KdTree, queries: &[[f64; 3]], radius:
                 .map_or(f64::INFINITY, |(_, d2)| d2.sqrt())
         })
         .collect()
+}
+
+/// Nearest reference point of each query: `Some((reference index, distance))`, `None`
+/// when `reference` is empty. Ties go to the smallest reference index.
+pub fn nearest_indices(reference: &[[f64; 3]], queries: &[[f64; 3]]) -> Vec<Option<(usize, f64)>> {
+    nearest_indices_in(&KdTree::new(reference), queries, f64::INFINITY)
 }
 
 /// Nearest reference point of each query within `radius` (`f64::INFINITY` for no bound):
@@ -404,7 +425,7 @@ mod tests {
             }
             assert_eq!(tree.point(n), None);
             let d = nearest_distances(&reference, &queries);
-            let idx = nearest_indices_in(&tree, &queries, f64::INFINITY);
+            let idx = nearest_indices(&reference, &queries);
             for (k, q) in queries.iter().enumerate() {
                 let b = brute(&reference, q);
                 match b {
