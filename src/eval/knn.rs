@@ -127,6 +127,7 @@ impl KdTree {
     /// of the cell (Arya & Mount's incremental distance). It is recomputed as
     /// `o₀·o₀ + o₁·o₁ + o₂·o₂` in the order of [`dist2`]; rounding is monotonic, so the
     /// bound never exceeds a computed point distance and pruning stays exact.
+    #[allow(clippy::too_many_arguments)]
     fn search(
         &self,
         q: &[f64; 3],
