@@ -85,6 +85,37 @@ fn refine(m: &TriMesh, k: usize) -> TriMesh {
     out
 }
 
+/// Process CPU time (user + system, all threads) in seconds, from /proc/self/stat.
+fn cpu_s() -> f64 {
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let Some(rest) = s.rsplit(')').next() else {
+        return f64::NAN;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| {
+        f.get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    (ticks(11) + ticks(12)) / 100.0
+}
+
+/// Runs `f`, printing wall and CPU seconds.
+fn timed<T>(label: &str, f: impl FnOnce() -> T) -> T {
+    let c = cpu_s();
+    let t = Instant::now();
+    let out = f();
+    println!(
+        "  {label:<34} {:>7.3} s wall {:>7.2} s CPU",
+        t.elapsed().as_secs_f64(),
+        cpu_s() - c
+    );
+    out
+}
+
 fn vm_hwm_kib() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
@@ -124,45 +155,23 @@ fn main() {
     let hwm0 = vm_hwm_kib();
 
     // Stage timings.
-    let t = Instant::now();
-    let est_pts = eval::sample_mesh(&mesh, density, 1).expect("sample est");
-    let t_sample = t.elapsed();
-    let t = Instant::now();
-    let gt_tree = KdTree::new(&gt_pts);
-    let t_build_gt = t.elapsed();
-    let t = Instant::now();
-    let acc = eval::knn::nearest_distances_bounded_in(&gt_tree, &est_pts, 0.5);
-    let t_acc = t.elapsed();
-    let t = Instant::now();
-    let est_tree = KdTree::new(&est_pts);
-    let t_build_est = t.elapsed();
-    let t = Instant::now();
-    let comp = eval::knn::nearest_distances_bounded_in(&est_tree, &gt_pts, 0.5);
-    let t_comp = t.elapsed();
-    let t = Instant::now();
-    let unbounded = eval::knn::nearest_distances_in(&gt_tree, &est_pts);
-    let t_unb = t.elapsed();
+    let est_pts = timed("sample est mesh", || {
+        eval::sample_mesh(&mesh, density, 1).expect("sample")
+    });
+    let gt_tree = timed("build GT tree", || KdTree::new(&gt_pts));
+    let acc = timed("accuracy queries (within 0.5 m)", || {
+        eval::knn::nearest_distances_bounded_in(&gt_tree, &est_pts, 0.5)
+    });
+    let est_tree = timed("build est tree", || KdTree::new(&est_pts));
+    let comp = timed("completeness queries (within 0.5 m)", || {
+        eval::knn::nearest_distances_bounded_in(&est_tree, &gt_pts, 0.5)
+    });
+    let unbounded = timed("accuracy queries (unbounded)", || {
+        eval::knn::nearest_distances_in(&gt_tree, &est_pts)
+    });
     assert_eq!(acc.len(), unbounded.len());
+    assert_eq!(comp.len(), gt_pts.len());
     drop((gt_tree, est_tree));
-    println!("  sample est mesh        {:>8.3} s", t_sample.as_secs_f64());
-    println!(
-        "  build GT tree          {:>8.3} s",
-        t_build_gt.as_secs_f64()
-    );
-    println!(
-        "  accuracy queries       {:>8.3} s (bounded 0.5 m)",
-        t_acc.as_secs_f64()
-    );
-    println!(
-        "  build est tree         {:>8.3} s",
-        t_build_est.as_secs_f64()
-    );
-    println!(
-        "  completeness queries   {:>8.3} s (bounded 0.5 m)",
-        t_comp.as_secs_f64()
-    );
-    println!("  accuracy, unbounded    {:>8.3} s", t_unb.as_secs_f64());
-    let _ = comp;
 
     // End to end through evaluate() (sampling, both trees, both directions, metrics).
     let opts = EvalOptions {
@@ -170,33 +179,31 @@ fn main() {
         gt_from_est: offset,
         ..Default::default()
     };
-    let t = Instant::now();
-    let r = eval::evaluate(&mesh, &gt, &opts).expect("evaluate");
-    let t_eval = t.elapsed();
+    let r = timed("evaluate() end to end", || {
+        eval::evaluate(&mesh, &gt, &opts).expect("evaluate")
+    });
     println!(
-        "  evaluate() end to end  {:>8.3} s  (acc RMSE {:.4} m, comp RMSE {:.4} m, F {:.3})",
-        t_eval.as_secs_f64(),
+        "    acc RMSE {:.4} m, comp RMSE {:.4} m, F {:.3}",
         r.accuracy.rmse.unwrap_or(f64::NAN),
         r.completeness.rmse.unwrap_or(f64::NAN),
         r.fscore
     );
-    let t = Instant::now();
     let with_icp = EvalOptions {
         icp: Some(IcpOptions::default()),
         ..opts
     };
-    let r = eval::evaluate(&mesh, &gt, &with_icp).expect("evaluate with ICP");
-    let t_icp = t.elapsed();
+    let r = timed("evaluate() + ICP (PCA normals)", || {
+        eval::evaluate(&mesh, &gt, &with_icp).expect("evaluate with ICP")
+    });
     let icp = r.icp.as_ref().expect("icp report");
     println!(
-        "  evaluate() + ICP (PCA normals) {:>8.3} s  ({} iterations, converged {}, acc RMSE {:.4} m)",
-        t_icp.as_secs_f64(),
+        "    {} ICP iterations, converged {}, acc RMSE {:.4} m",
         icp.iterations,
         icp.converged,
         r.accuracy.rmse.unwrap_or(f64::NAN)
     );
     println!(
-        "  peak RSS (VmHWM)       {} MiB (after building the inputs: {} MiB)",
+        "  peak RSS (VmHWM) {} MiB (after building the inputs: {} MiB)",
         vm_hwm_kib().map_or("?".into(), |k| (k / 1024).to_string()),
         hwm0.map_or("?".into(), |k| (k / 1024).to_string())
     );

@@ -16,7 +16,7 @@
 use rayon::prelude::*;
 
 /// Maximum number of points in a leaf.
-pub const LEAF_SIZE: usize = 8;
+pub const LEAF_SIZE: usize = 16;
 
 /// Queries per rayon task (a fixed grain; results are collected in query order).
 const QUERY_GRAIN: usize = 2048;
