@@ -27,6 +27,9 @@ pub enum Error {
     /// A trajectory file is malformed.
     #[error(transparent)]
     Trajectory(#[from] crate::io::trajectory::TrajectoryError),
+    /// Evaluation against ground truth failed.
+    #[error(transparent)]
+    Eval(#[from] crate::eval::EvalError),
     /// A plain I/O failure on a named file.
     #[error("{}: {source}", path.display())]
     Io {
