@@ -20,10 +20,7 @@ fn unknown_flag_exits_2() {
 
 #[test]
 fn unimplemented_subcommands_exit_2_and_say_so() {
-    for args in [
-        &["remesh", "v.safetensors"][..],
-        &["evaluate", "m.ply", "--gt", "g.ply"][..],
-    ] {
+    for args in [&["remesh", "v.safetensors"][..]] {
         let o = pvfusion().args(args).output().unwrap();
         assert_eq!(o.status.code(), Some(2), "{args:?}");
         assert!(

@@ -103,13 +103,120 @@ pub struct RemeshArgs {
 }
 
 /// `pvfusion evaluate`.
+///
+/// Scores one mesh or cloud (`MESH_OR_CLOUD`), or with `--sweep VOLUME` a volume remeshed
+/// at several uncertainty bounds. Distances are in ground-truth metres.
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {
-    /// Mesh or point cloud to score (PLY or OBJ).
-    pub input: PathBuf,
-    /// Ground-truth point cloud (PLY).
+    /// Mesh or point cloud to score (PLY or OBJ; a file without faces is used as a cloud).
+    #[arg(
+        value_name = "MESH_OR_CLOUD",
+        required_unless_present = "sweep",
+        conflicts_with = "sweep"
+    )]
+    pub input: Option<PathBuf>,
+    /// Ground truth: point cloud or mesh (PLY), in metres.
     #[arg(long, value_name = "GT.ply")]
     pub gt: PathBuf,
+    /// Mesh sampling density, points per m² of the ground-truth frame (as the paper).
+    #[arg(long, default_value_t = 1e4, value_name = "PER_M2")]
+    pub density: f64,
+    /// Sampling seed (the ground truth, when a mesh, uses SEED + 1).
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub seed: u64,
+    /// Keyframe trajectory of the estimate (TUM: `t tx ty tz qx qy qz qw`, world_from_cam).
+    #[arg(long, value_name = "FILE")]
+    pub trajectory: Option<PathBuf>,
+    /// EuRoC dataset folder supplying the ground-truth trajectory and cam0's T_BS.
+    #[arg(long, value_name = "DATASET")]
+    pub dataset: Option<PathBuf>,
+    /// How to bring the estimate into the ground-truth frame: `trajectory` (Sim(3) Umeyama
+    /// on keyframe positions; the default with --trajectory) or `none` (already aligned).
+    #[arg(long, value_enum)]
+    pub align: Option<AlignArg>,
+    /// Refine the alignment with rigid point-to-plane ICP.
+    #[arg(long)]
+    pub icp: bool,
+    /// ICP: maximum correspondence distance, m [default: 0.1].
+    #[arg(long, value_name = "M", requires = "icp")]
+    pub icp_max_distance: Option<f64>,
+    /// ICP: maximum number of iterations [default: 50].
+    #[arg(long, value_name = "N", requires = "icp")]
+    pub icp_iterations: Option<usize>,
+    /// Cap on distances, m.
+    #[arg(long, default_value_t = 0.5, value_name = "M")]
+    pub max_distance: f64,
+    /// Distances beyond the cap: `drop` them (the paper) or `clamp` them (CloudCompare).
+    #[arg(long, value_enum, default_value_t = CapArg::Drop)]
+    pub cap: CapArg,
+    /// Threshold of precision, recall and F-score, m.
+    #[arg(long, default_value_t = 0.05, value_name = "M")]
+    pub tau: f64,
+    /// Write the report as JSON (schema in docs/evaluation.md).
+    #[arg(long, value_name = "FILE", conflicts_with = "sweep")]
+    pub json: Option<PathBuf>,
+    /// Write the estimated points coloured by their distance (PLY).
+    #[arg(long, value_name = "FILE.ply", conflicts_with = "sweep")]
+    pub error_cloud: Option<PathBuf>,
+    /// Write the final gt_from_est transform (JSON: 4×4 matrix, scale, quaternion,
+    /// translation).
+    #[arg(long, value_name = "FILE", conflicts_with = "sweep")]
+    pub save_transform: Option<PathBuf>,
+    /// `--sweep` and its options (boxed: keeps `Command` small).
+    #[command(flatten)]
+    pub sweep_args: Box<EvaluateSweepArgs>,
+}
+
+/// The `--sweep` options of `pvfusion evaluate`.
+#[derive(Debug, Args)]
+pub struct EvaluateSweepArgs {
+    /// Sweep: remesh this volume (volume.safetensors) at each of --bounds and evaluate each.
+    #[arg(long, value_name = "VOLUME", requires_all = ["bounds", "out"])]
+    pub sweep: Option<PathBuf>,
+    /// Sweep: the bounds, comma-separated (`inf` keeps everything observed).
+    #[arg(long, value_name = "B,...", value_delimiter = ',', requires = "sweep")]
+    pub bounds: Vec<String>,
+    /// Sweep: the bounded quantity, `uncertainty` (the paper's 1/W) or `std` (the
+    /// scale-free SDF standard deviation, voxels).
+    #[arg(long, value_enum, default_value_t = BoundKindArg::Uncertainty)]
+    pub bound_kind: BoundKindArg,
+    /// Sweep: a baseline mesh (e.g. the raw, unweighted fusion) evaluated and marked.
+    #[arg(long, value_name = "MESH", requires = "sweep")]
+    pub baseline: Option<PathBuf>,
+    /// Sweep: DROID-SLAM's filtered mesh, evaluated and marked.
+    #[arg(long, value_name = "MESH", requires = "sweep")]
+    pub droid_filter: Option<PathBuf>,
+    /// Sweep: output folder for sweep.csv, sweep.json and the SVG plots (created if
+    /// missing).
+    #[arg(long, short = 'o', value_name = "DIR", requires = "sweep")]
+    pub out: Option<PathBuf>,
+}
+
+/// `--align` of `pvfusion evaluate`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum AlignArg {
+    /// The estimate is already in the ground-truth frame.
+    None,
+    /// Sim(3) Umeyama on keyframe positions (--trajectory, --dataset).
+    Trajectory,
+}
+
+/// `--cap` of `pvfusion evaluate`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum CapArg {
+    /// Leave distances beyond the cap out of RMSE, mean and median (the paper).
+    Drop,
+    /// Replace them by the cap (CloudCompare).
+    Clamp,
+}
+
+/// `--bound-kind` of `pvfusion evaluate --sweep`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BoundKindArg {
+    /// The paper's bound on 1/W.
+    Uncertainty,
+    /// The fused SDF's standard deviation, voxels (scale-free).
+    Std,
 }
 
 /// `pvfusion synth`.

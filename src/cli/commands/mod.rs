@@ -2,6 +2,7 @@
 //! One file per subcommand.
 
 mod check;
+mod evaluate;
 
 use std::process::ExitCode;
 
@@ -16,7 +17,7 @@ pub fn run(cli: &Cli) -> Result<ExitCode> {
     match &cli.command {
         Command::Reconstruct(_) => not_implemented("reconstruct"),
         Command::Remesh(_) => not_implemented("remesh"),
-        Command::Evaluate(_) => not_implemented("evaluate"),
+        Command::Evaluate(a) => evaluate::run(a, quiet),
         Command::Synth(_) => not_implemented("synth"),
         Command::Check(a) => check::run(a, quiet),
     }

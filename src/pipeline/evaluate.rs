@@ -1,0 +1,897 @@
+//! `pvfusion evaluate`: everything but the command line. Loads the estimate (PLY or OBJ)
+//! and the ground truth (PLY), computes the alignment of the estimate into the
+//! ground-truth frame (identity, or Sim(3) Umeyama on keyframe camera centres matched to a
+//! EuRoC dataset's ground truth), runs [`crate::eval::evaluate_detailed`] and writes the
+//! outputs (JSON report, error cloud, transform) atomically.
+//!
+//! Frames: the estimate is in its own world frame `est` (arbitrary scale for a monocular
+//! reconstruction); the ground truth in `gt` (metres; for EuRoC the Vicon/Leica world of
+//! `state_groundtruth_estimate0`). `gt_from_est` is the Sim(3) with
+//! `p_gt = s R p_est + t`. Every reported distance is in ground-truth metres.
+//!
+//! Definitions and the JSON schema: `docs/evaluation.md`.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use crate::eval::{
+    align_trajectories, error_cloud, evaluate_detailed, Alignment, ErrorCloudOptions, EvalError,
+    EvalOptions, EvalReport, Evaluation, IcpOptions, MetricOptions, TrajectoryReport,
+    TransformReport,
+};
+use crate::geom::{Se3, Sim3};
+use crate::io::euroc::{EurocDataset, EurocError, StampMatch};
+use crate::io::ply::{PlyError, PlyFormat};
+use crate::io::trajectory::TrajectoryError;
+use crate::mesh::TriMesh;
+
+/// Largest accepted `|t_keyframe − t_gt|` when looking up the ground-truth pose of a
+/// keyframe: 2.5 ms, half the period of EuRoC's 200 Hz ground truth.
+pub const GT_STAMP_TOLERANCE_NS: u64 = 2_500_000;
+
+/// Schema identifier of the `--save-transform` file.
+pub const TRANSFORM_SCHEMA: &str = "pvfusion-transform/1";
+
+/// Errors of `pvfusion evaluate`. Every variant names the file (and the field or option)
+/// at fault.
+#[derive(Debug, thiserror::Error)]
+pub enum EvaluateError {
+    /// A PLY input is malformed.
+    #[error(transparent)]
+    Ply(#[from] PlyError),
+    /// An OBJ input is malformed.
+    #[error("{}: cannot read OBJ file: {msg}", path.display())]
+    Obj {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        msg: String,
+    },
+    /// An input is neither PLY nor OBJ.
+    #[error(
+        "{}: unknown mesh format (expected a .ply or .obj file, or a file starting with `ply`)",
+        path.display()
+    )]
+    UnknownFormat {
+        /// The file.
+        path: PathBuf,
+    },
+    /// An input has no vertex.
+    #[error("{}: {what} has no vertex", path.display())]
+    EmptyInput {
+        /// The file.
+        path: PathBuf,
+        /// Which input (`estimate`, `ground truth`, …).
+        what: &'static str,
+    },
+    /// The trajectory file is malformed.
+    #[error(transparent)]
+    Trajectory(#[from] TrajectoryError),
+    /// The dataset folder is malformed.
+    #[error(transparent)]
+    Euroc(#[from] EurocError),
+    /// The dataset has no ground-truth trajectory.
+    #[error("{}: missing ground-truth trajectory (needed to align the estimate)", path.display())]
+    NoGroundTruth {
+        /// The ground-truth CSV that was looked for.
+        path: PathBuf,
+    },
+    /// Too few keyframes have a ground-truth pose.
+    #[error(
+        "{}: timestamps: only {matched} of {keyframes} keyframes have a ground-truth pose in {} \
+         within {tolerance_ms} ms; need at least 3",
+        trajectory.display(),
+        groundtruth.display()
+    )]
+    TooFewMatches {
+        /// The trajectory file.
+        trajectory: PathBuf,
+        /// The ground-truth CSV.
+        groundtruth: PathBuf,
+        /// Keyframes with a ground-truth pose.
+        matched: usize,
+        /// Keyframes in the trajectory.
+        keyframes: usize,
+        /// The tolerance, ms.
+        tolerance_ms: f64,
+    },
+    /// The Umeyama fit failed (e.g. collinear camera centres).
+    #[error("{}: alignment to the ground truth: {source}", trajectory.display())]
+    Align {
+        /// The trajectory file.
+        trajectory: PathBuf,
+        /// The evaluation error.
+        source: EvalError,
+    },
+    /// The evaluation itself failed.
+    #[error("evaluating {} against {}: {source}", est.display(), gt.display())]
+    Eval {
+        /// The estimate file.
+        est: PathBuf,
+        /// The ground-truth file.
+        gt: PathBuf,
+        /// The evaluation error.
+        source: EvalError,
+    },
+    /// An output cannot be written where asked.
+    #[error("{}: {option}: {msg}", path.display())]
+    Output {
+        /// The output file.
+        path: PathBuf,
+        /// The option that named it.
+        option: &'static str,
+        /// What is wrong.
+        msg: String,
+    },
+    /// Invalid parameters.
+    #[error("{0}")]
+    Invalid(String),
+    /// Writing an output failed.
+    #[error(transparent)]
+    Write(#[from] crate::Error),
+}
+
+/// How the estimate is brought into the ground-truth frame before sampling.
+#[derive(Clone, Debug, PartialEq)]
+pub enum AlignSpec {
+    /// The estimate is already in the ground-truth frame (`gt_from_est = I`).
+    None,
+    /// Sim(3) Umeyama on the camera centres of a TUM trajectory (keyframes, `est` frame)
+    /// matched to the ground-truth `world_from_cam0` of a EuRoC dataset.
+    Trajectory {
+        /// TUM trajectory of the estimate (`world_from_cam`, `est` frame).
+        trajectory: PathBuf,
+        /// EuRoC dataset folder (ground-truth CSV and cam0 `T_BS`).
+        dataset: PathBuf,
+    },
+}
+
+/// Evaluation parameters (already validated by the caller's argument parsing; the
+/// library re-checks ranges and reports [`EvalError::InvalidOption`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvaluateParams {
+    /// Mesh sampling density, points per m² of the ground-truth frame.
+    pub density_per_m2: f64,
+    /// Sampling seed (ground truth: `seed + 1`).
+    pub seed: u64,
+    /// The alignment.
+    pub align: AlignSpec,
+    /// Point-to-plane ICP after the alignment.
+    pub icp: Option<IcpOptions>,
+    /// Metric parameters (cap, its convention, τ).
+    pub metrics: MetricOptions,
+}
+
+impl Default for EvaluateParams {
+    fn default() -> Self {
+        EvaluateParams {
+            density_per_m2: 1e4,
+            seed: 0,
+            align: AlignSpec::None,
+            icp: None,
+            metrics: MetricOptions::default(),
+        }
+    }
+}
+
+/// Files to write after a successful evaluation (all written atomically).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct EvaluateOutputs {
+    /// The [`EvalReport`] as JSON (`--json`).
+    pub json: Option<PathBuf>,
+    /// The coloured error cloud as binary PLY (`--error-cloud`).
+    pub error_cloud: Option<PathBuf>,
+    /// The final `gt_from_est` as JSON (`--save-transform`).
+    pub transform: Option<PathBuf>,
+}
+
+// ---------------------------------------------------------------------------------------
+// Reading
+// ---------------------------------------------------------------------------------------
+
+/// Reads a mesh or point cloud: PLY by [`crate::io::ply::read_ply`], OBJ (`.obj`) by
+/// `tobj` (triangulated; faces of several objects are merged). Other extensions are read
+/// as PLY when the file starts with `ply`. An OBJ without faces is read as a cloud of its
+/// `v` lines (with `v x y z r g b` colours). Positions stay in the file's frame and units.
+pub fn read_mesh(path: &Path) -> Result<TriMesh, EvaluateError> {
+    let ext = path
+        .extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase());
+    match ext.as_deref() {
+        Some("ply") => Ok(crate::io::ply::read_ply(path)?),
+        Some("obj") => read_obj(path),
+        _ => {
+            let bytes = std::fs::read(path).map_err(|source| PlyError::Io {
+                path: path.to_path_buf(),
+                source,
+            })?;
+            if bytes.starts_with(b"ply") {
+                Ok(crate::io::ply::parse_ply(&bytes, path)?)
+            } else {
+                Err(EvaluateError::UnknownFormat {
+                    path: path.to_path_buf(),
+                })
+            }
+        }
+    }
+}
+
+fn obj_error(path: &Path, msg: impl Into<String>) -> EvaluateError {
+    EvaluateError::Obj {
+        path: path.to_path_buf(),
+        msg: msg.into(),
+    }
+}
+
+/// Colour component in `[0, 1]` (OBJ's convention) → u8.
+fn color_u8(c: f32) -> u8 {
+    (c.clamp(0.0, 1.0) * 255.0).round() as u8
+}
+
+/// Reads an OBJ file with `tobj` (no material files are opened).
+fn read_obj(path: &Path) -> Result<TriMesh, EvaluateError> {
+    let bytes = std::fs::read(path).map_err(|e| obj_error(path, e.to_string()))?;
+    // `..Default::default()` stays: tobj's optional features add fields.
+    #[allow(clippy::needless_update)]
+    let opts = tobj::LoadOptions {
+        single_index: true,
+        triangulate: true,
+        ignore_points: true,
+        ignore_lines: true,
+        ..Default::default()
+    };
+    let (models, _materials) = tobj::load_obj_buf(&mut bytes.as_slice(), &opts, |_| {
+        Err(tobj::LoadError::OpenFileFailed)
+    })
+    .map_err(|e| {
+        // tobj's messages carry no line: look for the first bad `v` line ourselves.
+        match read_obj_vertices(&bytes, path) {
+            Err(located) => located,
+            Ok(_) => obj_error(path, e.to_string()),
+        }
+    })?;
+    let mut mesh = TriMesh::default();
+    let mut colors: Vec<[u8; 3]> = Vec::new();
+    let mut all_colored = true;
+    for (mi, model) in models.iter().enumerate() {
+        let m = &model.mesh;
+        if m.positions.len() % 3 != 0 || m.indices.len() % 3 != 0 {
+            return Err(obj_error(
+                path,
+                format!(
+                    "object {mi} (`{}`): malformed positions or faces",
+                    model.name
+                ),
+            ));
+        }
+        let base = u32::try_from(mesh.positions.len())
+            .map_err(|_| obj_error(path, "more than 2³² vertices"))?;
+        let n = m.positions.len() / 3;
+        mesh.positions
+            .extend(m.positions.chunks_exact(3).map(|p| [p[0], p[1], p[2]]));
+        if m.vertex_color.len() == m.positions.len() {
+            colors.extend(
+                m.vertex_color
+                    .chunks_exact(3)
+                    .map(|c| [color_u8(c[0]), color_u8(c[1]), color_u8(c[2])]),
+            );
+        } else {
+            all_colored = false;
+        }
+        for (fi, f) in m.indices.chunks_exact(3).enumerate() {
+            if let Some(&v) = f.iter().find(|&&v| v as usize >= n) {
+                return Err(obj_error(
+                    path,
+                    format!(
+                        "object {mi} (`{}`) face {fi}: vertex {v} out of range ({n} vertices)",
+                        model.name
+                    ),
+                ));
+            }
+            let face = [f[0], f[1], f[2]].map(|v| base.checked_add(v));
+            match face {
+                [Some(a), Some(b), Some(c)] => mesh.faces.push([a, b, c]),
+                _ => return Err(obj_error(path, "more than 2³² vertices")),
+            }
+        }
+    }
+    if mesh.faces.is_empty() {
+        // tobj only exports vertices referenced by faces: read a cloud's `v` lines here.
+        return read_obj_vertices(&bytes, path);
+    }
+    if all_colored && colors.len() == mesh.positions.len() {
+        mesh.colors = Some(colors);
+    }
+    Ok(mesh)
+}
+
+/// The `v x y z [r g b]` lines of a face-less OBJ as a point cloud.
+fn read_obj_vertices(bytes: &[u8], path: &Path) -> Result<TriMesh, EvaluateError> {
+    let text = std::str::from_utf8(bytes).map_err(|e| {
+        let line = 1 + bytes
+            .get(..e.valid_up_to())
+            .map_or(0, |b| b.iter().filter(|&&c| c == b'\n').count());
+        obj_error(path, format!("line {line}: not valid text"))
+    })?;
+    let mut mesh = TriMesh::default();
+    let mut colors = Vec::new();
+    let mut all_colored = true;
+    for (i, line) in text.lines().enumerate() {
+        let mut tok = line.split_whitespace();
+        if tok.next() != Some("v") {
+            continue;
+        }
+        let vals: Vec<&str> = tok.collect();
+        let num = |k: usize| -> Result<f32, EvaluateError> {
+            let s = vals.get(k).copied().unwrap_or("");
+            s.parse::<f32>()
+                .ok()
+                .filter(|v| v.is_finite())
+                .ok_or_else(|| {
+                    obj_error(
+                        path,
+                        format!(
+                            "line {}: vertex coordinate {k}: invalid number `{s}`",
+                            i + 1
+                        ),
+                    )
+                })
+        };
+        mesh.positions.push([num(0)?, num(1)?, num(2)?]);
+        if vals.len() >= 6 {
+            colors.push([num(3)?, num(4)?, num(5)?].map(color_u8));
+        } else {
+            all_colored = false;
+        }
+    }
+    if all_colored && !colors.is_empty() {
+        mesh.colors = Some(colors);
+    }
+    Ok(mesh)
+}
+
+fn read_input(path: &Path, what: &'static str) -> Result<TriMesh, EvaluateError> {
+    let mesh = read_mesh(path)?;
+    if mesh.positions.is_empty() {
+        return Err(EvaluateError::EmptyInput {
+            path: path.to_path_buf(),
+            what,
+        });
+    }
+    Ok(mesh)
+}
+
+// ---------------------------------------------------------------------------------------
+// Alignment
+// ---------------------------------------------------------------------------------------
+
+/// Ground-truth camera poses at the keyframes' timestamps:
+/// `world_from_cam0(t) = world_from_body(t) · body_from_cam0` with the ground-truth sample
+/// chosen by `m` (see [`EurocDataset::world_from_cam_at`]). Keyframes without a match (or
+/// with a negative stamp) are left out; the output keeps the keyframes' order and stamps.
+pub fn groundtruth_camera_poses(
+    keyframes: &[(i64, Se3)],
+    dataset: &EurocDataset,
+    m: StampMatch,
+) -> Vec<(i64, Se3)> {
+    keyframes
+        .iter()
+        .filter_map(|(t, _)| {
+            let tu = u64::try_from(*t).ok()?;
+            dataset.world_from_cam_at(tu, m).map(|p| (*t, p))
+        })
+        .collect()
+}
+
+/// Sim(3) `gt_from_est` from a TUM trajectory of the estimate and a EuRoC dataset: each
+/// keyframe's camera centre is paired with the ground-truth cam0 centre at its timestamp
+/// (nearest ground-truth sample within [`GT_STAMP_TOLERANCE_NS`]), then Umeyama.
+pub fn align_to_dataset(trajectory: &Path, dataset: &Path) -> Result<Alignment, EvaluateError> {
+    let keyframes = crate::io::trajectory::read_tum(trajectory)?;
+    let data = EurocDataset::open(dataset)?;
+    let gt_csv = data
+        .mav0_dir()
+        .join("state_groundtruth_estimate0")
+        .join("data.csv");
+    if data.groundtruth().is_none() {
+        return Err(EvaluateError::NoGroundTruth { path: gt_csv });
+    }
+    let gt = groundtruth_camera_poses(
+        &keyframes,
+        &data,
+        StampMatch::Nearest {
+            tolerance_ns: GT_STAMP_TOLERANCE_NS,
+        },
+    );
+    if gt.len() < 3 {
+        return Err(EvaluateError::TooFewMatches {
+            trajectory: trajectory.to_path_buf(),
+            groundtruth: gt_csv,
+            matched: gt.len(),
+            keyframes: keyframes.len(),
+            tolerance_ms: GT_STAMP_TOLERANCE_NS as f64 * 1e-6,
+        });
+    }
+    // `gt` carries the keyframes' own stamps, so the pairs match exactly (tolerance 0).
+    align_trajectories(&keyframes, &gt, 0).map_err(|source| EvaluateError::Align {
+        trajectory: trajectory.to_path_buf(),
+        source,
+    })
+}
+
+/// The initial `gt_from_est` and, for a trajectory alignment, its report.
+pub fn initial_alignment(
+    spec: &AlignSpec,
+) -> Result<(Sim3, Option<TrajectoryReport>), EvaluateError> {
+    match spec {
+        AlignSpec::None => Ok((Sim3::identity(), None)),
+        AlignSpec::Trajectory {
+            trajectory,
+            dataset,
+        } => {
+            let a = align_to_dataset(trajectory, dataset)?;
+            Ok((a.gt_from_est, Some(TrajectoryReport::from(&a))))
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Evaluation
+// ---------------------------------------------------------------------------------------
+
+/// Evaluation options for a given initial alignment.
+pub fn eval_options(params: &EvaluateParams, gt_from_est: Sim3) -> EvalOptions {
+    EvalOptions {
+        density_per_m2: params.density_per_m2,
+        seed: params.seed,
+        gt_from_est,
+        icp: params.icp,
+        metrics: params.metrics,
+    }
+}
+
+/// Evaluates an estimate already in memory (`est_path` and `gt_path` only name the inputs
+/// in errors); `trajectory` is copied into the report.
+pub fn evaluate_mesh(
+    est: &TriMesh,
+    est_path: &Path,
+    gt: &TriMesh,
+    gt_path: &Path,
+    opts: &EvalOptions,
+    trajectory: Option<TrajectoryReport>,
+) -> Result<Evaluation, EvaluateError> {
+    let mut e = evaluate_detailed(est, gt, opts).map_err(|source| EvaluateError::Eval {
+        est: est_path.to_path_buf(),
+        gt: gt_path.to_path_buf(),
+        source,
+    })?;
+    e.report.trajectory = trajectory;
+    Ok(e)
+}
+
+/// Reads both inputs, aligns and evaluates. Nothing is written.
+pub fn evaluate_files(
+    input: &Path,
+    gt: &Path,
+    params: &EvaluateParams,
+) -> Result<Evaluation, EvaluateError> {
+    let gt_mesh = read_input(gt, "ground truth")?;
+    let est = read_input(input, "estimate")?;
+    let (g, traj) = initial_alignment(&params.align)?;
+    evaluate_mesh(&est, input, &gt_mesh, gt, &eval_options(params, g), traj)
+}
+
+// ---------------------------------------------------------------------------------------
+// Output
+// ---------------------------------------------------------------------------------------
+
+/// Fails early (before any computation) when an output's folder does not exist or the
+/// output is an existing folder. `outputs` are `(option name, path)`.
+pub fn check_output_paths(outputs: &[(&'static str, &Path)]) -> Result<(), EvaluateError> {
+    for (option, path) in outputs {
+        let bad = |msg: &str| EvaluateError::Output {
+            path: path.to_path_buf(),
+            option,
+            msg: msg.into(),
+        };
+        if path.is_dir() {
+            return Err(bad("is a folder, expected a file name"));
+        }
+        match path.parent() {
+            Some(dir) if !dir.as_os_str().is_empty() && !dir.is_dir() => {
+                return Err(bad("the folder does not exist"));
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+/// The error cloud of an evaluation: estimated points (ground-truth frame, after ICP)
+/// coloured by accuracy distance, ramp up to 5 cm, grey up to the cap (see
+/// [`crate::eval::error_cloud`]).
+pub fn error_cloud_of(e: &Evaluation) -> Result<TriMesh, EvalError> {
+    let m = &e.report.metrics_options;
+    error_cloud(
+        &e.est_points,
+        &e.accuracy_distances,
+        &ErrorCloudOptions {
+            max_distance: m.max_distance,
+            cap: m.cap,
+            ..Default::default()
+        },
+    )
+}
+
+/// The `--save-transform` document: `{"schema": "pvfusion-transform/1", "from": "est",
+/// "to": "gt", scale, rotation_xyzw, translation, matrix}` with `p_gt = scale · R p_est + t`.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TransformFile {
+    /// `"pvfusion-transform/1"`.
+    pub schema: String,
+    /// Source frame, `"est"`.
+    pub from: String,
+    /// Target frame, `"gt"`.
+    pub to: String,
+    /// The transform.
+    #[serde(flatten)]
+    pub transform: TransformReport,
+}
+
+impl TransformFile {
+    /// The document of the final `gt_from_est` of a report.
+    pub fn of(report: &EvalReport) -> TransformFile {
+        TransformFile {
+            schema: TRANSFORM_SCHEMA.into(),
+            from: "est".into(),
+            to: "gt".into(),
+            transform: report.gt_from_est.clone(),
+        }
+    }
+}
+
+fn json_text<T: serde::Serialize>(v: &T) -> Result<String, EvaluateError> {
+    serde_json::to_string_pretty(v)
+        .map(|mut s| {
+            s.push('\n');
+            s
+        })
+        .map_err(|e| EvaluateError::Invalid(format!("cannot serialise the report: {e}")))
+}
+
+/// Writes the requested outputs. Every document is built in memory first, then each file
+/// is written atomically, so a failure before the writes leaves nothing behind.
+pub fn write_outputs(e: &Evaluation, out: &EvaluateOutputs) -> Result<(), EvaluateError> {
+    let json = out
+        .json
+        .as_ref()
+        .map(|_| json_text(&e.report))
+        .transpose()?;
+    let transform = out
+        .transform
+        .as_ref()
+        .map(|_| json_text(&TransformFile::of(&e.report)))
+        .transpose()?;
+    let cloud = match &out.error_cloud {
+        Some(p) => Some(error_cloud_of(e).map_err(|source| EvaluateError::Output {
+            path: p.clone(),
+            option: "--error-cloud",
+            msg: source.to_string(),
+        })?),
+        None => None,
+    };
+    if let (Some(p), Some(c)) = (&out.error_cloud, &cloud) {
+        crate::io::ply::write_ply_file(p, c, PlyFormat::BinaryLittleEndian)?;
+    }
+    if let (Some(p), Some(t)) = (&out.transform, &transform) {
+        crate::io::atomic::write_bytes_atomic(p, t.as_bytes())?;
+    }
+    if let (Some(p), Some(j)) = (&out.json, &json) {
+        crate::io::atomic::write_bytes_atomic(p, j.as_bytes())?;
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------
+// Text report
+// ---------------------------------------------------------------------------------------
+
+fn opt_m(v: Option<f64>) -> String {
+    v.map_or_else(|| "-".into(), |x| format!("{x:.6}"))
+}
+
+fn transform_lines(s: &mut String, name: &str, t: &TransformReport) {
+    let q = t.rotation_xyzw;
+    let angle_deg = 2.0 * q[3].abs().min(1.0).acos().to_degrees();
+    let _ = writeln!(
+        s,
+        "{name}: scale {:.6}, rotation {angle_deg:.4}° (qx qy qz qw {:.6} {:.6} {:.6} {:.6}), \
+         translation {:.6} {:.6} {:.6} m",
+        t.scale, q[0], q[1], q[2], q[3], t.translation[0], t.translation[1], t.translation[2]
+    );
+}
+
+/// The human-readable summary `pvfusion evaluate` prints (lengths in ground-truth metres).
+pub fn report_text(r: &EvalReport, est: &Path, gt: &Path) -> String {
+    let mut s = String::new();
+    let kind = |sampled: bool| if sampled { "mesh, sampled" } else { "cloud" };
+    let _ = writeln!(
+        s,
+        "estimate:      {} ({}, {} points)",
+        est.display(),
+        kind(r.est_sampled),
+        r.est_points
+    );
+    let _ = writeln!(
+        s,
+        "ground truth:  {} ({}, {} points)",
+        gt.display(),
+        kind(r.gt_sampled),
+        r.gt_points
+    );
+    if r.est_sampled || r.gt_sampled {
+        let _ = writeln!(
+            s,
+            "sampling:      {} points/m², seed {}",
+            r.density_per_m2, r.seed
+        );
+    }
+    match &r.trajectory {
+        Some(t) => {
+            let _ = writeln!(
+                s,
+                "alignment:     Sim(3) on {} keyframe positions, ATE {:.6} m before, {:.6} m after",
+                t.matched, t.rmse_before, t.rmse_after
+            );
+        }
+        None => {
+            let _ = writeln!(
+                s,
+                "alignment:     none (estimate in the ground-truth frame)"
+            );
+        }
+    }
+    if let Some(i) = &r.icp {
+        let _ = writeln!(
+            s,
+            "ICP:           {} iterations, {}, inlier RMSE {:.6} m, fitness {:.4} \
+             ({} inliers, max distance {} m, {} normals)",
+            i.iterations,
+            if i.converged {
+                "converged"
+            } else {
+                "NOT converged"
+            },
+            i.inlier_rmse,
+            i.fitness,
+            i.inliers,
+            i.options.max_correspondence_distance,
+            i.normals
+        );
+    }
+    transform_lines(&mut s, "gt_from_est", &r.gt_from_est);
+    for row in r.gt_from_est.matrix {
+        let _ = writeln!(
+            s,
+            "               [{:>12.6} {:>12.6} {:>12.6} {:>12.6}]",
+            row[0], row[1], row[2], row[3]
+        );
+    }
+    let m = &r.metrics_options;
+    let cap = match m.cap {
+        crate::eval::Cap::Drop => "dropped",
+        crate::eval::Cap::Clamp => "clamped",
+    };
+    let _ = writeln!(s);
+    let _ = writeln!(
+        s,
+        "{:<26} {:>14} {:>14}",
+        "(m, ground-truth frame)", "accuracy", "completeness"
+    );
+    let (a, c) = (&r.accuracy, &r.completeness);
+    let mut row = |name: String, x: String, y: String| {
+        let _ = writeln!(s, "{name:<26} {x:>14} {y:>14}");
+    };
+    row("RMSE".into(), opt_m(a.rmse), opt_m(c.rmse));
+    row("mean".into(), opt_m(a.mean), opt_m(c.mean));
+    row("median".into(), opt_m(a.median), opt_m(c.median));
+    row(
+        format!("beyond {} m ({cap})", m.max_distance),
+        format!("{:.2}%", 100.0 * a.fraction_beyond),
+        format!("{:.2}%", 100.0 * c.fraction_beyond),
+    );
+    row("points".into(), a.points.to_string(), c.points.to_string());
+    row(
+        format!("within τ = {} m", m.tau),
+        format!("{:.4}", r.precision),
+        format!("{:.4}", r.recall),
+    );
+    let _ = writeln!(
+        s,
+        "precision {:.4}, recall {:.4}, F-score {:.4} at τ = {} m",
+        r.precision, r.recall, r.fscore, m.tau
+    );
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::io::euroc::{sensor_yaml_text, write_cam_csv, write_groundtruth_csv, CameraCalib};
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    fn write(path: &Path, text: &str) {
+        std::fs::write(path, text).unwrap();
+    }
+
+    #[test]
+    fn obj_mesh_and_cloud_are_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.obj");
+        // Two objects with their own vertex lists, a quad (triangulated) and a triangle.
+        write(
+            &p,
+            "o a\nv 0 0 0 1 0 0\nv 1 0 0 1 0 0\nv 1 1 0 1 0 0\nv 0 1 0 1 0 0\nf 1 2 3 4\n\
+             o b\nv 0 0 1 0 1 0\nv 1 0 1 0 1 0\nv 0 1 1 0 1 0\nf 5 6 7\n",
+        );
+        let m = read_mesh(&p).unwrap();
+        assert_eq!(m.faces.len(), 3);
+        assert_eq!(m.positions.len(), 7);
+        for f in &m.faces {
+            for &v in f {
+                assert!((v as usize) < m.positions.len());
+            }
+        }
+        let colors = m.colors.as_ref().unwrap();
+        // The last triangle is object b's, at z = 1 and green.
+        let last = m.faces[2];
+        for v in last {
+            assert_eq!(m.positions[v as usize][2], 1.0);
+            assert_eq!(colors[v as usize], [0, 255, 0]);
+        }
+        // Face-less OBJ: the `v` lines as a cloud.
+        let c = dir.path().join("c.obj");
+        write(&c, "# cloud\nv 1 2 3\nv 4 5 6\n");
+        let m = read_mesh(&c).unwrap();
+        assert_eq!(m.positions, vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]);
+        assert!(m.faces.is_empty() && m.colors.is_none());
+        // Garbage and out-of-range faces are errors naming the file.
+        let g = dir.path().join("g.obj");
+        write(&g, "v 1 2 3\nf 1 2 9\n");
+        let e = read_mesh(&g).unwrap_err().to_string();
+        assert!(e.contains("g.obj"), "{e}");
+        write(&c, "v 1 x 3\n");
+        let e = read_mesh(&c).unwrap_err().to_string();
+        assert!(e.contains("c.obj") && e.contains("line 1"), "{e}");
+        let u = dir.path().join("u.xyz");
+        write(&u, "1 2 3\n");
+        assert!(matches!(
+            read_mesh(&u),
+            Err(EvaluateError::UnknownFormat { .. })
+        ));
+    }
+
+    /// A EuRoC-style folder whose ground-truth body trajectory is a helix at 200 Hz.
+    fn dataset(dir: &Path, body_from_cam: Se3) -> Vec<(u64, Se3)> {
+        let cam = dir.join("mav0/cam0");
+        std::fs::create_dir_all(&cam).unwrap();
+        let calib = CameraCalib {
+            body_from_cam,
+            camera: crate::geom::camera::PinholeRadTan::euroc_cam0(),
+            rate_hz: Some(20.0),
+        };
+        write(&cam.join("sensor.yaml"), &sensor_yaml_text(&calib));
+        write_cam_csv(&cam.join("data.csv"), &[(1_000, "1000.png".into())]).unwrap();
+        let gt_dir = dir.join("mav0/state_groundtruth_estimate0");
+        std::fs::create_dir_all(&gt_dir).unwrap();
+        let rows: Vec<(u64, Se3)> = (0..400u64)
+            .map(|i| {
+                let a = i as f64 * 0.01;
+                (
+                    1_000_000_000 + i * 5_000_000,
+                    Se3::new(
+                        UnitQuaternion::from_scaled_axis(Vector3::new(0.1 * a, 0.0, a)),
+                        Vector3::new(a.cos(), a.sin(), 0.2 * a),
+                    ),
+                )
+            })
+            .collect();
+        write_groundtruth_csv(&gt_dir.join("data.csv"), &rows).unwrap();
+        rows
+    }
+
+    #[test]
+    fn trajectory_alignment_recovers_the_sim3_through_t_bs() {
+        let dir = tempfile::tempdir().unwrap();
+        let body_from_cam = Se3::new(
+            UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.3, 1.5)),
+            Vector3::new(0.05, -0.02, 0.01),
+        );
+        let rows = dataset(dir.path(), body_from_cam);
+        let known = Sim3 {
+            scale: 0.4,
+            rotation: UnitQuaternion::from_scaled_axis(Vector3::new(0.5, -0.2, 0.9)),
+            translation: Vector3::new(1.0, 2.0, -0.5),
+        };
+        let est_from_gt = known.inverse();
+        // Keyframes every 10th GT sample, shifted by 1 ms (within the 2.5 ms tolerance).
+        let kf: Vec<(i64, Se3)> = rows
+            .iter()
+            .step_by(10)
+            .map(|(t, wb)| {
+                let world_from_cam = wb.compose(&body_from_cam);
+                (
+                    *t as i64 + 1_000_000,
+                    est_from_gt.transform_pose(&world_from_cam),
+                )
+            })
+            .collect();
+        let traj = dir.path().join("trajectory.txt");
+        crate::io::trajectory::write_tum_ns_file(&traj, &kf).unwrap();
+        let a = align_to_dataset(&traj, dir.path()).unwrap();
+        assert_eq!(a.matched, kf.len());
+        assert!((a.gt_from_est.scale - known.scale).abs() < 1e-9);
+        assert!(a.gt_from_est.rotation.angle_to(&known.rotation) < 1e-9);
+        assert!((a.gt_from_est.translation - known.translation).norm() < 1e-9);
+        assert!(a.rmse_after < 1e-9 && a.rmse_before > 0.1);
+
+        // Stamps after the end of the ground truth: no keyframe matches, the error names
+        // the trajectory.
+        let off: Vec<(i64, Se3)> = kf.iter().map(|(t, p)| (t + 10_000_000_000, *p)).collect();
+        crate::io::trajectory::write_tum_ns_file(&traj, &off).unwrap();
+        let e = align_to_dataset(&traj, dir.path()).unwrap_err();
+        assert!(
+            matches!(e, EvaluateError::TooFewMatches { matched: 0, .. }),
+            "{e}"
+        );
+        assert!(e.to_string().contains("trajectory.txt"));
+    }
+
+    #[test]
+    fn report_text_and_outputs() {
+        let plane = |z: f32| TriMesh {
+            positions: vec![[0.0, 0.0, z], [1.0, 0.0, z], [1.0, 1.0, z], [0.0, 1.0, z]],
+            faces: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        };
+        let params = EvaluateParams {
+            density_per_m2: 2000.0,
+            ..Default::default()
+        };
+        let e = evaluate_mesh(
+            &plane(0.02),
+            Path::new("e.ply"),
+            &plane(0.0),
+            Path::new("g.ply"),
+            &eval_options(&params, Sim3::identity()),
+            None,
+        )
+        .unwrap();
+        let text = report_text(&e.report, Path::new("e.ply"), Path::new("g.ply"));
+        assert!(text.contains("RMSE") && text.contains("F-score") && text.contains("e.ply"));
+        let dir = tempfile::tempdir().unwrap();
+        let out = EvaluateOutputs {
+            json: Some(dir.path().join("r.json")),
+            error_cloud: Some(dir.path().join("c.ply")),
+            transform: Some(dir.path().join("t.json")),
+        };
+        write_outputs(&e, &out).unwrap();
+        let back: EvalReport =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join("r.json")).unwrap())
+                .unwrap();
+        assert_eq!(back.est_points, e.report.est_points);
+        let t: TransformFile =
+            serde_json::from_str(&std::fs::read_to_string(dir.path().join("t.json")).unwrap())
+                .unwrap();
+        assert_eq!(t.transform.scale, 1.0);
+        let cloud = crate::io::ply::read_ply(&dir.path().join("c.ply")).unwrap();
+        assert_eq!(cloud.len(), e.est_points.len());
+        assert!(cloud.colors.is_some());
+        // Missing output folder: refused before anything is computed.
+        let bad = dir.path().join("nope").join("r.json");
+        let err = check_output_paths(&[("--json", &bad)])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("--json") && err.contains("nope"), "{err}");
+    }
+}

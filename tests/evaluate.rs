@@ -1,0 +1,585 @@
+//! `pvfusion evaluate` through the binary, on tiny meshes, clouds and EuRoC-style folders
+//! written by the test.
+
+use std::path::Path;
+
+use nalgebra::{UnitQuaternion, Vector3};
+use pvfusion::geom::camera::PinholeRadTan;
+use pvfusion::geom::{Se3, Sim3};
+use pvfusion::io::euroc::{sensor_yaml_text, write_cam_csv, write_groundtruth_csv, CameraCalib};
+use pvfusion::io::ply::{read_ply, write_ply_file, PlyFormat};
+use pvfusion::mesh::TriMesh;
+
+use crate::util::{pvfusion, stderr, stdout};
+
+/// A square `[0, 1]²` at height `z` (two triangles).
+fn plane(z: f32) -> TriMesh {
+    TriMesh {
+        positions: vec![[0.0, 0.0, z], [1.0, 0.0, z], [1.0, 1.0, z], [0.0, 1.0, z]],
+        faces: vec![[0, 1, 2], [0, 2, 3]],
+        ..Default::default()
+    }
+}
+
+/// A regular grid cloud on `[0, 1]²` at `z = 0`, spacing `h`.
+fn grid_cloud(h: f32) -> TriMesh {
+    let n = (1.0 / h).round() as usize;
+    let mut positions = Vec::new();
+    for i in 0..=n {
+        for j in 0..=n {
+            positions.push([i as f32 * h, j as f32 * h, 0.0]);
+        }
+    }
+    TriMesh {
+        positions,
+        ..Default::default()
+    }
+}
+
+/// Points on the surface of the box `[0, 2] × [0, 1.5] × [0, 1]` on a 5 cm grid (metres).
+fn box_cloud() -> Vec<[f64; 3]> {
+    let size = [2.0f64, 1.5, 1.0];
+    let h = 0.05f64;
+    let mut pts = Vec::new();
+    for axis in 0..3 {
+        let (u, v) = ((axis + 1) % 3, (axis + 2) % 3);
+        let (nu, nv) = (
+            (size[u] / h).round() as usize,
+            (size[v] / h).round() as usize,
+        );
+        for side in [0.0, size[axis]] {
+            for i in 0..=nu {
+                for j in 0..=nv {
+                    let mut p = [0.0; 3];
+                    p[axis] = side;
+                    p[u] = i as f64 * h;
+                    p[v] = j as f64 * h;
+                    pts.push(p);
+                }
+            }
+        }
+    }
+    pts
+}
+
+fn cloud(points: &[[f64; 3]]) -> TriMesh {
+    TriMesh {
+        positions: points
+            .iter()
+            .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
+            .collect(),
+        ..Default::default()
+    }
+}
+
+fn write_mesh(path: &Path, m: &TriMesh) {
+    write_ply_file(path, m, PlyFormat::BinaryLittleEndian).unwrap();
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn f(v: &serde_json::Value, path: &[&str]) -> f64 {
+    let mut x = v;
+    for k in path {
+        x = &x[*k];
+    }
+    x.as_f64()
+        .unwrap_or_else(|| panic!("{path:?} is not a number: {x}"))
+}
+
+#[test]
+fn plane_offset_by_delta_scores_delta_with_align_none() {
+    let dir = tempfile::tempdir().unwrap();
+    let (est, gt) = (dir.path().join("est.ply"), dir.path().join("gt.ply"));
+    let delta = 0.02f32;
+    write_mesh(&est, &plane(delta));
+    // 5 mm grid: every estimated sample is within sqrt(δ² + (h/√2)²) ≈ 1.016 δ of it.
+    write_mesh(&gt, &grid_cloud(0.005));
+    let (report, cloud) = (dir.path().join("r.json"), dir.path().join("err.ply"));
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg(&est)
+        .arg("--gt")
+        .arg(&gt)
+        .args(["--align", "none", "--density", "2000", "--seed", "7"])
+        .arg("--json")
+        .arg(&report)
+        .arg("--error-cloud")
+        .arg(&cloud)
+        .output()
+        .unwrap();
+    let out = stdout(&o);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    for needle in [
+        "RMSE",
+        "median",
+        "F-score",
+        "alignment:     none",
+        "gt_from_est",
+    ] {
+        assert!(out.contains(needle), "missing {needle:?} in\n{out}");
+    }
+    let r = json(&report);
+    let d = delta as f64;
+    for key in ["rmse", "mean", "median"] {
+        let v = f(&r, &["accuracy", key]);
+        assert!(
+            v >= d - 1e-6 && v <= d * 1.02,
+            "accuracy {key} {v} vs δ = {d}"
+        );
+    }
+    assert_eq!(r["accuracy"]["beyond"], 0);
+    assert_eq!(r["precision"], 1.0);
+    assert_eq!(r["seed"], 7);
+    assert_eq!(r["est_sampled"], true);
+    assert_eq!(r["gt_sampled"], false);
+    // 1 m² at 2000 points/m².
+    let n = r["est_points"].as_u64().unwrap();
+    assert!((1999..=2001).contains(&n), "{n}");
+    // Every documented key is there.
+    for key in [
+        "schema",
+        "est_points",
+        "gt_points",
+        "est_sampled",
+        "gt_sampled",
+        "density_per_m2",
+        "seed",
+        "metrics_options",
+        "accuracy",
+        "completeness",
+        "precision",
+        "recall",
+        "fscore",
+        "trajectory",
+        "initial_gt_from_est",
+        "icp",
+        "gt_from_est",
+    ] {
+        assert!(r.get(key).is_some(), "missing key {key}");
+    }
+    assert_eq!(r["schema"], "pvfusion-eval/1");
+    assert!(r["trajectory"].is_null() && r["icp"].is_null());
+    for key in [
+        "points",
+        "used",
+        "beyond",
+        "fraction_beyond",
+        "rmse",
+        "mean",
+        "median",
+        "fraction_below_tau",
+    ] {
+        assert!(r["completeness"].get(key).is_some(), "missing {key}");
+    }
+    assert_eq!(r["gt_from_est"]["scale"], 1.0);
+    // The error cloud: one coloured point per estimated point, on the plane z = δ, all on
+    // the colour ramp (δ < 5 cm) and its `uncertainty` is the distance.
+    let c = read_ply(&cloud).unwrap();
+    assert_eq!(c.len() as u64, n);
+    let colors = c.colors.as_ref().expect("colours");
+    assert!(colors.iter().all(|c| *c != [128, 128, 128]));
+    assert!(c.positions.iter().all(|p| (p[2] - delta).abs() < 1e-6));
+    let u = c.uncertainty.as_ref().expect("distances");
+    assert!(u.iter().all(|&x| x >= delta - 1e-6 && x <= delta * 1.02));
+
+    // The same plane as OBJ gives the same numbers.
+    let obj = dir.path().join("est.obj");
+    pvfusion::io::obj::write_obj_file(&obj, &plane(delta)).unwrap();
+    let report2 = dir.path().join("r2.json");
+    let o = pvfusion()
+        .arg("-q")
+        .arg("evaluate")
+        .arg(&obj)
+        .arg("--gt")
+        .arg(&gt)
+        .args(["--align", "none", "--density", "2000", "--seed", "7"])
+        .arg("--json")
+        .arg(&report2)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(o.stdout.is_empty(), "-q prints nothing");
+    let r2 = json(&report2);
+    assert_eq!(r2["accuracy"], r["accuracy"]);
+    assert_eq!(r2["completeness"], r["completeness"]);
+}
+
+#[test]
+fn drop_and_clamp_differ_beyond_the_cap() {
+    // Estimate: a cloud of 4 points, 1 cm, 2 cm, 3 cm above the GT grid and one 1 m away.
+    let dir = tempfile::tempdir().unwrap();
+    let (est, gt) = (dir.path().join("est.ply"), dir.path().join("gt.ply"));
+    write_mesh(
+        &est,
+        &cloud(&[
+            [0.5, 0.5, 0.01],
+            [0.5, 0.5, 0.02],
+            [0.5, 0.5, 0.03],
+            [0.5, 0.5, 1.0],
+        ]),
+    );
+    write_mesh(&gt, &grid_cloud(0.1));
+    let run = |cap: &str| {
+        let p = dir.path().join(format!("{cap}.json"));
+        let o = pvfusion()
+            .arg("evaluate")
+            .arg(&est)
+            .arg("--gt")
+            .arg(&gt)
+            .args(["--align", "none", "--max-distance", "0.5", "--cap", cap])
+            .arg("--json")
+            .arg(&p)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        json(&p)
+    };
+    let (d, c) = (run("drop"), run("clamp"));
+    assert_eq!(d["accuracy"]["used"], 3);
+    assert_eq!(c["accuracy"]["used"], 4);
+    assert_eq!(d["accuracy"]["fraction_beyond"], 0.25);
+    assert_eq!(c["accuracy"]["fraction_beyond"], 0.25);
+    let dm = f(&d, &["accuracy", "mean"]);
+    let cm = f(&c, &["accuracy", "mean"]);
+    assert!((dm - 0.02).abs() < 1e-6, "{dm}");
+    assert!((cm - (0.01 + 0.02 + 0.03 + 0.5) / 4.0).abs() < 1e-6, "{cm}");
+}
+
+/// A EuRoC-style folder (cam0/sensor.yaml + data.csv, 200 Hz ground truth of a body on a
+/// helix) and its ground-truth rows (`world_from_body`). No image file is needed.
+fn euroc_folder(root: &Path, body_from_cam: Se3) -> Vec<(u64, Se3)> {
+    let cam = root.join("mav0/cam0");
+    std::fs::create_dir_all(&cam).unwrap();
+    let calib = CameraCalib {
+        body_from_cam,
+        camera: PinholeRadTan::euroc_cam0(),
+        rate_hz: Some(20.0),
+    };
+    std::fs::write(cam.join("sensor.yaml"), sensor_yaml_text(&calib)).unwrap();
+    let rows: Vec<(u64, Se3)> = (0..300u64)
+        .map(|i| {
+            let a = i as f64 * 0.01;
+            (
+                1_403_636_579_000_000_000 + i * 5_000_000,
+                Se3::new(
+                    UnitQuaternion::from_scaled_axis(Vector3::new(0.1 * a, -0.05, a)),
+                    Vector3::new(1.0 + 0.5 * a.cos(), 0.7 + 0.5 * a.sin(), 0.5 + 0.1 * a),
+                ),
+            )
+        })
+        .collect();
+    let images: Vec<(u64, String)> = rows
+        .iter()
+        .step_by(10)
+        .map(|(t, _)| (*t, format!("{t}.png")))
+        .collect();
+    write_cam_csv(&cam.join("data.csv"), &images).unwrap();
+    let gt_dir = root.join("mav0/state_groundtruth_estimate0");
+    std::fs::create_dir_all(&gt_dir).unwrap();
+    write_groundtruth_csv(&gt_dir.join("data.csv"), &rows).unwrap();
+    rows
+}
+
+/// The estimate's frame: `gt_from_est` with scale 0.25 (the estimate is 4× too large).
+fn known_gt_from_est() -> Sim3 {
+    Sim3 {
+        scale: 0.25,
+        rotation: UnitQuaternion::from_scaled_axis(Vector3::new(0.4, -0.3, 1.2)),
+        translation: Vector3::new(0.5, -1.0, 2.0),
+    }
+}
+
+/// Dataset, trajectory (keyframes 1 ms off the GT samples, in the estimate's frame), GT
+/// cloud and the same cloud in the estimate's frame.
+fn trajectory_scene(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let body_from_cam = Se3::new(
+        UnitQuaternion::from_scaled_axis(Vector3::new(-0.02, 0.01, 1.57)),
+        Vector3::new(-0.02, 0.06, 0.01),
+    );
+    let rows = euroc_folder(&dir.join("ds"), body_from_cam);
+    let est_from_gt = known_gt_from_est().inverse();
+    let kf: Vec<(i64, Se3)> = rows
+        .iter()
+        .step_by(10)
+        .map(|(t, wb)| {
+            (
+                *t as i64 + 1_000_000,
+                est_from_gt.transform_pose(&wb.compose(&body_from_cam)),
+            )
+        })
+        .collect();
+    let traj = dir.join("trajectory.txt");
+    pvfusion::io::trajectory::write_tum_ns_file(&traj, &kf).unwrap();
+    let gt_pts = box_cloud();
+    write_mesh(&dir.join("gt.ply"), &cloud(&gt_pts));
+    let est_pts: Vec<[f64; 3]> = gt_pts
+        .iter()
+        .map(|p| {
+            let q = est_from_gt.transform_point(&Vector3::new(p[0], p[1], p[2]));
+            [q[0], q[1], q[2]]
+        })
+        .collect();
+    let est = dir.join("est.ply");
+    write_mesh(&est, &cloud(&est_pts));
+    (est, traj)
+}
+
+#[test]
+fn trajectory_alignment_recovers_scale_and_scores_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    let (est, traj) = trajectory_scene(dir.path());
+    let (report, transform) = (dir.path().join("r.json"), dir.path().join("t.json"));
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg(&est)
+        .arg("--gt")
+        .arg(dir.path().join("gt.ply"))
+        .arg("--trajectory")
+        .arg(&traj)
+        .arg("--dataset")
+        .arg(dir.path().join("ds"))
+        .arg("--json")
+        .arg(&report)
+        .arg("--save-transform")
+        .arg(&transform)
+        .output()
+        .unwrap();
+    let out = stdout(&o);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(out.contains("Sim(3) on 30 keyframe positions"), "{out}");
+    let r = json(&report);
+    assert_eq!(r["trajectory"]["matched"], 30);
+    assert!(f(&r, &["trajectory", "rmse_after"]) < 1e-6);
+    let known = known_gt_from_est();
+    assert!((f(&r, &["gt_from_est", "scale"]) - known.scale).abs() < 1e-6);
+    assert_eq!(r["gt_from_est"], r["trajectory"]["gt_from_est"]);
+    // The cloud is the GT cloud in the estimate's frame: both ways ≈ 0 (f32 rounding).
+    for dir_key in ["accuracy", "completeness"] {
+        let v = f(&r, &[dir_key, "rmse"]);
+        assert!(v < 1e-5, "{dir_key} rmse {v}");
+        assert_eq!(r[dir_key]["beyond"], 0);
+    }
+    assert_eq!(r["fscore"], 1.0);
+    // The saved transform is the reported one, and maps estimate points onto the GT.
+    let t = json(&transform);
+    assert_eq!(t["schema"], "pvfusion-transform/1");
+    assert_eq!(t["scale"], r["gt_from_est"]["scale"]);
+    assert_eq!(t["matrix"], r["gt_from_est"]["matrix"]);
+    assert_eq!(t["rotation_xyzw"].as_array().unwrap().len(), 4);
+    let m = known.to_matrix();
+    for i in 0..4 {
+        for j in 0..4 {
+            let got = t["matrix"][i][j].as_f64().unwrap();
+            assert!((got - m[(i, j)]).abs() < 1e-6, "matrix[{i}][{j}] {got}");
+        }
+    }
+
+    // Without --align: an error telling what to give.
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg(&est)
+        .arg("--gt")
+        .arg(dir.path().join("gt.ply"))
+        .output()
+        .unwrap();
+    let e = one_line_error(&o);
+    assert!(
+        e.contains("--trajectory") && e.contains("--align none"),
+        "{e}"
+    );
+}
+
+#[test]
+fn icp_refines_a_small_offset() {
+    // GT box cloud; estimate: the same cloud moved by 3 cm and 2°, ICP brings it back.
+    let dir = tempfile::tempdir().unwrap();
+    let pts = box_cloud();
+    let gt = dir.path().join("gt.ply");
+    write_mesh(&gt, &cloud(&pts));
+    let off = Se3::new(
+        UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.01, 2f64.to_radians())),
+        Vector3::new(0.03, -0.01, 0.02),
+    );
+    let moved: Vec<[f64; 3]> = pts
+        .iter()
+        .map(|p| {
+            let q = off.transform_point(&Vector3::new(p[0], p[1], p[2]));
+            [q[0], q[1], q[2]]
+        })
+        .collect();
+    let est = dir.path().join("est.ply");
+    write_mesh(&est, &cloud(&moved));
+    let report = dir.path().join("r.json");
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg(&est)
+        .arg("--gt")
+        .arg(&gt)
+        .args(["--align", "none", "--icp", "--icp-max-distance", "0.1"])
+        .args(["--icp-iterations", "60"])
+        .arg("--json")
+        .arg(&report)
+        .output()
+        .unwrap();
+    let out = stdout(&o);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(out.contains("ICP:") && out.contains("converged"), "{out}");
+    let r = json(&report);
+    assert_eq!(r["icp"]["converged"], true);
+    assert_eq!(r["icp"]["options"]["max_iterations"], 60);
+    assert!(r["icp"]["iterations"].as_u64().unwrap() >= 1);
+    assert!(f(&r, &["accuracy", "rmse"]) < 1e-4, "{r}");
+}
+
+/// Asserts exit 2 with exactly one `error:` line and no panic; returns the line.
+fn one_line_error(o: &std::process::Output) -> String {
+    let e = stderr(o);
+    assert_eq!(o.status.code(), Some(2), "stderr: {e}");
+    assert!(!e.contains("panicked"), "{e}");
+    let lines: Vec<&str> = e.lines().collect();
+    assert_eq!(lines.len(), 1, "not one line: {e}");
+    assert!(lines[0].starts_with("error: "), "{e}");
+    lines[0].to_string()
+}
+
+#[test]
+fn bad_inputs_exit_2_with_one_line_and_write_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (est, traj) = trajectory_scene(dir.path());
+    let gt = dir.path().join("gt.ply");
+    let report = dir.path().join("r.json");
+    let cloud_out = dir.path().join("err.ply");
+    let run = |args: &[&std::ffi::OsStr]| {
+        let o = pvfusion()
+            .arg("evaluate")
+            .args(args)
+            .arg("--json")
+            .arg(&report)
+            .arg("--error-cloud")
+            .arg(&cloud_out)
+            .output()
+            .unwrap();
+        let line = one_line_error(&o);
+        assert!(!report.exists() && !cloud_out.exists(), "output written");
+        line
+    };
+    let os = |p: &Path| p.as_os_str().to_owned();
+    let s = |x: &str| std::ffi::OsString::from(x);
+
+    // Missing ground truth.
+    let missing = dir.path().join("missing_gt.ply");
+    let e = run(&[
+        &os(&est),
+        &s("--gt"),
+        &os(&missing),
+        &s("--align"),
+        &s("none"),
+    ]);
+    assert!(e.contains("missing_gt.ply"), "{e}");
+
+    // Garbage PLY estimate.
+    let garbage = dir.path().join("garbage.ply");
+    std::fs::write(
+        &garbage,
+        b"ply\nformat ascii 1.0\nelement vertex lots\nend_header\n",
+    )
+    .unwrap();
+    let e = run(&[
+        &os(&garbage),
+        &s("--gt"),
+        &os(&gt),
+        &s("--align"),
+        &s("none"),
+    ]);
+    assert!(e.contains("garbage.ply") && e.contains("line 3"), "{e}");
+
+    // A trajectory whose stamps match no ground-truth sample (1 s after its end).
+    let late = dir.path().join("late.txt");
+    let kf = pvfusion::io::trajectory::read_tum(&traj).unwrap();
+    let shifted: Vec<(i64, Se3)> = kf.iter().map(|(t, p)| (t + 10_000_000_000, *p)).collect();
+    pvfusion::io::trajectory::write_tum_ns_file(&late, &shifted).unwrap();
+    let ds = dir.path().join("ds");
+    let e = run(&[
+        &os(&est),
+        &s("--gt"),
+        &os(&gt),
+        &s("--trajectory"),
+        &os(&late),
+        &s("--dataset"),
+        &os(&ds),
+    ]);
+    assert!(
+        e.contains("late.txt") && e.contains("timestamps") && e.contains("0 of 30"),
+        "{e}"
+    );
+
+    // --align trajectory without --dataset.
+    let e = run(&[
+        &os(&est),
+        &s("--gt"),
+        &os(&gt),
+        &s("--align"),
+        &s("trajectory"),
+        &s("--trajectory"),
+        &os(&traj),
+    ]);
+    assert!(e.contains("--dataset"), "{e}");
+
+    // A dataset without ground truth.
+    let nogt = dir.path().join("nogt");
+    euroc_folder(&nogt, Se3::identity());
+    std::fs::remove_file(nogt.join("mav0/state_groundtruth_estimate0/data.csv")).unwrap();
+    let e = run(&[
+        &os(&est),
+        &s("--gt"),
+        &os(&gt),
+        &s("--trajectory"),
+        &os(&traj),
+        &s("--dataset"),
+        &os(&nogt),
+    ]);
+    assert!(e.contains("state_groundtruth_estimate0"), "{e}");
+
+    // Garbage trajectory line.
+    let bad_traj = dir.path().join("bad_traj.txt");
+    std::fs::write(&bad_traj, "1.0 0 0 0 0 0 0\n").unwrap();
+    let e = run(&[
+        &os(&est),
+        &s("--gt"),
+        &os(&gt),
+        &s("--trajectory"),
+        &os(&bad_traj),
+        &s("--dataset"),
+        &os(&ds),
+    ]);
+    assert!(e.contains("bad_traj.txt") && e.contains("line 1"), "{e}");
+
+    // Bad option values.
+    let e = run(&[
+        &os(&est),
+        &s("--gt"),
+        &os(&gt),
+        &s("--align"),
+        &s("none"),
+        &s("--tau"),
+        &s("0"),
+    ]);
+    assert!(e.contains("--tau"), "{e}");
+
+    // An output folder that does not exist: refused up front.
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg(&est)
+        .arg("--gt")
+        .arg(&gt)
+        .args(["--align", "none"])
+        .arg("--json")
+        .arg(dir.path().join("no/such/dir/r.json"))
+        .output()
+        .unwrap();
+    let e = one_line_error(&o);
+    assert!(e.contains("--json") && e.contains("no/such/dir"), "{e}");
+}
