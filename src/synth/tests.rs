@@ -184,15 +184,15 @@ fn repeating_pattern_outliers_are_one_period_shifts() {
                 (v as f64 - k.cy) / k.fy * z,
                 z,
             ));
-            if (xw.x - 3.0).abs() > 1e-3 {
-                continue; // The checker is the x = 3 wall.
+            if (xw.x - 2.98).abs() > 1e-3 {
+                continue; // The checker panel on the x+ wall, plane x = 2.98.
             }
             let o = (e * hw + p) * 2;
             let (tx, ty) = (ex.target[o] as f64, ex.target[o + 1] as f64);
             let dir =
                 wj.transform_vector(&Vector3::new((tx - k.cx) / k.fx, (ty - k.cy) / k.fy, 1.0));
             let hit = scene.cast(&wj.translation, &dir, 1e-9).unwrap();
-            let t = (3.0 - wj.translation.x) / dir.x;
+            let t = (2.98 - wj.translation.x) / dir.x;
             let q = wj.translation + dir * t;
             let _ = hit;
             let dy = (q.y - xw.y).abs();
@@ -568,5 +568,109 @@ fn files_on_disk_are_euroc_like_and_deterministic() {
         .unwrap();
     assert_eq!(n, s1.gt_points);
     let area = Scene::room().nominal_area();
-    assert!((n as f64 / area) > 9000.0 && (n as f64 / area) < 10100.0);
+    assert!((n as f64 / area) > 8500.0 && (n as f64 / area) < 10100.0);
+}
+
+#[test]
+#[ignore]
+fn zz_write() {
+    let p = std::path::PathBuf::from(std::env::var("SYNTH_OUT").unwrap());
+    let preset: Preset = std::env::var("SYNTH_PRESET").unwrap().parse().unwrap();
+    let t = std::time::Instant::now();
+    let s = generate(&SynthOptions::new(preset, 1), &p, &|_, _, _| {}).unwrap();
+    println!("{s:?} in {:?}", t.elapsed());
+}
+
+#[test]
+#[ignore]
+fn zz_diag() {
+    let sc = tiny();
+    let hw = sc.export.h * sc.export.w;
+    let mut hist = [0usize; 4];
+    let mut tex = [0.0f64; 4];
+    for (l, t) in sc.truth.labels.iter().zip(&sc.truth.texture) {
+        hist[*l as usize] += 1;
+        tex[*l as usize] += *t as f64;
+    }
+    println!(
+        "labels {hist:?} mean tex {:?}",
+        (0..4)
+            .map(|i| tex[i] / hist[i].max(1) as f64)
+            .collect::<Vec<_>>()
+    );
+    for lab in 0..3u8 {
+        let mut ts: Vec<f32> = sc
+            .truth
+            .texture
+            .iter()
+            .zip(&sc.truth.labels)
+            .filter(|(_, l)| **l == lab)
+            .map(|(t, _)| *t)
+            .collect();
+        ts.sort_by(f32::total_cmp);
+        println!(
+            "label {lab} t quantiles {:?}",
+            [0.05, 0.1, 0.25, 0.5, 0.75, 0.9]
+                .iter()
+                .map(|q| ts[(q * ts.len() as f64) as usize])
+                .collect::<Vec<_>>()
+        );
+    }
+    let mut vis = [0usize; 3];
+    for v in &sc.truth.visibility {
+        vis[*v as usize] += 1;
+    }
+    println!(
+        "E {} vis {vis:?} outliers {}",
+        sc.export.e,
+        sc.truth.outlier.iter().filter(|&&o| o == 1).count()
+    );
+    let mut per_label_out = [0usize; 4];
+    let mut per_label_n = [0usize; 4];
+    for e in 0..sc.export.e {
+        for p in 0..hw {
+            if sc.truth.visibility[e * hw + p] == 2 {
+                let l = sc.truth.labels[sc.export.ii[e] * hw + p] as usize;
+                per_label_n[l] += 1;
+                per_label_out[l] += sc.truth.outlier[e * hw + p] as usize;
+            }
+        }
+    }
+    println!("per label n {per_label_n:?} out {per_label_out:?}");
+    let st = Settings::from_options(&SynthOptions::new(Preset::Euroc, 0)).unwrap();
+    let tl = st.timeline();
+    let path = CameraPath::default();
+    let poses: Vec<Se3> = (0..st.keyframes)
+        .map(|k| path.world_from_cam(tl.tau(k)))
+        .collect();
+    let k = st.k_full().scaled(1.0 / 8.0);
+    for (mf, nms) in [(0.45, 2), (0.6, 2), (0.6, 1)] {
+        let mut ep = st.edge_params();
+        ep.max_flow = mf * 64.0;
+        ep.nms = nms;
+        let edges = path::select_edges(&Scene::room(), &k, st.coarse(), &poses, &ep);
+        println!(
+            "mf {mf} nms {nms}: {} edges, >100: {}",
+            edges.len(),
+            edges.iter().filter(|e| e.0.abs_diff(e.1) > 100).count()
+        );
+    }
+}
+#[test]
+#[ignore]
+fn zz_diag2() {
+    let st = Settings::from_options(&SynthOptions::new(Preset::Tiny, 0)).unwrap();
+    let tl = st.timeline();
+    let path = CameraPath::default();
+    let poses: Vec<Se3> = (0..st.keyframes)
+        .map(|k| path.world_from_cam(tl.tau(k)))
+        .collect();
+    let k = st.k_full().scaled(1.0 / 8.0);
+    for j in 4..8 {
+        println!(
+            "0->{j}: {:?}",
+            path::flow_distance(&Scene::room(), &k, st.coarse(), &poses, 0, j)
+        );
+    }
+    println!("{:?}", st.edge_params());
 }

@@ -258,6 +258,8 @@ pub struct Scene {
     /// The objects; object `k` uses material `6 + k`.
     pub objects: Vec<Shape>,
     /// Materials: 0 x−, 1 x+, 2 y−, 3 y+ walls, 4 floor, 5 ceiling, then one per object.
+    /// Textured: walls x±, y−, the floor and the four solid objects; textureless: the y+
+    /// wall (6 m × 2.8 m) and the ceiling; repeating: the two checkerboard panels.
     pub materials: Vec<Material>,
     /// Point light position (metres, world).
     pub light: Vector3<f64>,
@@ -273,31 +275,30 @@ impl Scene {
             texture: Texture::Noise {
                 seed,
                 base,
-                contrast: 0.42,
+                contrast: 0.45,
                 freq,
             },
         };
+        let checker = |u: Vector3<f64>, v: Vector3<f64>| Material {
+            texture: Texture::Checker { u, v, period: 0.2 },
+        };
         let materials = vec![
-            noise(11, 0.5, 2.5),
-            Material {
-                texture: Texture::Checker {
-                    u: Vector3::new(0.0, 1.0, 0.0),
-                    v: Vector3::new(0.0, 0.0, 1.0),
-                    period: 0.2,
-                },
-            },
-            noise(13, 0.55, 2.0),
+            noise(11, 0.5, 6.0),
+            noise(13, 0.5, 7.0),
+            noise(17, 0.55, 6.5),
             Material {
                 texture: Texture::Uniform(0.7),
             },
-            noise(17, 0.45, 3.0),
+            noise(19, 0.45, 8.0),
             Material {
                 texture: Texture::Uniform(0.8),
             },
-            noise(19, 0.5, 4.0),
-            noise(23, 0.5, 4.5),
-            noise(29, 0.5, 5.0),
-            noise(31, 0.5, 4.0),
+            noise(23, 0.5, 9.0),
+            noise(29, 0.5, 10.0),
+            noise(31, 0.5, 9.0),
+            noise(37, 0.5, 9.0),
+            checker(Vector3::y(), Vector3::z()),
+            checker(Vector3::y(), Vector3::z()),
         ];
         let objects = vec![
             Shape::Box {
@@ -316,6 +317,16 @@ impl Scene {
                 base: Vector3::new(0.7, -1.8, 0.0),
                 radius: 0.28,
                 height: 1.7,
+            },
+            // Two checkerboard panels, 2 cm proud of the x+ and x− walls (their backs are
+            // sunk into the walls, so nothing hidden is sampled).
+            Shape::Box {
+                min: Vector3::new(2.98, 0.0, 0.9),
+                max: Vector3::new(3.01, 1.9, 2.4),
+            },
+            Shape::Box {
+                min: Vector3::new(-3.01, -0.5, 0.6),
+                max: Vector3::new(-2.98, 1.0, 2.0),
             },
         ];
         Scene {
@@ -613,7 +624,8 @@ impl Scene {
         for o in &self.objects {
             a += match *o {
                 Shape::Box { min, max } => {
-                    let d = max - min;
+                    // The part inside the room (wall panels are sunk into their wall).
+                    let d = max.inf(&self.room_max) - min.sup(&self.room_min);
                     2.0 * (d.x * d.y + d.x * d.z + d.y * d.z)
                 }
                 Shape::Sphere { radius, .. } => 4.0 * std::f64::consts::PI * radius * radius,
@@ -724,7 +736,10 @@ mod tests {
         assert_eq!(pts.len(), alb.len());
         let density = pts.len() as f64 / s.nominal_area();
         // Hidden parts (floor under objects, box bottoms) are a few percent of the area.
-        assert!(density > 0.9 * 400.0 && density < 1.01 * 400.0, "{density}");
+        assert!(
+            density > 0.85 * 400.0 && density < 1.01 * 400.0,
+            "{density}"
+        );
         // All points are on a surface: a ray from the room centre towards each hits it.
         let o = Vector3::new(0.0, 0.0, 1.4);
         let mut on = 0;
@@ -748,12 +763,14 @@ mod tests {
         let p = Vector3::new(0.3, 2.5, 1.2);
         let q = Vector3::new(-1.1, 2.5, 0.4);
         assert_eq!(s.materials[3].albedo(&p), s.materials[3].albedo(&q));
-        let c = Vector3::new(3.0, 0.33, 1.07);
-        let a0 = s.materials[1].albedo(&c);
-        let a1 = s.materials[1].albedo(&(c + Vector3::new(0.0, 0.2, 0.0)));
-        let a2 = s.materials[1].albedo(&(c + Vector3::new(0.0, 0.0, 0.2)));
+        let panel = ROOM_FACES + 4;
+        assert_eq!(s.label(panel), LABEL_REPEATING);
+        let c = Vector3::new(2.98, 0.33, 1.17);
+        let a0 = s.materials[panel].albedo(&c);
+        let a1 = s.materials[panel].albedo(&(c + Vector3::new(0.0, 0.2, 0.0)));
+        let a2 = s.materials[panel].albedo(&(c + Vector3::new(0.0, 0.0, 0.2)));
         assert!((a0 - a1).abs() < 1e-9 && (a0 - a2).abs() < 1e-9);
-        let half = s.materials[1].albedo(&(c + Vector3::new(0.0, 0.1, 0.0)));
+        let half = s.materials[panel].albedo(&(c + Vector3::new(0.0, 0.1, 0.0)));
         assert!((a0 - half).abs() > 0.05);
         let vals: Vec<f64> = (0..50)
             .map(|i| s.materials[4].albedo(&Vector3::new(i as f64 * 0.037, 0.1, 0.0)))
