@@ -12,16 +12,20 @@
 //! Every file is written atomically.
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 use crate::geom::camera::PinholeRadTan;
 use crate::geom::Se3;
 use crate::io::atomic::{write_atomic, write_bytes_atomic};
-use crate::io::frontend::{FrontendExport, Upmask, UPMASK_CHANNELS};
+use crate::io::euroc::{sensor_yaml_text, write_cam_csv, write_groundtruth_csv, CameraCalib};
+use crate::io::frontend::{write_export, WriteOptions};
+use crate::io::ply::{write_ply_file, PlyFormat};
+use crate::io::safetensors::{Dtype, SafeTensorsWriter, TensorSpec};
+use crate::io::trajectory::write_tum_ns_file;
+use crate::mesh::TriMesh;
 
-use super::path::{body_from_cam, CameraPath, EUROC_CAM0_T_BS};
+use super::path::{body_from_cam, CameraPath};
 use super::world::Scene;
 use super::{render, SynthScene, SynthSummary};
 
@@ -70,14 +74,15 @@ pub fn write_all(
         progress("render raw images", k as u64 + 1, n as u64);
     }
     let p = cam_dir.join("data.csv");
-    let mut csv = String::from("#timestamp [ns],filename\n");
-    for (s, name) in &rows {
-        csv.push_str(&format!("{s},{name}\n"));
-    }
-    write_bytes_atomic(&p, csv.as_bytes())?;
+    write_cam_csv(&p, &rows)?;
     files.push(p);
     let p = cam_dir.join("sensor.yaml");
-    write_bytes_atomic(&p, cam0_sensor_yaml().as_bytes())?;
+    let calib = CameraCalib {
+        body_from_cam: body_from_cam(),
+        camera: cam,
+        rate_hz: Some(20.0),
+    };
+    write_bytes_atomic(&p, sensor_yaml_text(&calib).as_bytes())?;
     files.push(p);
     let p = mav0.join("body.yaml");
     write_bytes_atomic(&p, b"comment: pvfusion synthetic MAV\n")?;
@@ -88,21 +93,14 @@ pub fn write_all(
     let path = CameraPath::default();
     let cam_from_body = body_from_cam().inverse();
     let body = |tau: f64| path.world_from_cam(tau).compose(&cam_from_body);
-    let mut gt = String::from(GT_HEADER);
-    gt.push('\n');
-    for (stamp, tau) in st.timeline().gt_stamps() {
-        let t = body(tau);
-        let dt = 1e-4;
-        let vel = (body(tau + dt).translation - body(tau - dt).translation) / (2.0 * dt);
-        let q = t.rotation.quaternion();
-        let p = t.translation;
-        gt.push_str(&format!(
-            "{stamp},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},0.0,0.0,0.0,0.0,0.0,0.0\n",
-            p.x, p.y, p.z, q.w, q.i, q.j, q.k, vel.x, vel.y, vel.z
-        ));
-    }
+    let gt: Vec<(u64, Se3)> = st
+        .timeline()
+        .gt_stamps()
+        .into_iter()
+        .map(|(stamp, tau)| (stamp, body(tau)))
+        .collect();
     let p = gt_dir.join("data.csv");
-    write_bytes_atomic(&p, gt.as_bytes())?;
+    write_groundtruth_csv(&p, &gt)?;
     files.push(p);
     let p = gt_dir.join("sensor.yaml");
     write_bytes_atomic(&p, GT_SENSOR_YAML.as_bytes())?;
@@ -113,13 +111,28 @@ pub fn write_all(
     progress("sample ground-truth cloud", 0, 1);
     let (pts, albedo) = scene.sample_surfaces(CLOUD_SPACING);
     let p = pc_dir.join("data.ply");
-    write_cloud_ply(&p, &pts, &albedo)?;
+    let gray: Vec<[u8; 3]> = albedo
+        .iter()
+        .map(|a| {
+            let g = (a * 255.0).round().clamp(0.0, 255.0) as u8;
+            [g, g, g]
+        })
+        .collect();
+    let n_points = pts.len();
+    let cloud = TriMesh {
+        positions: pts,
+        colors: Some(gray),
+        ..TriMesh::default()
+    };
+    write_ply_file(&p, &cloud, PlyFormat::BinaryLittleEndian)?;
     files.push(p);
     progress("sample ground-truth cloud", 1, 1);
 
     // The export.
     let frontend_path = out.join("frontend.safetensors");
-    write_export_file(&frontend_path, &sc.export, progress)?;
+    progress("write frontend.safetensors", 0, 1);
+    write_export(&frontend_path, &sc.export, &WriteOptions::default())?;
+    progress("write frontend.safetensors", 1, 1);
     files.push(frontend_path.clone());
 
     // Truth.
@@ -143,25 +156,14 @@ pub fn write_all(
     write_bytes_atomic(&p, text.as_bytes())?;
     files.push(p);
     let p = truth_dir.join("trajectory_world.txt");
-    let mut tum =
-        String::from("# timestamp[s] tx ty tz qx qy qz qw (world_from_cam, GT world, metres)\n");
-    for (k, t) in sc.truth.world_from_cam.iter().enumerate() {
-        let v = t.to_txyz_qxyzw();
-        let stamp = sc.truth.stamps[k];
-        tum.push_str(&format!(
-            "{}.{:09} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}\n",
-            stamp / 1_000_000_000,
-            stamp % 1_000_000_000,
-            v[0],
-            v[1],
-            v[2],
-            v[3],
-            v[4],
-            v[5],
-            v[6]
-        ));
-    }
-    write_bytes_atomic(&p, tum.as_bytes())?;
+    let traj: Vec<(i64, Se3)> = sc
+        .truth
+        .stamps
+        .iter()
+        .zip(&sc.truth.world_from_cam)
+        .map(|(&t, pose)| (t as i64, *pose))
+        .collect();
+    write_tum_ns_file(&p, &traj)?;
     files.push(p);
 
     let mut bytes = 0u64;
@@ -173,33 +175,13 @@ pub fn write_all(
         edges: sc.export.e,
         coarse: [sc.export.h, sc.export.w],
         image_size: sc.export.image_size,
-        gt_points: pts.len(),
+        gt_points: n_points,
         frontend_path,
         bytes_written: bytes,
     })
 }
 
-/// The exact header of EuRoC's `state_groundtruth_estimate0/data.csv`.
-pub const GT_HEADER: &str = "#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z [], v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], b_w_RS_S_y [rad s^-1], b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], b_a_RS_S_z [m s^-2]";
-
 const GT_SENSOR_YAML: &str = "# Sensor extrinsics wrt. the body-frame.\nsensor_type: visual-inertial\ncomment: pvfusion synthetic ground truth (exact body poses of the rendered path)\nT_BS:\n  cols: 4\n  rows: 4\n  data: [1.0, 0.0, 0.0, 0.0,\n         0.0, 1.0, 0.0, 0.0,\n         0.0, 0.0, 1.0, 0.0,\n         0.0, 0.0, 0.0, 1.0]\n";
-
-/// cam0's `sensor.yaml` in EuRoC's own layout (no `%YAML` header).
-pub fn cam0_sensor_yaml() -> String {
-    let c = PinholeRadTan::euroc_cam0();
-    let t = EUROC_CAM0_T_BS;
-    let i = c.intrinsics;
-    let d = c.distortion;
-    format!(
-        "# General sensor definitions.\nsensor_type: camera\ncomment: VI-Sensor cam0 (MT9M034)\n\n# Sensor extrinsics wrt. the body-frame.\nT_BS:\n  cols: 4\n  rows: 4\n  data: [{}, {}, {}, {},\n         {}, {}, {}, {},\n         {}, {}, {}, {},\n         {}, {}, {}, {}]\n\n# Camera specific definitions.\nrate_hz: 20\nresolution: [{}, {}]\ncamera_model: pinhole\nintrinsics: [{}, {}, {}, {}] #fu, fv, cu, cv\ndistortion_model: radial-tangential\ndistortion_coefficients: [{}, {}, {}, {}]\n\n",
-        t[0], t[1], t[2], t[3], t[4], t[5], t[6], t[7], t[8], t[9], t[10], t[11], f1(t[12]), f1(t[13]), f1(t[14]), f1(t[15]),
-        c.resolution[0], c.resolution[1], i.fx, i.fy, i.cx, i.cy, d.k1, d.k2, d.p1, d.p2
-    )
-}
-
-fn f1(v: f64) -> String {
-    format!("{v:.1}")
-}
 
 /// Writes an 8-bit grayscale PNG.
 pub fn write_png(path: &Path, img: &[u8], wh: [usize; 2]) -> Result<()> {
@@ -216,205 +198,8 @@ pub fn write_png(path: &Path, img: &[u8], wh: [usize; 2]) -> Result<()> {
     })
 }
 
-/// Writes the cloud as binary little-endian PLY: `x y z` float32 (metres, GT world) and
-/// `red green blue` uchar (the albedo as gray).
-pub fn write_cloud_ply(path: &Path, pts: &[[f32; 3]], albedo: &[f64]) -> Result<()> {
-    write_atomic(path, |w| {
-        let io = |e| Error::io(path, e);
-        write!(
-            w,
-            "ply\nformat binary_little_endian 1.0\ncomment pvfusion synthetic ground-truth surfaces, world frame, metres\nelement vertex {}\nproperty float x\nproperty float y\nproperty float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n",
-            pts.len()
-        )
-        .map_err(io)?;
-        for (p, a) in pts.iter().zip(albedo) {
-            for c in p {
-                w.write_all(&c.to_le_bytes()).map_err(io)?;
-            }
-            let g = (a * 255.0).round().clamp(0.0, 255.0) as u8;
-            w.write_all(&[g, g, g]).map_err(io)?;
-        }
-        Ok(())
-    })
-}
-
-/// Writes a tensor's bytes to a stream.
-pub type TensorBytes<'a> = Box<dyn Fn(&mut dyn Write) -> std::io::Result<()> + 'a>;
-
-/// One tensor of a safetensors file: name, dtype, shape, bytes produced on demand.
-pub struct TensorOut<'a> {
-    /// Tensor name.
-    pub name: String,
-    /// safetensors dtype (`F64`, `F32`, `F16`, `I64`, `U8`).
-    pub dtype: &'static str,
-    /// Shape.
-    pub shape: Vec<usize>,
-    /// Writes exactly `len` bytes.
-    pub write: TensorBytes<'a>,
-    /// Byte length.
-    pub len: usize,
-}
-
-/// Writes a safetensors file (8-byte LE header length, JSON header padded with spaces to
-/// 8 bytes, tensor data in the order given).
-pub fn write_safetensors(
-    path: &Path,
-    metadata: &BTreeMap<String, String>,
-    tensors: &[TensorOut<'_>],
-) -> Result<()> {
-    let mut header = serde_json::Map::new();
-    header.insert("__metadata__".to_string(), serde_json::json!(metadata));
-    let mut off = 0usize;
-    for t in tensors {
-        header.insert(
-            t.name.clone(),
-            serde_json::json!({"dtype": t.dtype, "shape": t.shape, "data_offsets": [off, off + t.len]}),
-        );
-        off += t.len;
-    }
-    let mut text = serde_json::to_string(&header)
-        .map_err(|e| Error::Invalid(format!("{}: {e}", path.display())))?;
-    while text.len() % 8 != 0 {
-        text.push(' ');
-    }
-    write_atomic(path, |w| {
-        let io = |e| Error::io(path, e);
-        w.write_all(&(text.len() as u64).to_le_bytes())
-            .map_err(io)?;
-        w.write_all(text.as_bytes()).map_err(io)?;
-        for t in tensors {
-            (t.write)(w).map_err(io)?;
-        }
-        Ok(())
-    })
-}
-
-fn f32_bytes(v: &[f32], w: &mut dyn Write) -> std::io::Result<()> {
-    let mut buf = Vec::with_capacity(v.len() * 4);
-    for x in v {
-        buf.extend_from_slice(&x.to_le_bytes());
-    }
-    w.write_all(&buf)
-}
-
-fn f64_bytes(v: &[f64], w: &mut dyn Write) -> std::io::Result<()> {
-    let mut buf = Vec::with_capacity(v.len() * 8);
-    for x in v {
-        buf.extend_from_slice(&x.to_le_bytes());
-    }
-    w.write_all(&buf)
-}
-
-fn tensor_f32<'a>(name: &str, shape: Vec<usize>, v: &'a [f32]) -> TensorOut<'a> {
-    TensorOut {
-        name: name.to_string(),
-        dtype: "F32",
-        shape,
-        len: v.len() * 4,
-        write: Box::new(move |w| f32_bytes(v, w)),
-    }
-}
-
-fn tensor_f64(name: &str, shape: Vec<usize>, v: Vec<f64>) -> TensorOut<'static> {
-    TensorOut {
-        name: name.to_string(),
-        dtype: "F64",
-        shape,
-        len: v.len() * 8,
-        write: Box::new(move |w| f64_bytes(&v, w)),
-    }
-}
-
-fn tensor_u8<'a>(name: &str, shape: Vec<usize>, v: &'a [u8]) -> TensorOut<'a> {
-    TensorOut {
-        name: name.to_string(),
-        dtype: "U8",
-        shape,
-        len: v.len(),
-        write: Box::new(move |w| w.write_all(v)),
-    }
-}
-
-fn tensor_i64(name: &str, shape: Vec<usize>, v: Vec<i64>) -> TensorOut<'static> {
-    TensorOut {
-        name: name.to_string(),
-        dtype: "I64",
-        shape,
-        len: v.len() * 8,
-        write: Box::new(move |w| {
-            let mut buf = Vec::with_capacity(v.len() * 8);
-            for x in &v {
-                buf.extend_from_slice(&x.to_le_bytes());
-            }
-            w.write_all(&buf)
-        }),
-    }
-}
-
-fn poses_f64(p: &[Se3]) -> Vec<f64> {
-    p.iter().flat_map(|t| t.to_txyz_qxyzw()).collect()
-}
-
-/// Writes the export (contract v1): poses F64, disps F32, intrinsics F64 [4], image_size,
-/// timestamps and ii/jj I64, target F32, weight F32, damping F32, upmask F16 pulled one
-/// keyframe at a time from the generator.
-pub fn write_export_file(
-    path: &Path,
-    ex: &FrontendExport,
-    progress: &dyn Fn(&str, u64, u64),
-) -> Result<()> {
-    let (n, e, h, w) = (ex.n, ex.e, ex.h, ex.w);
-    let mut t = vec![
-        tensor_f64("poses", vec![n, 7], poses_f64(&ex.poses)),
-        tensor_f32("disps", vec![n, h, w], &ex.disps),
-        tensor_f64("intrinsics", vec![4], ex.intrinsics.to_vec()),
-        tensor_i64(
-            "image_size",
-            vec![2],
-            ex.image_size.iter().map(|&v| v as i64).collect(),
-        ),
-        tensor_i64("timestamps", vec![n], ex.timestamps.clone()),
-        tensor_i64("ii", vec![e], ex.ii.iter().map(|&v| v as i64).collect()),
-        tensor_i64("jj", vec![e], ex.jj.iter().map(|&v| v as i64).collect()),
-        tensor_f32("target", vec![e, h, w, 2], &ex.target),
-        tensor_f32("weight", vec![e, h, w, 2], &ex.weight),
-    ];
-    if let Some(d) = &ex.damping {
-        t.push(tensor_f32("damping", vec![n, h, w], d));
-    }
-    if let Some(m) = &ex.upmask {
-        let per = UPMASK_CHANNELS * h * w;
-        let m = m.clone();
-        t.push(TensorOut {
-            name: "upmask".to_string(),
-            dtype: "F16",
-            shape: vec![n, UPMASK_CHANNELS, h, w],
-            len: n * per * 2,
-            write: Box::new(move |wr| {
-                for k in 0..n {
-                    let vals: Vec<f32> = match &m {
-                        Upmask::InMemory(v) => v
-                            .get(k * per..(k + 1) * per)
-                            .map(|s| s.to_vec())
-                            .unwrap_or_else(|| vec![0.0; per]),
-                        Upmask::Generated(g) => g(k),
-                    };
-                    let mut buf = Vec::with_capacity(per * 2);
-                    for x in vals.iter().take(per) {
-                        buf.extend_from_slice(&half::f16::from_f32(*x).to_le_bytes());
-                    }
-                    buf.resize(per * 2, 0);
-                    wr.write_all(&buf)?;
-                    progress("write upmask", k as u64 + 1, n as u64);
-                }
-                Ok(())
-            }),
-        });
-    }
-    write_safetensors(path, &ex.metadata, &t)
-}
-
-/// Writes `truth/truth.safetensors`.
+/// Writes `truth/truth.safetensors` (F64 poses `[tx, ty, tz, qx, qy, qz, qw]`, F32 depths,
+/// U8 labels and masks, I64 stamps; tensor meanings in `docs/synthetic.md`).
 pub fn write_truth(path: &Path, sc: &SynthScene) -> Result<()> {
     let tr = &sc.truth;
     let ex = &sc.export;
@@ -422,17 +207,28 @@ pub fn write_truth(path: &Path, sc: &SynthScene) -> Result<()> {
     let [hh, ww] = ex.image_size;
     let s3 = &tr.world_from_export;
     let q = s3.rotation.quaternion();
-    let t = vec![
-        tensor_f64(
+    let poses = |p: &[Se3]| -> Vec<f64> { p.iter().flat_map(|t| t.to_txyz_qxyzw()).collect() };
+    enum Data<'a> {
+        F64(Vec<f64>),
+        F32(&'a [f32]),
+        U8(&'a [u8]),
+        I64(Vec<i64>),
+    }
+    let tensors: Vec<(&str, Vec<usize>, Data<'_>)> = vec![
+        (
             "cam_from_export",
             vec![n, 7],
-            poses_f64(&tr.cam_from_export),
+            Data::F64(poses(&tr.cam_from_export)),
         ),
-        tensor_f64("world_from_cam", vec![n, 7], poses_f64(&tr.world_from_cam)),
-        tensor_f64(
+        (
+            "world_from_cam",
+            vec![n, 7],
+            Data::F64(poses(&tr.world_from_cam)),
+        ),
+        (
             "world_from_export",
             vec![8],
-            vec![
+            Data::F64(vec![
                 s3.scale,
                 q.i,
                 q.j,
@@ -441,26 +237,46 @@ pub fn write_truth(path: &Path, sc: &SynthScene) -> Result<()> {
                 s3.translation.x,
                 s3.translation.y,
                 s3.translation.z,
-            ],
+            ]),
         ),
-        tensor_f32("inv_depth", vec![n, h, w], &tr.inv_depth),
-        tensor_f32("depth_full", vec![n, hh, ww], &tr.depth_full),
-        tensor_u8("labels", vec![n, h, w], &tr.labels),
-        tensor_f32("texture", vec![n, h, w], &tr.texture),
-        tensor_f32("flow_sigma", vec![n, h, w], &tr.flow_sigma),
-        tensor_u8("outlier", vec![e, h, w], &tr.outlier),
-        tensor_u8("visibility", vec![e, h, w], &tr.visibility),
-        tensor_i64(
+        ("inv_depth", vec![n, h, w], Data::F32(&tr.inv_depth)),
+        ("depth_full", vec![n, hh, ww], Data::F32(&tr.depth_full)),
+        ("labels", vec![n, h, w], Data::U8(&tr.labels)),
+        ("texture", vec![n, h, w], Data::F32(&tr.texture)),
+        ("flow_sigma", vec![n, h, w], Data::F32(&tr.flow_sigma)),
+        ("outlier", vec![e, h, w], Data::U8(&tr.outlier)),
+        ("visibility", vec![e, h, w], Data::U8(&tr.visibility)),
+        (
             "timestamps",
             vec![n],
-            tr.stamps.iter().map(|&v| v as i64).collect(),
+            Data::I64(tr.stamps.iter().map(|&v| v as i64).collect()),
         ),
     ];
+    let specs = tensors
+        .iter()
+        .map(|(name, shape, d)| {
+            let dtype = match d {
+                Data::F64(_) => Dtype::F64,
+                Data::F32(_) => Dtype::F32,
+                Data::U8(_) => Dtype::U8,
+                Data::I64(_) => Dtype::I64,
+            };
+            TensorSpec::new(*name, dtype, shape)
+        })
+        .collect();
     let mut meta = BTreeMap::new();
     meta.insert("format".to_string(), "pvfusion-synth-truth".to_string());
     meta.insert(
         "world_from_export".to_string(),
         "[scale, qx, qy, qz, qw, tx, ty, tz]: p_world = scale R p_export + t".to_string(),
     );
-    write_safetensors(path, &meta, &t)
+    SafeTensorsWriter::new(meta, specs).write::<Error, _>(path, |i, sink| {
+        match &tensors[i].2 {
+            Data::F64(v) => sink.write_f64s(v)?,
+            Data::F32(v) => sink.write_f32s(v)?,
+            Data::U8(v) => sink.write_raw(v)?,
+            Data::I64(v) => sink.write_i64s(v)?,
+        }
+        Ok(())
+    })
 }

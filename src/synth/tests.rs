@@ -548,14 +548,63 @@ fn files_on_disk_are_euroc_like_and_deterministic() {
         assert!((wc.translation - truth.translation).norm() < 0.005);
         assert!(wc.rotation.angle_to(&truth.rotation) < 0.005);
     }
-    let yaml = std::fs::read_to_string(d1.path().join("mav0/cam0/sensor.yaml")).unwrap();
-    assert!(yaml.contains("data: [0.0148655429818, -0.999880929698"));
-    assert!(
-        yaml.contains(
-            "distortion_coefficients: [-0.28340811, 0.07395907, 0.00019359, 0.0000176187114]"
-        ) || yaml.contains("1.76187114e-5"),
-        "{yaml}"
+    // sensor.yaml: EuRoC cam0's calibration with its non-identity T_BS.
+    let calib =
+        crate::io::euroc::CameraCalib::read(&d1.path().join("mav0/cam0/sensor.yaml")).unwrap();
+    assert_eq!(
+        calib.camera,
+        crate::geom::camera::PinholeRadTan::euroc_cam0()
     );
+    let d = calib.body_from_cam.inverse().compose(&body_from_cam).log();
+    assert!(d.norm() < 1e-9);
+    assert!(calib.body_from_cam.log().norm() > 1.0);
+    // The export reads back through the contract's reader and matches the in-memory one;
+    // `pvfusion check` accepts the folder and matches every keyframe to an image and GT.
+    let back = crate::io::frontend::read_export(d1.path().join("frontend.safetensors")).unwrap();
+    assert_eq!(
+        (back.n, back.e, back.h, back.w),
+        (sc.export.n, sc.export.e, sc.export.h, sc.export.w)
+    );
+    assert_eq!(back.target, sc.export.target);
+    assert_eq!(back.weight, sc.export.weight);
+    assert_eq!(back.disps, sc.export.disps);
+    assert_eq!(back.ii, sc.export.ii);
+    assert_eq!(back.timestamps, sc.export.timestamps);
+    for (a, b) in back.poses.iter().zip(&sc.export.poses) {
+        assert!(a.inverse().compose(b).log().norm() < 1e-12);
+    }
+    assert!(matches!(back.upmask, Some(Upmask::Mapped(_))));
+    let f1 = back.upmask_frame(1).unwrap().unwrap();
+    let g1 = sc.export.upmask_frame(1).unwrap().unwrap();
+    assert_eq!(f1.len(), g1.len());
+    assert!(f1
+        .iter()
+        .zip(&g1)
+        .all(|(a, b)| (a - b).abs() <= 0.01 * b.abs().max(1.0)));
+    let report = crate::pipeline::check(d1.path(), None);
+    assert!(report.is_usable(), "{:?}", report.problems);
+    assert_eq!(report.keyframes_with_image, 5);
+    assert_eq!(report.keyframes_with_groundtruth, 5);
+    // truth.safetensors holds what the tests of other modules need.
+    let tf =
+        crate::io::safetensors::SafeTensorsFile::open(d1.path().join("truth/truth.safetensors"))
+            .unwrap();
+    let inv = tf.tensor("inv_depth").unwrap();
+    assert_eq!(inv.shape(), &[5, sc.export.h, sc.export.w]);
+    assert_eq!(inv.to_f32_vec(), sc.truth.inv_depth);
+    assert_eq!(
+        tf.tensor("outlier").unwrap().shape(),
+        &[sc.export.e, sc.export.h, sc.export.w]
+    );
+    let sim: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d1.path().join("truth/sim3.json")).unwrap())
+            .unwrap();
+    let scale = sim["world_from_export"]["scale"].as_f64().unwrap();
+    assert!((scale - sc.truth.world_from_export.scale).abs() < 1e-12);
+    let tum =
+        crate::io::trajectory::read_tum(&d1.path().join("truth/trajectory_world.txt")).unwrap();
+    assert_eq!(tum.len(), 5);
+    assert_eq!(tum[2].0 as u64, sc.truth.stamps[2]);
     // PLY: ~10⁴ points per m² of surface.
     let ply = std::fs::read(d1.path().join("mav0/pointcloud0/data.ply")).unwrap();
     let head = String::from_utf8_lossy(&ply[..400]);
@@ -569,108 +618,4 @@ fn files_on_disk_are_euroc_like_and_deterministic() {
     assert_eq!(n, s1.gt_points);
     let area = Scene::room().nominal_area();
     assert!((n as f64 / area) > 8500.0 && (n as f64 / area) < 10100.0);
-}
-
-#[test]
-#[ignore]
-fn zz_write() {
-    let p = std::path::PathBuf::from(std::env::var("SYNTH_OUT").unwrap());
-    let preset: Preset = std::env::var("SYNTH_PRESET").unwrap().parse().unwrap();
-    let t = std::time::Instant::now();
-    let s = generate(&SynthOptions::new(preset, 1), &p, &|_, _, _| {}).unwrap();
-    println!("{s:?} in {:?}", t.elapsed());
-}
-
-#[test]
-#[ignore]
-fn zz_diag() {
-    let sc = tiny();
-    let hw = sc.export.h * sc.export.w;
-    let mut hist = [0usize; 4];
-    let mut tex = [0.0f64; 4];
-    for (l, t) in sc.truth.labels.iter().zip(&sc.truth.texture) {
-        hist[*l as usize] += 1;
-        tex[*l as usize] += *t as f64;
-    }
-    println!(
-        "labels {hist:?} mean tex {:?}",
-        (0..4)
-            .map(|i| tex[i] / hist[i].max(1) as f64)
-            .collect::<Vec<_>>()
-    );
-    for lab in 0..3u8 {
-        let mut ts: Vec<f32> = sc
-            .truth
-            .texture
-            .iter()
-            .zip(&sc.truth.labels)
-            .filter(|(_, l)| **l == lab)
-            .map(|(t, _)| *t)
-            .collect();
-        ts.sort_by(f32::total_cmp);
-        println!(
-            "label {lab} t quantiles {:?}",
-            [0.05, 0.1, 0.25, 0.5, 0.75, 0.9]
-                .iter()
-                .map(|q| ts[(q * ts.len() as f64) as usize])
-                .collect::<Vec<_>>()
-        );
-    }
-    let mut vis = [0usize; 3];
-    for v in &sc.truth.visibility {
-        vis[*v as usize] += 1;
-    }
-    println!(
-        "E {} vis {vis:?} outliers {}",
-        sc.export.e,
-        sc.truth.outlier.iter().filter(|&&o| o == 1).count()
-    );
-    let mut per_label_out = [0usize; 4];
-    let mut per_label_n = [0usize; 4];
-    for e in 0..sc.export.e {
-        for p in 0..hw {
-            if sc.truth.visibility[e * hw + p] == 2 {
-                let l = sc.truth.labels[sc.export.ii[e] * hw + p] as usize;
-                per_label_n[l] += 1;
-                per_label_out[l] += sc.truth.outlier[e * hw + p] as usize;
-            }
-        }
-    }
-    println!("per label n {per_label_n:?} out {per_label_out:?}");
-    let st = Settings::from_options(&SynthOptions::new(Preset::Euroc, 0)).unwrap();
-    let tl = st.timeline();
-    let path = CameraPath::default();
-    let poses: Vec<Se3> = (0..st.keyframes)
-        .map(|k| path.world_from_cam(tl.tau(k)))
-        .collect();
-    let k = st.k_full().scaled(1.0 / 8.0);
-    for (mf, nms) in [(0.45, 2), (0.6, 2), (0.6, 1)] {
-        let mut ep = st.edge_params();
-        ep.max_flow = mf * 64.0;
-        ep.nms = nms;
-        let edges = path::select_edges(&Scene::room(), &k, st.coarse(), &poses, &ep);
-        println!(
-            "mf {mf} nms {nms}: {} edges, >100: {}",
-            edges.len(),
-            edges.iter().filter(|e| e.0.abs_diff(e.1) > 100).count()
-        );
-    }
-}
-#[test]
-#[ignore]
-fn zz_diag2() {
-    let st = Settings::from_options(&SynthOptions::new(Preset::Tiny, 0)).unwrap();
-    let tl = st.timeline();
-    let path = CameraPath::default();
-    let poses: Vec<Se3> = (0..st.keyframes)
-        .map(|k| path.world_from_cam(tl.tau(k)))
-        .collect();
-    let k = st.k_full().scaled(1.0 / 8.0);
-    for j in 4..8 {
-        println!(
-            "0->{j}: {:?}",
-            path::flow_distance(&Scene::room(), &k, st.coarse(), &poses, 0, j)
-        );
-    }
-    println!("{:?}", st.edge_params());
 }
