@@ -655,16 +655,26 @@ pub fn splitmix(mut z: u64) -> u64 {
     z ^ (z >> 31)
 }
 
-/// 3-D value noise in [0, 1]: lattice values from [`hash3`], smoothstep-weighted trilinear
-/// interpolation.
+/// A cheap lattice hash for the value noise: one SplitMix64 finaliser over the coordinates
+/// multiplied by large odd constants.
+fn lattice(x: i64, y: i64, z: i64, seed: u64) -> f64 {
+    let h = splitmix(
+        seed.wrapping_mul(0x2545_f491_4f6c_dd1d)
+            ^ (x as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+            ^ (y as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f)
+            ^ (z as u64).wrapping_mul(0x1656_67b1_9e37_79f9),
+    );
+    (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// 3-D value noise in [0, 1]: lattice values from [`lattice`], smoothstep-weighted
+/// trilinear interpolation.
 fn value_noise(p: Vector3<f64>, seed: u32) -> f64 {
     let f = p.map(f64::floor);
     let fr = p - f;
     let w = fr.map(|t| t * t * (3.0 - 2.0 * t));
     let (ix, iy, iz) = (f.x as i64, f.y as i64, f.z as i64);
-    let lat = |dx: i64, dy: i64, dz: i64| {
-        (hash3(ix + dx, iy + dy, iz + dz, seed as u64) >> 11) as f64 / (1u64 << 53) as f64
-    };
+    let lat = |dx: i64, dy: i64, dz: i64| lattice(ix + dx, iy + dy, iz + dz, seed as u64);
     let mut acc = 0.0;
     for dz in 0..2 {
         for dy in 0..2 {
