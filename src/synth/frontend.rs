@@ -261,14 +261,14 @@ pub fn emulate_edge(
     }
 }
 
-/// DROID-like raw damping of keyframe pixels: `η = 0.01 · softplus(−2.8 + 2.6 c + 0.5 n)`,
+/// DROID-like raw damping of keyframe pixels: `η = 0.01 · softplus(−2.5 + 2.4 c + 0.5 n)`,
 /// about 1e-3 on texture and 1e-2 on flat surfaces (ChaCha8 stream `(seed, keyframe)`).
 pub fn damping(texture: &[f32], prm: &EmulationParams, seed: u64, kf: usize) -> Vec<f32> {
     let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(seed, 0x6461_6d70, kf as u64, 0));
     texture
         .iter()
         .map(|&t| {
-            let a = -2.8 + 2.6 * prm.lowness(t) + 0.5 * gauss(&mut rng);
+            let a = -2.5 + 2.4 * prm.lowness(t) + 0.5 * gauss(&mut rng);
             let softplus = if a > 30.0 { a } else { a.exp().ln_1p() };
             (0.01 * softplus) as f32
         })
@@ -323,7 +323,7 @@ pub fn upmask_logits(depth: &[f32], hw_full: [usize; 2], seed: u64, kf: usize) -
     out
 }
 
-/// The front end's pose estimate: the truth with a rotation random walk (0.04° per keyframe)
+/// The front end's pose estimate: the truth with a rotation random walk (0.025° per keyframe)
 /// plus white rotation noise (0.25°), and a centre random walk of 4 % of each step's length
 /// plus 3 mm white noise, all zero at keyframe 0 (which fixes the export frame). Input and
 /// output are `world_from_cam` in metres.
@@ -344,7 +344,7 @@ pub fn perturb_poses(world_from_cam: &[Se3], seed: u64) -> Vec<Se3> {
             continue;
         }
         let step = (t.translation - world_from_cam[k - 1].translation).norm();
-        rw_rot += a * (0.04 * deg);
+        rw_rot += a * (0.025 * deg);
         rw_c += b * (0.04 * step);
         let rot = so3_exp(&(rw_rot + c * (0.25 * deg))) * t.rotation;
         let centre = t.translation + rw_c + d * 0.003;

@@ -160,6 +160,13 @@ impl Settings {
                 "synth: image size must be H×W multiples of 8 within 32..=4096, got {hh}×{ww}"
             )));
         }
+        // depth_full alone is N·H·W·4 bytes, the targets and weights E·h·w·16 with E ≈ 10 N.
+        let pixels = keyframes as u128 * hh as u128 * ww as u128;
+        if pixels > 400_000_000 {
+            return Err(Error::Invalid(format!(
+                "synth: keyframes × H × W = {pixels} exceeds 4e8 pixels (about 4 GB of truth)"
+            )));
+        }
         for (name, v) in [
             ("noise scale", opts.noise_scale),
             ("outlier scale", opts.outlier_scale),
@@ -299,48 +306,36 @@ fn build(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Result<Synth
         .map(|k| camera_path.world_from_cam(tl.tau(k)))
         .collect();
 
-    // 1. Front-end render: full-res depth, intensity, labels; coarse geometry.
+    // 1. Front-end render, one keyframe at a time: the texture measure of the image, the
+    // full-res depth (metres, kept), and the coarse geometry.
     let total = n as u64;
-    let mut frames = Vec::with_capacity(n);
+    let mut depth_metric: Vec<f32> = Vec::with_capacity(n * hw_full[0] * hw_full[1]);
+    let mut geoms: Vec<KeyframeGeom> = Vec::with_capacity(n);
     for (k, pose) in world_from_cam.iter().enumerate() {
-        frames.push(render::render_frontend(&scene, &k_full, hw_full, pose));
+        let f = render::render_frontend(&scene, &k_full, hw_full, pose);
+        let texture = render::texture_measure(&f.intensity, hw_full);
+        depth_metric.extend_from_slice(&f.depth);
+        let cells: Vec<(Option<Vector3<f64>>, usize, u8)> = (0..h * w)
+            .into_par_iter()
+            .map(|p| {
+                let (u, v) = (p % w, p / w);
+                let nrm = k_full.normalize((8 * u) as f64, (8 * v) as f64);
+                let dir = pose.transform_vector(&Vector3::new(nrm.x, nrm.y, 1.0));
+                match scene.cast(&pose.translation, &dir, 1e-9) {
+                    Some(hit) => (Some(hit.point), hit.surface, scene.label(hit.surface)),
+                    None => (None, usize::MAX, world::LABEL_NONE),
+                }
+            })
+            .collect();
+        geoms.push(KeyframeGeom {
+            world_from_cam: *pose,
+            points: cells.iter().map(|c| c.0).collect(),
+            surface: cells.iter().map(|c| c.1).collect(),
+            label: cells.iter().map(|c| c.2).collect(),
+            texture,
+        });
         progress("render front-end images", k as u64 + 1, total);
     }
-    let geoms: Vec<KeyframeGeom> = frames
-        .par_iter()
-        .zip(world_from_cam.par_iter())
-        .map(|(f, pose)| {
-            let texture = render::texture_measure(&f.intensity, hw_full);
-            let mut points = Vec::with_capacity(h * w);
-            let mut surface = Vec::with_capacity(h * w);
-            let mut label = Vec::with_capacity(h * w);
-            for v in 0..h {
-                for u in 0..w {
-                    let nrm = k_full.normalize((8 * u) as f64, (8 * v) as f64);
-                    let dir = pose.transform_vector(&Vector3::new(nrm.x, nrm.y, 1.0));
-                    match scene.cast(&pose.translation, &dir, 1e-9) {
-                        Some(hit) => {
-                            points.push(Some(hit.point));
-                            surface.push(hit.surface);
-                            label.push(scene.label(hit.surface));
-                        }
-                        None => {
-                            points.push(None);
-                            surface.push(usize::MAX);
-                            label.push(world::LABEL_NONE);
-                        }
-                    }
-                }
-            }
-            KeyframeGeom {
-                world_from_cam: *pose,
-                points,
-                surface,
-                label,
-                texture,
-            }
-        })
-        .collect();
 
     // 2. True coarse inverse depth (metric), the estimate, and the export scale s.
     let inv_metric: Vec<Vec<f64>> = geoms
@@ -386,11 +381,10 @@ fn build(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Result<Synth
         .flatten()
         .map(|d| (d / s) as f32)
         .collect();
-    let mut depth_full = Vec::with_capacity(n * hw_full[0] * hw_full[1]);
-    for f in &frames {
-        depth_full.extend(f.depth.iter().map(|&z| (z as f64 * s) as f32));
+    for z in depth_metric.iter_mut() {
+        *z = (*z as f64 * s) as f32;
     }
-    let depth_full = Arc::new(depth_full);
+    let depth_full = Arc::new(depth_metric);
 
     // 3. Edges and flow.
     let edges = path::select_edges(

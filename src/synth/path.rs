@@ -154,49 +154,67 @@ pub struct EdgeParams {
     pub max_flow: f64,
 }
 
-/// The mean optical flow (coarse pixels) from keyframe `i` to `j` over a sparse grid of
-/// `gx × gy` pixels, with points that leave the image or the front of the camera counted
-/// as `w` (the grid width): `d_ij = mean_p min(|π_j(X_p) − p|, w)`. The points `X_p` are
-/// ray cast in the true scene. Also returns the fraction of grid points that stay in view.
-pub fn flow_distance(
+/// Grid of the edge-selection flow distance: `GRID_X × GRID_Y` pixels.
+const GRID_X: usize = 8;
+/// See [`GRID_X`].
+const GRID_Y: usize = 6;
+
+/// The coarse pixels `(u, v)` of the flow-distance grid and the world points they see in
+/// keyframe `i` (ray cast in the true scene; `None` when nothing is hit).
+pub fn grid_points(
     scene: &Scene,
     k: &Intrinsics,
     hw: [usize; 2],
-    world_from_cam: &[Se3],
-    i: usize,
-    j: usize,
-) -> (f64, f64) {
+    world_from_cam: &Se3,
+) -> Vec<(f64, f64, Option<Vector3<f64>>)> {
     let (h, w) = (hw[0] as f64, hw[1] as f64);
-    let (gx, gy) = (8usize, 6usize);
-    let ti = &world_from_cam[i];
-    let tj_inv = world_from_cam[j].inverse();
-    let mut sum = 0.0;
-    let mut inview = 0usize;
-    for a in 0..gy {
-        for b in 0..gx {
-            let u = (b as f64 + 0.5) * (w - 1.0) / gx as f64;
-            let v = (a as f64 + 0.5) * (h - 1.0) / gy as f64;
+    let mut out = Vec::with_capacity(GRID_X * GRID_Y);
+    for a in 0..GRID_Y {
+        for b in 0..GRID_X {
+            let u = (b as f64 + 0.5) * (w - 1.0) / GRID_X as f64;
+            let v = (a as f64 + 0.5) * (h - 1.0) / GRID_Y as f64;
             let n = k.normalize(u, v);
-            let dir = ti.transform_vector(&Vector3::new(n.x, n.y, 1.0));
-            let Some(hit) = scene.cast(&ti.translation, &dir, 1e-9) else {
-                sum += w;
-                continue;
-            };
-            let pj = tj_inv.transform_point(&hit.point);
-            if pj.z <= 0.05 {
-                sum += w;
-                continue;
-            }
-            let q = k.project(&pj);
-            if q.x < 0.0 || q.y < 0.0 || q.x > w - 1.0 || q.y > h - 1.0 {
-                sum += w;
-                continue;
-            }
-            inview += 1;
-            sum += ((q.x - u).powi(2) + (q.y - v).powi(2)).sqrt().min(w);
+            let dir = world_from_cam.transform_vector(&Vector3::new(n.x, n.y, 1.0));
+            let hit = scene.cast(&world_from_cam.translation, &dir, 1e-9);
+            out.push((u, v, hit.map(|h| h.point)));
         }
     }
-    let n = (gx * gy) as f64;
+    out
+}
+
+/// The mean optical flow (coarse pixels) from keyframe i (its [`grid_points`]) to the
+/// camera `world_from_cam_j`, with points that leave the image or the front of the camera
+/// counted as `w` (the grid width): `d_ij = mean_p min(|π_j(X_p) − p|, w)`. Also returns
+/// the fraction of grid points that stay in view.
+pub fn flow_distance(
+    k: &Intrinsics,
+    hw: [usize; 2],
+    grid_i: &[(f64, f64, Option<Vector3<f64>>)],
+    world_from_cam_j: &Se3,
+) -> (f64, f64) {
+    let (h, w) = (hw[0] as f64, hw[1] as f64);
+    let tj_inv = world_from_cam_j.inverse();
+    let mut sum = 0.0;
+    let mut inview = 0usize;
+    for &(u, v, x) in grid_i {
+        let Some(x) = x else {
+            sum += w;
+            continue;
+        };
+        let pj = tj_inv.transform_point(&x);
+        if pj.z <= 0.05 {
+            sum += w;
+            continue;
+        }
+        let q = k.project(&pj);
+        if q.x < 0.0 || q.y < 0.0 || q.x > w - 1.0 || q.y > h - 1.0 {
+            sum += w;
+            continue;
+        }
+        inview += 1;
+        sum += ((q.x - u).powi(2) + (q.y - v).powi(2)).sqrt().min(w);
+    }
+    let n = grid_i.len().max(1) as f64;
     (sum / n, inview as f64 / n)
 }
 
@@ -224,11 +242,15 @@ pub fn select_edges(
         }
     }
     // Candidates: i < j with j − i > radius.
+    let grids: Vec<_> = world_from_cam
+        .iter()
+        .map(|t| grid_points(scene, k, hw, t))
+        .collect();
     let mut cands: Vec<(f64, usize, usize)> = Vec::new();
     for i in 0..n {
         for j in (i + p.radius + 1)..n {
-            let (dij, fij) = flow_distance(scene, k, hw, world_from_cam, i, j);
-            let (dji, fji) = flow_distance(scene, k, hw, world_from_cam, j, i);
+            let (dij, fij) = flow_distance(k, hw, &grids[i], &world_from_cam[j]);
+            let (dji, fji) = flow_distance(k, hw, &grids[j], &world_from_cam[i]);
             let d = 0.5 * (dij + dji);
             if fij >= 0.5 && fji >= 0.5 && d < p.max_flow {
                 cands.push((d, i, j));

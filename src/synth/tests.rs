@@ -55,8 +55,17 @@ fn preset_parses_and_displays() {
     let mut o = SynthOptions::new(Preset::Tiny, 1);
     o.image_size = Some([100, 128]);
     assert!(matches!(generate_in_memory(&o), Err(Error::Invalid(_))));
+    o.image_size = Some([4096, 4096]);
+    o.keyframes = Some(100);
+    assert!(matches!(generate_in_memory(&o), Err(Error::Invalid(_))));
     o.image_size = None;
+    o.keyframes = Some(1);
+    assert!(matches!(generate_in_memory(&o), Err(Error::Invalid(_))));
+    o.keyframes = None;
     o.noise_scale = f64::NAN;
+    assert!(matches!(generate_in_memory(&o), Err(Error::Invalid(_))));
+    o.noise_scale = 1.0;
+    o.outlier_scale = -1.0;
     assert!(matches!(generate_in_memory(&o), Err(Error::Invalid(_))));
 }
 
