@@ -43,7 +43,8 @@ pub struct EmulationParams {
     pub p_detect: f64,
     /// Weight given to occluded or out-of-view pixels is uniform in `[0, w_invalid)`.
     pub w_invalid: f64,
-    /// DROID's minimum depth (export units) below which a projection is invalid.
+    /// DROID's guard: a projection is invalid when the homogeneous depth `z_j / z_i` is
+    /// below this.
     pub min_depth: f64,
 }
 
@@ -123,8 +124,8 @@ fn sigmoid(x: f64) -> f64 {
 
 /// Emulates edge `i → j` (index `e`, ChaCha8 stream `(seed, e)`):
 /// * true correspondence `p* = π(K, T_j⁻¹ X_p)` of the world point `X_p` of coarse pixel `p`;
-/// * visibility: in view if `p*` lies in `[0, w−1] × [0, h−1]` and the depth in `j` exceeds
-///   `min_depth` (export units, `scale` = export units per metre); occluded if the segment
+/// * visibility: in view if `p*` lies in `[0, w−1] × [0, h−1]` and the homogeneous depth
+///   `z_j · d_i = z_j / z_i` is at least `min_depth` (the BA's scale-free guard); occluded if the segment
 ///   from camera j to `X_p` hits something more than 5 mm before `X_p`;
 /// * visible pixels: `target = p* + σ n` (n ~ N(0, I₂)), or with probability
 ///   [`EmulationParams::p_outlier`] an outlier: on a repeating pattern the projection of
@@ -143,7 +144,6 @@ pub fn emulate_edge(
     src: &KeyframeGeom,
     dst: &KeyframeGeom,
     long_range: bool,
-    scale: f64,
     prm: &EmulationParams,
     seed: u64,
     e: usize,
@@ -155,11 +155,13 @@ pub fn emulate_edge(
     let mut outlier = vec![0u8; h * w];
     let mut visibility = vec![0u8; h * w];
     let cam_from_world_j = dst.world_from_cam.inverse();
+    let cam_from_world_i = src.world_from_cam.inverse();
     let cj = dst.world_from_cam.translation;
     let (wf, hf) = ((w - 1) as f64, (h - 1) as f64);
-    let project = |x: &Vector3<f64>| -> Option<Vector2<f64>> {
+    // Projection into j of a point whose source pixel has depth `zi` in frame i.
+    let project = |x: &Vector3<f64>, zi: f64| -> Option<Vector2<f64>> {
         let q = cam_from_world_j.transform_point(x);
-        (q.z > 1e-9 && q.z * scale >= prm.min_depth).then(|| k.project(&q))
+        (q.z > 1e-9 && q.z >= prm.min_depth * zi).then(|| k.project(&q))
     };
     let in_view = |p: &Vector2<f64>| p.x >= 0.0 && p.y >= 0.0 && p.x <= wf && p.y <= hf;
     for v in 0..h {
@@ -184,8 +186,9 @@ pub fn emulate_edge(
                 continue;
             };
             let q = cam_from_world_j.transform_point(&x);
+            let zi = cam_from_world_i.transform_point(&x).z;
             let sigma = prm.sigma(src.texture[p]);
-            let truth = project(&x);
+            let truth = project(&x, zi);
             let visible = match truth {
                 Some(t) if in_view(&t) => {
                     if scene.visible(&cj, &x, 0.005) {
@@ -224,7 +227,7 @@ pub fn emulate_edge(
                         let dirs = [pu, -pu, pv, -pv];
                         let start = (u_dir * 4.0) as usize;
                         shifted = (0..4).find_map(|o| {
-                            project(&(x + dirs[(start + o) % 4] * period)).filter(in_view)
+                            project(&(x + dirs[(start + o) % 4] * period), zi).filter(in_view)
                         });
                     }
                 }

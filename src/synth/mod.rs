@@ -410,7 +410,6 @@ fn build(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Result<Synth
                     &geoms[i],
                     &geoms[j],
                     i.abs_diff(j) > radius,
-                    s,
                     &st.emulation,
                     st.seed,
                     c * 64 + o,

@@ -229,11 +229,12 @@ fn occluded_and_out_of_view_pixels_have_near_zero_weight() {
             invalid += 1;
             assert!(w[0] < 0.05 && w[1] < 0.05, "weight {w:?} at invalid pixel");
         }
-        // Independent check of "out of view": the true reprojection leaves the grid.
+        // Independent check of "out of view": the true reprojection leaves the grid or its
+        // homogeneous depth z_j·d_i is under the BA's 0.25 guard.
         let o = (e * hw + p) * 2;
         let x = ex.target[o] as f64 - r[0];
         let y = ex.target[o + 1] as f64 - r[1];
-        let outside = z <= 0.0
+        let outside = z < 0.25
             || x < -1e-3
             || y < -1e-3
             || x > (ex.w - 1) as f64 + 1e-3
@@ -627,4 +628,33 @@ fn files_on_disk_are_euroc_like_and_deterministic() {
     assert_eq!(n, s1.gt_points);
     let area = Scene::room().nominal_area();
     assert!((n as f64 / area) > 8500.0 && (n as f64 / area) < 10100.0);
+}
+
+#[test]
+fn custom_size_and_zero_noise_give_exact_targets() {
+    // A non-preset size and count; with zero noise and no outliers every visible target is
+    // the true reprojection (up to f32 rounding), so the export is self-consistent.
+    let mut o = SynthOptions::new(Preset::Small, 11);
+    o.keyframes = Some(5);
+    o.image_size = Some([48, 64]);
+    o.noise_scale = 0.0;
+    o.outlier_scale = 0.0;
+    let sc = generate_in_memory(&o).unwrap();
+    let ex = &sc.export;
+    assert_eq!((ex.n, ex.h, ex.w, ex.image_size), (5, 6, 8, [48, 64]));
+    let k = sc.settings.k_full();
+    assert_eq!(
+        ex.intrinsics,
+        [k.fx / 8.0, k.fy / 8.0, k.cx / 8.0, k.cy / 8.0]
+    );
+    assert!(sc.truth.outlier.iter().all(|&v| v == 0));
+    let hw = ex.h * ex.w;
+    let mut visible = 0;
+    residuals(&sc, |e, p, r, _, _| {
+        if sc.truth.visibility[e * hw + p] == 2 {
+            visible += 1;
+            assert!(r[0].abs() < 1e-4 && r[1].abs() < 1e-4, "{r:?}");
+        }
+    });
+    assert!(visible > ex.e * hw / 2, "{visible}");
 }
