@@ -2,6 +2,7 @@
 //! One file per subcommand.
 
 mod check;
+mod synth;
 
 use std::process::ExitCode;
 
@@ -17,7 +18,7 @@ pub fn run(cli: &Cli) -> Result<ExitCode> {
         Command::Reconstruct(_) => not_implemented("reconstruct"),
         Command::Remesh(_) => not_implemented("remesh"),
         Command::Evaluate(_) => not_implemented("evaluate"),
-        Command::Synth(_) => not_implemented("synth"),
+        Command::Synth(a) => synth::run(a, quiet),
         Command::Check(a) => check::run(a, quiet),
     }
 }

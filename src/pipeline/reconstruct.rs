@@ -1,0 +1,284 @@
+//! `pvfusion reconstruct`: the whole pipeline on a dataset folder and its export.
+//!
+//! Stages, in order: read and validate the inputs, dense bundle adjustment
+//! ([`crate::ba::solve`]), marginal covariances at the final state
+//! ([`crate::covariance::compute`]), then the outputs. Every output is written atomically
+//! (temporary name in the output folder, then rename), so an interrupted run never leaves a
+//! half-written file under a final name.
+//!
+//! Outputs in `--out`:
+//! * `trajectory.txt`: TUM format, one line per keyframe kept in the reconstruction,
+//!   `timestamp[s] tx ty tz qx qy qz qw` of `world_from_cam` in the export's world frame;
+//! * `report.json`: parameters, per-stage times, counts, the BA's cost per iteration;
+//! * with `--save-depths`, `depths.safetensors`: the final BA state and its covariance
+//!   (see [`write_depths`]).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::ba::{self, BaParams, BaReport, BaState};
+use crate::covariance::{self, Covariance};
+use crate::error::{Error, Result};
+use crate::io::frontend::{read_export, FrontendExport};
+use crate::io::safetensors::{ContainerError, Dtype, SafeTensorsWriter, TensorSpec};
+use crate::io::{atomic, trajectory};
+
+/// A progress callback: `(stage, done, total)`. Called from the calling thread only.
+pub type ProgressFn<'a> = &'a (dyn Fn(&str, u64, u64) + Sync);
+
+/// Validated parameters of a reconstruction.
+#[derive(Clone, Debug, Serialize)]
+pub struct ReconstructParams {
+    /// Bundle-adjustment constants and schedule.
+    pub ba: BaParams,
+    /// Also write `depths.safetensors`.
+    pub save_depths: bool,
+}
+
+/// Time spent in one stage.
+#[derive(Clone, Debug, Serialize)]
+pub struct StageTime {
+    /// Stage name.
+    pub stage: String,
+    /// Wall time, seconds.
+    pub seconds: f64,
+}
+
+/// Summary statistics of the per-pixel inverse-depth standard deviation.
+#[derive(Clone, Debug, Serialize)]
+pub struct SigmaStats {
+    /// Pixels with a finite variance.
+    pub pixels: usize,
+    /// Percentiles 5, 25, 50, 75, 95 of σ_d (export units⁻¹).
+    pub sigma_d_percentiles: [f64; 5],
+    /// Percentiles 5, 25, 50, 75, 95 of the relative σ_d / d.
+    pub relative_percentiles: [f64; 5],
+}
+
+/// Covariance section of `report.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct CovarianceSummary {
+    /// `"dense-inverse"` or `"selected-inversion"`.
+    pub method: String,
+    /// Wall time, seconds.
+    pub seconds: f64,
+    /// Statistics of σ_d over the optimised pixels.
+    pub sigma: SigmaStats,
+}
+
+/// The content of `report.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct ReconstructReport {
+    /// pvfusion's version.
+    pub version: String,
+    /// The dataset folder.
+    pub dataset: PathBuf,
+    /// The export read.
+    pub frontend: PathBuf,
+    /// Export metadata.
+    pub metadata: BTreeMap<String, String>,
+    /// Keyframes, edges, coarse grid `[h, w]`, image size `[H, W]`.
+    pub inputs: InputCounts,
+    /// All parameters.
+    pub params: ReconstructParams,
+    /// The bundle adjustment's report.
+    pub ba: BaReport,
+    /// The covariance stage.
+    pub covariance: CovarianceSummary,
+    /// Per-stage wall times.
+    pub stages: Vec<StageTime>,
+    /// Files written (names relative to the output folder).
+    pub outputs: Vec<String>,
+}
+
+/// Input sizes recorded in the report.
+#[derive(Clone, Debug, Serialize)]
+pub struct InputCounts {
+    /// Keyframes N.
+    pub keyframes: usize,
+    /// Edges E.
+    pub edges: usize,
+    /// Coarse grid `[h, w]`.
+    pub coarse: [usize; 2],
+    /// Front-end image size `[H, W]`.
+    pub image_size: [usize; 2],
+    /// Keyframes left out because no edge touches them.
+    pub isolated_keyframes: Vec<usize>,
+}
+
+/// Runs the reconstruction; see the module docs for the outputs.
+pub fn reconstruct(
+    dataset: &Path,
+    frontend: &Path,
+    out: &Path,
+    params: &ReconstructParams,
+    progress: ProgressFn<'_>,
+) -> Result<ReconstructReport> {
+    let mut stages = Vec::new();
+    let t = Instant::now();
+    progress("read", 0, 1);
+    let export = read_export(frontend)?;
+    // The dataset must at least be a readable EuRoC folder (images give colours later).
+    crate::io::euroc::EurocDataset::open(dataset)?;
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    progress("read", 1, 1);
+    stages.push(StageTime { stage: "read".into(), seconds: t.elapsed().as_secs_f64() });
+
+    let t = Instant::now();
+    let iters = params.ba.max_iters as u64;
+    progress("ba", 0, iters);
+    let mut done = 0u64;
+    let (state, ba_report) = ba::solve(&export, &params.ba, &mut |i, _r| {
+        done = (i as u64 + 1).min(iters);
+        progress("ba", done, iters);
+    })
+    .map_err(|e| Error::Invalid(format!("{}: {e}", frontend.display())))?;
+    progress("ba", iters, iters);
+    stages.push(StageTime { stage: "ba".into(), seconds: t.elapsed().as_secs_f64() });
+
+    let t = Instant::now();
+    progress("covariance", 0, 1);
+    let cov = covariance::compute(&export, &state, &params.ba)
+        .map_err(|e| Error::Invalid(format!("{}: covariance: {e}", frontend.display())))?;
+    progress("covariance", 1, 1);
+    stages.push(StageTime { stage: "covariance".into(), seconds: t.elapsed().as_secs_f64() });
+
+    let t = Instant::now();
+    let mut outputs = Vec::new();
+    let isolated = export.isolated_keyframes();
+    write_trajectory(&out.join("trajectory.txt"), &export, &state, &isolated)?;
+    outputs.push("trajectory.txt".to_string());
+    if params.save_depths {
+        write_depths(&out.join("depths.safetensors"), &export, &state, &cov)?;
+        outputs.push("depths.safetensors".to_string());
+    }
+    stages.push(StageTime { stage: "write".into(), seconds: t.elapsed().as_secs_f64() });
+    outputs.push("report.json".to_string());
+
+    let report = ReconstructReport {
+        version: env!("CARGO_PKG_VERSION").to_string(),
+        dataset: dataset.to_path_buf(),
+        frontend: frontend.to_path_buf(),
+        metadata: export.metadata.clone(),
+        inputs: InputCounts {
+            keyframes: export.n,
+            edges: export.e,
+            coarse: [export.h, export.w],
+            image_size: export.image_size,
+            isolated_keyframes: isolated,
+        },
+        params: params.clone(),
+        ba: ba_report,
+        covariance: CovarianceSummary {
+            method: cov.method.clone(),
+            seconds: cov.seconds,
+            sigma: sigma_stats(&state, &cov),
+        },
+        stages,
+        outputs,
+    };
+    let json = serde_json::to_vec_pretty(&report).map_err(|e| Error::Invalid(format!("report.json: {e}")))?;
+    atomic::write_bytes_atomic(&out.join("report.json"), &json)?;
+    Ok(report)
+}
+
+/// Writes the keyframe trajectory (TUM, `world_from_cam`, export frame), skipping the
+/// keyframes left out of the reconstruction.
+pub fn write_trajectory(path: &Path, export: &FrontendExport, state: &BaState, skip: &[usize]) -> Result<()> {
+    let rows: Vec<(i64, crate::geom::Se3)> = (0..export.n)
+        .filter(|k| !skip.contains(k))
+        .map(|k| (export.timestamps[k], state.poses[k].inverse()))
+        .collect();
+    trajectory::write_tum_ns_file(path, &rows)
+}
+
+/// Writes `depths.safetensors`: the final BA state and its covariance, all F64 so that the
+/// covariance can be recomputed from the export and this file without rounding limits.
+///
+/// | tensor | shape | meaning |
+/// |---|---|---|
+/// | `poses` | [N, 7] | `cam_from_world`, `[tx, ty, tz, qx, qy, qz, qw]` (the contract's layout) |
+/// | `disps` | [N, h, w] | inverse depths (export units⁻¹) |
+/// | `disps_var` | [N, h, w] | marginal variance of each inverse depth; NaN where not optimised |
+/// | `pose_cov` | [N, 6, 6] | marginal pose covariance, tangent `[translation, rotation]`, left perturbation; zeros for fixed poses |
+/// | `timestamps` | [N] | I64, the export's keyframe timestamps |
+pub fn write_depths(path: &Path, export: &FrontendExport, state: &BaState, cov: &Covariance) -> Result<()> {
+    let (n, h, w) = (export.n, export.h, export.w);
+    let mut meta = BTreeMap::new();
+    meta.insert("format".to_string(), "pvfusion-depths".to_string());
+    meta.insert("version".to_string(), "1".to_string());
+    let specs = vec![
+        TensorSpec::new("poses", Dtype::F64, &[n, 7]),
+        TensorSpec::new("disps", Dtype::F64, &[n, h, w]),
+        TensorSpec::new("disps_var", Dtype::F64, &[n, h, w]),
+        TensorSpec::new("pose_cov", Dtype::F64, &[n, 6, 6]),
+        TensorSpec::new("timestamps", Dtype::I64, &[n]),
+    ];
+    let poses: Vec<f64> = state.poses.iter().flat_map(|p| p.to_txyz_qxyzw()).collect();
+    let pose_cov: Vec<f64> = cov
+        .pose_cov
+        .iter()
+        .flat_map(|m| (0..6).flat_map(move |r| (0..6).map(move |c| m[(r, c)])))
+        .collect();
+    SafeTensorsWriter::new(meta, specs).write(path, |i, sink| -> std::result::Result<(), ContainerError> {
+        match i {
+            0 => sink.write_f64s(&poses),
+            1 => sink.write_f64s(&state.disps),
+            2 => sink.write_f64s(&cov.disps_var),
+            3 => sink.write_f64s(&pose_cov),
+            _ => sink.write_i64s(&export.timestamps),
+        }
+    })?;
+    Ok(())
+}
+
+/// Percentiles `p` (0..100) of `v` by nearest rank; `v` is sorted in place.
+pub fn percentiles(v: &mut [f64], p: &[f64]) -> Vec<f64> {
+    v.sort_by(|a, b| a.total_cmp(b));
+    p.iter()
+        .map(|&q| {
+            if v.is_empty() {
+                f64::NAN
+            } else {
+                let r = ((q / 100.0) * (v.len() - 1) as f64).round() as usize;
+                v[r.min(v.len() - 1)]
+            }
+        })
+        .collect()
+}
+
+fn sigma_stats(state: &BaState, cov: &Covariance) -> SigmaStats {
+    let mut s = Vec::new();
+    let mut rel = Vec::new();
+    for (var, d) in cov.disps_var.iter().zip(&state.disps) {
+        if var.is_finite() && *var >= 0.0 {
+            let sd = var.sqrt();
+            s.push(sd);
+            rel.push(sd / d);
+        }
+    }
+    const P: [f64; 5] = [5.0, 25.0, 50.0, 75.0, 95.0];
+    let pixels = s.len();
+    let a = percentiles(&mut s, &P);
+    let b = percentiles(&mut rel, &P);
+    SigmaStats {
+        pixels,
+        sigma_d_percentiles: [a[0], a[1], a[2], a[3], a[4]],
+        relative_percentiles: [b[0], b[1], b[2], b[3], b[4]],
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_by_nearest_rank() {
+        let mut v = vec![5.0, 1.0, 3.0, 2.0, 4.0];
+        assert_eq!(percentiles(&mut v, &[0.0, 50.0, 100.0]), vec![1.0, 3.0, 5.0]);
+        assert!(percentiles(&mut [], &[50.0])[0].is_nan());
+    }
+}
