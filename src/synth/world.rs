@@ -258,8 +258,9 @@ pub struct Scene {
     /// The objects; object `k` uses material `6 + k`.
     pub objects: Vec<Shape>,
     /// Materials: 0 x−, 1 x+, 2 y−, 3 y+ walls, 4 floor, 5 ceiling, then one per object.
-    /// Textured: walls x±, y−, the floor and the four solid objects; textureless: the y+
-    /// wall (6 m × 2.8 m) and the ceiling; repeating: the two checkerboard panels.
+    /// Textured: walls x±, y−, the floor, the four solid objects and the cabinet;
+    /// textureless: the y+ wall (6 m × 2.8 m, partly hidden by the cabinet) and the ceiling;
+    /// repeating: the two checkerboard panels.
     pub materials: Vec<Material>,
     /// Point light position (metres, world).
     pub light: Vector3<f64>,
@@ -299,6 +300,7 @@ impl Scene {
             noise(37, 0.5, 9.0),
             checker(Vector3::y(), Vector3::z()),
             checker(Vector3::y(), Vector3::z()),
+            noise(41, 0.5, 9.0),
         ];
         let objects = vec![
             Shape::Box {
@@ -327,6 +329,11 @@ impl Scene {
             Shape::Box {
                 min: Vector3::new(-3.01, -0.5, 0.6),
                 max: Vector3::new(-2.98, 1.0, 2.0),
+            },
+            // A textured cabinet against the textureless y+ wall (back sunk into the wall).
+            Shape::Box {
+                min: Vector3::new(-1.0, 2.15, 0.0),
+                max: Vector3::new(0.5, 2.51, 1.9),
             },
         ];
         Scene {
