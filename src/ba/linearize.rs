@@ -1,0 +1,379 @@
+//! Residuals, Jacobians and the per-frame normal-equation blocks of the dense BA.
+//!
+//! For an edge `e = (i → j)` and coarse pixel `p = (u, v)` of frame `i` with inverse depth
+//! `d` (export units⁻¹):
+//!
+//! ```text
+//! X_i = ((u − cx)/fx, (v − cy)/fy, 1, d)            homogeneous point in camera i
+//! G   = T_j · T_i⁻¹ = (R, t)                         cam_j_from_cam_i
+//! X_j = (R·X_i[0:3] + t·d, d) = (x, y, z, h)
+//! π   = (fx·x/z + cx, fy·y/z + cy)                   coarse pixels of frame j
+//! r   = target − π                                    (coarse pixels)
+//! ```
+//!
+//! The component `c ∈ {x, y}` carries the information `w_c = weight_scale · weight_c` and
+//! is dropped (both components) when `z < min_depth`. The cost is `½ Σ w_c r_c²`.
+//!
+//! Jacobians of `π` (not of `r`) for the left perturbation `T ← Exp(ξ)·T`, `ξ = [τ, φ]`,
+//! with `q = 1/z`:
+//!
+//! ```text
+//! J_j(x) = fx·[h q, 0, −x h q², −x y q², 1 + x² q², −y q]
+//! J_j(y) = fy·[0, h q, −y h q², −1 − y² q², x y q², x q]
+//! J_i    = −J_j · Adj(G)
+//! J_d(x) = fx·(t_x q − t_z x q²),   J_d(y) = fy·(t_y q − t_z y q²)
+//! ```
+//!
+//! Gauss–Newton for `min ½ Σ w (r − J Δ)²` gives `(Jᵀ W J) Δ = Jᵀ W r` and the update
+//! `x ← x ⊕ Δ`.
+//!
+//! Accumulation trick: because `Adj(G)` is constant over an edge, only the `J_j` blocks are
+//! summed over pixels (`H_jj = Σ J_jᵀ W J_j`, `g_j = Σ J_jᵀ W r`, `e_j(p) = Σ_c w_c J_jᵀ J_d`);
+//! the others follow as `H_ii = Adjᵀ H_jj Adj`, `H_ij = −Adjᵀ H_jj`, `g_i = −Adjᵀ g_j`,
+//! `e_i(p) = −Adjᵀ e_j(p)`.
+
+use faer::Mat;
+use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
+use rayon::prelude::*;
+
+use super::{BaParams, BaState, Graph};
+use crate::io::frontend::FrontendExport;
+
+/// The per-pixel linearisation of one residual pair (both flow components).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct PixelTerms {
+    /// Predicted coarse coordinates `π(X_j)` in frame j.
+    pub proj: [f64; 2],
+    /// `∂π/∂ξ_j`, rows x and y, tangent `[τ, φ]`.
+    pub jac_j: [[f64; 6]; 2],
+    /// `∂π/∂d_i`.
+    pub jac_d: [f64; 2],
+}
+
+/// Relative transform of an edge, as plain matrices for the inner loop.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct EdgeGeom {
+    pub rot: Matrix3<f64>,
+    pub trans: Vector3<f64>,
+    /// `Adj(G)` for tangent order `[τ, φ]`.
+    pub adj: Matrix6<f64>,
+}
+
+impl EdgeGeom {
+    /// `G = T_j · T_i⁻¹` from the two `cam_from_world` poses.
+    pub fn new(pose_i: &crate::geom::Se3, pose_j: &crate::geom::Se3) -> Self {
+        let g = pose_j.compose(&pose_i.inverse());
+        EdgeGeom {
+            rot: g.rotation_matrix(),
+            trans: g.translation,
+            adj: g.adjoint(),
+        }
+    }
+}
+
+/// Projects coarse pixel `(u, v)` with inverse depth `d` through `G`; `None` when the guard
+/// `z < min_depth` drops the residual. `intr = [fx, fy, cx, cy]` (coarse pixels).
+#[inline]
+pub(crate) fn pixel_terms(
+    g: &EdgeGeom,
+    intr: &[f64; 4],
+    u: f64,
+    v: f64,
+    d: f64,
+    min_depth: f64,
+) -> Option<PixelTerms> {
+    let [fx, fy, cx, cy] = *intr;
+    let xn = (u - cx) / fx;
+    let yn = (v - cy) / fy;
+    let r = &g.rot;
+    let t = &g.trans;
+    let x = r[(0, 0)] * xn + r[(0, 1)] * yn + r[(0, 2)] + t.x * d;
+    let y = r[(1, 0)] * xn + r[(1, 1)] * yn + r[(1, 2)] + t.y * d;
+    let z = r[(2, 0)] * xn + r[(2, 1)] * yn + r[(2, 2)] + t.z * d;
+    if z.is_nan() || z < min_depth {
+        return None;
+    }
+    let h = d;
+    let q = 1.0 / z;
+    let q2 = q * q;
+    let jac_j = [
+        [
+            fx * h * q,
+            0.0,
+            -fx * x * h * q2,
+            -fx * x * y * q2,
+            fx * (1.0 + x * x * q2),
+            -fx * y * q,
+        ],
+        [
+            0.0,
+            fy * h * q,
+            -fy * y * h * q2,
+            -fy * (1.0 + y * y * q2),
+            fy * x * y * q2,
+            fy * x * q,
+        ],
+    ];
+    let jac_d = [fx * (t.x * q - t.z * x * q2), fy * (t.y * q - t.z * y * q2)];
+    Some(PixelTerms {
+        proj: [fx * x * q + cx, fy * y * q + cy],
+        jac_j,
+        jac_d,
+    })
+}
+
+/// Normal-equation contributions of one edge that concern only poses.
+#[derive(Clone, Debug)]
+pub(crate) struct EdgeLin {
+    /// `H_jj = Σ J_jᵀ W J_j`.
+    pub hjj: Matrix6<f64>,
+    /// `g_j = Σ J_jᵀ W r`.
+    pub gj: Vector6<f64>,
+    /// `Adj(G)`.
+    pub adj: Matrix6<f64>,
+    /// `½ Σ w r²` of this edge.
+    pub cost: f64,
+    /// Residual pairs kept by the depth guard with a positive weight.
+    pub valid: usize,
+}
+
+/// Everything the linearisation produces for one optimised depth map (source frame k).
+#[derive(Clone, Debug)]
+pub(crate) struct FrameLin {
+    /// `E_k`: `6·|N(k)| × hw`, column p = stacked `Σ_c w_c J_aᵀ J_d` for the coupled free
+    /// poses `a ∈ N(k)` (order of `Graph::frames[..].coupled`). The Schur step scales it in
+    /// place by `C^{-1/2}` (see [`FrameLin::scaled`]).
+    pub m: Mat<f64>,
+    /// Whether `m` has already been scaled by `C^{-1/2}` column-wise.
+    pub scaled: bool,
+    /// Depth diagonal `C(p) = Σ_e Σ_c w_c J_d² + η(p)`.
+    pub c: Vec<f64>,
+    /// Data part of `C` (without η), used for reporting weakly observed pixels.
+    pub c_data: Vec<f64>,
+    /// `b_d(p) = Σ_e Σ_c w_c r_c J_d`.
+    pub b: Vec<f64>,
+}
+
+/// The linearised problem at one state.
+#[derive(Clone, Debug)]
+pub(crate) struct Linearization {
+    /// One entry per edge (index = edge index); edges of excluded frames have zeros.
+    pub edges: Vec<EdgeLin>,
+    /// One entry per optimised depth map, in the order of `Graph::frames`.
+    pub frames: Vec<FrameLin>,
+    /// Total cost `½ Σ w r²`.
+    pub cost: f64,
+}
+
+/// `η(p) = eta_scale · damping(k, p) + eta_eps`.
+#[inline]
+pub(crate) fn eta(export: &FrontendExport, params: &BaParams, k: usize, p: usize) -> f64 {
+    params.eta_scale * f64::from(export.damping_at(k, p)) + params.eta_eps
+}
+
+/// Linearises all edges at `state`. Parallel over source frames (each frame handles its own
+/// edges in edge order, so the pixel sums need no cross-thread reduction and the result is
+/// bit-identical for any thread count).
+pub(crate) fn linearize(
+    export: &FrontendExport,
+    state: &BaState,
+    params: &BaParams,
+    graph: &Graph,
+) -> Linearization {
+    let hw = export.pixels();
+    let results: Vec<(FrameLin, Vec<(usize, EdgeLin)>)> = graph
+        .frames
+        .par_iter()
+        .map(|fg| {
+            let k = fg.k;
+            let n_rows = 6 * fg.coupled.len();
+            let mut m = Mat::<f64>::zeros(n_rows, hw);
+            let mut c_data = vec![0.0; hw];
+            let mut b = vec![0.0; hw];
+            let mut edges = Vec::with_capacity(fg.edges.len());
+            for es in &fg.edges {
+                let lin = linearize_edge(export, state, params, es, &mut m, &mut c_data, &mut b);
+                edges.push((es.e, lin));
+            }
+            let c = (0..hw)
+                .map(|p| c_data[p] + eta(export, params, k, p))
+                .collect();
+            (
+                FrameLin {
+                    m,
+                    scaled: false,
+                    c,
+                    c_data,
+                    b,
+                },
+                edges,
+            )
+        })
+        .collect();
+    let mut edges = vec![
+        EdgeLin {
+            hjj: Matrix6::zeros(),
+            gj: Vector6::zeros(),
+            adj: Matrix6::identity(),
+            cost: 0.0,
+            valid: 0,
+        };
+        export.e
+    ];
+    let mut frames = Vec::with_capacity(results.len());
+    for (fl, el) in results {
+        frames.push(fl);
+        for (e, lin) in el {
+            edges[e] = lin;
+        }
+    }
+    // Sum in edge order: deterministic.
+    let cost = edges.iter().map(|e| e.cost).sum();
+    Linearization {
+        edges,
+        frames,
+        cost,
+    }
+}
+
+/// One edge: accumulates `H_jj`, `g_j`, cost, and the per-pixel `E`, `C`, `b_d` of frame i.
+fn linearize_edge(
+    export: &FrontendExport,
+    state: &BaState,
+    params: &BaParams,
+    es: &super::EdgeSlot,
+    m: &mut Mat<f64>,
+    c_data: &mut [f64],
+    b: &mut [f64],
+) -> EdgeLin {
+    let (h, w) = (export.h, export.w);
+    let hw = h * w;
+    let e = es.e;
+    let i = export.ii[e];
+    let j = export.jj[e];
+    let geom = EdgeGeom::new(&state.poses[i], &state.poses[j]);
+    let intr = export.intrinsics;
+    // Upper triangle of H_jj, row-major (21 entries), for speed.
+    let mut hu = [0.0f64; 21];
+    let mut gj = [0.0f64; 6];
+    let mut cost = 0.0;
+    let mut valid = 0usize;
+    let neg_adj_t: Matrix6<f64> = -geom.adj.transpose();
+    let disps = &state.disps[i * hw..(i + 1) * hw];
+    let base = e * hw * 2;
+    for v in 0..h {
+        for u in 0..w {
+            let p = v * w + u;
+            let wx = params.weight_scale * f64::from(export.weight[base + 2 * p]);
+            let wy = params.weight_scale * f64::from(export.weight[base + 2 * p + 1]);
+            if wx <= 0.0 && wy <= 0.0 {
+                continue;
+            }
+            let Some(pt) =
+                pixel_terms(&geom, &intr, u as f64, v as f64, disps[p], params.min_depth)
+            else {
+                continue;
+            };
+            valid += 1;
+            let rx = f64::from(export.target[base + 2 * p]) - pt.proj[0];
+            let ry = f64::from(export.target[base + 2 * p + 1]) - pt.proj[1];
+            cost += 0.5 * (wx * rx * rx + wy * ry * ry);
+            let jx = &pt.jac_j[0];
+            let jy = &pt.jac_j[1];
+            let mut idx = 0;
+            for a in 0..6 {
+                let ax = wx * jx[a];
+                let ay = wy * jy[a];
+                for bb in a..6 {
+                    hu[idx] += ax * jx[bb] + ay * jy[bb];
+                    idx += 1;
+                }
+                gj[a] += ax * rx + ay * ry;
+            }
+            let [dx, dy] = pt.jac_d;
+            c_data[p] += wx * dx * dx + wy * dy * dy;
+            b[p] += wx * rx * dx + wy * ry * dy;
+            let mut ej = [0.0f64; 6];
+            for a in 0..6 {
+                ej[a] = wx * jx[a] * dx + wy * jy[a] * dy;
+            }
+            let mut col = m.col_mut(p);
+            if let Some(sj) = es.slot_j {
+                for a in 0..6 {
+                    col[6 * sj + a] += ej[a];
+                }
+            }
+            if let Some(si) = es.slot_i {
+                for a in 0..6 {
+                    let mut s = 0.0;
+                    for bb in 0..6 {
+                        s += neg_adj_t[(a, bb)] * ej[bb];
+                    }
+                    col[6 * si + a] += s;
+                }
+            }
+        }
+    }
+    let mut hjj = Matrix6::zeros();
+    let mut idx = 0;
+    for a in 0..6 {
+        for bb in a..6 {
+            hjj[(a, bb)] = hu[idx];
+            hjj[(bb, a)] = hu[idx];
+            idx += 1;
+        }
+    }
+    EdgeLin {
+        hjj,
+        gj: Vector6::from_column_slice(&gj),
+        adj: geom.adj,
+        cost,
+        valid,
+    }
+}
+
+/// Cost `½ Σ w r²` at `state` without Jacobians (used by tests and diagnostics).
+#[cfg(test)]
+pub(crate) fn cost_only(
+    export: &FrontendExport,
+    state: &BaState,
+    params: &BaParams,
+    graph: &Graph,
+) -> f64 {
+    let (h, w) = (export.h, export.w);
+    let hw = h * w;
+    let per_edge: Vec<f64> = (0..export.e)
+        .into_par_iter()
+        .map(|e| {
+            if !graph.edge_used[e] {
+                return 0.0;
+            }
+            let i = export.ii[e];
+            let j = export.jj[e];
+            let geom = EdgeGeom::new(&state.poses[i], &state.poses[j]);
+            let mut cost = 0.0;
+            for v in 0..h {
+                for u in 0..w {
+                    let p = v * w + u;
+                    let q = (e * hw + p) * 2;
+                    let wx = params.weight_scale * f64::from(export.weight[q]);
+                    let wy = params.weight_scale * f64::from(export.weight[q + 1]);
+                    if let Some(pt) = pixel_terms(
+                        &geom,
+                        &export.intrinsics,
+                        u as f64,
+                        v as f64,
+                        state.disps[i * hw + p],
+                        params.min_depth,
+                    ) {
+                        let rx = f64::from(export.target[q]) - pt.proj[0];
+                        let ry = f64::from(export.target[q + 1]) - pt.proj[1];
+                        cost += 0.5 * (wx * rx * rx + wy * ry * ry);
+                    }
+                }
+            }
+            cost
+        })
+        .collect();
+    per_edge.iter().sum()
+}
