@@ -32,6 +32,7 @@
 //! the others follow as `H_ii = Adjᵀ H_jj Adj`, `H_ij = −Adjᵀ H_jj`, `g_i = −Adjᵀ g_j`,
 //! `e_i(p) = −Adjᵀ e_j(p)`.
 
+use faer::prelude::ReborrowMut;
 use faer::Mat;
 use nalgebra::{Matrix3, Matrix6, Vector3, Vector6};
 use rayon::prelude::*;
@@ -74,6 +75,7 @@ impl EdgeGeom {
 /// Projects coarse pixel `(u, v)` with inverse depth `d` through `G`; `None` when the guard
 /// `z < min_depth` drops the residual. `intr = [fx, fy, cx, cy]` (coarse pixels).
 #[inline]
+#[cfg_attr(not(test), allow(dead_code))]
 pub(crate) fn pixel_terms(
     g: &EdgeGeom,
     intr: &[f64; 4],
@@ -83,43 +85,7 @@ pub(crate) fn pixel_terms(
     min_depth: f64,
 ) -> Option<PixelTerms> {
     let [fx, fy, cx, cy] = *intr;
-    let xn = (u - cx) / fx;
-    let yn = (v - cy) / fy;
-    let r = &g.rot;
-    let t = &g.trans;
-    let x = r[(0, 0)] * xn + r[(0, 1)] * yn + r[(0, 2)] + t.x * d;
-    let y = r[(1, 0)] * xn + r[(1, 1)] * yn + r[(1, 2)] + t.y * d;
-    let z = r[(2, 0)] * xn + r[(2, 1)] * yn + r[(2, 2)] + t.z * d;
-    if z.is_nan() || z < min_depth {
-        return None;
-    }
-    let h = d;
-    let q = 1.0 / z;
-    let q2 = q * q;
-    let jac_j = [
-        [
-            fx * h * q,
-            0.0,
-            -fx * x * h * q2,
-            -fx * x * y * q2,
-            fx * (1.0 + x * x * q2),
-            -fx * y * q,
-        ],
-        [
-            0.0,
-            fy * h * q,
-            -fy * y * h * q2,
-            -fy * (1.0 + y * y * q2),
-            fy * x * y * q2,
-            fy * x * q,
-        ],
-    ];
-    let jac_d = [fx * (t.x * q - t.z * x * q2), fy * (t.y * q - t.z * y * q2)];
-    Some(PixelTerms {
-        proj: [fx * x * q + cx, fy * y * q + cy],
-        jac_j,
-        jac_d,
-    })
+    pixel_terms_n(g, intr, (u - cx) / fx, (v - cy) / fy, d, min_depth)
 }
 
 /// Normal-equation contributions of one edge that concern only poses.
@@ -191,8 +157,18 @@ pub(crate) fn linearize(
             let mut c_data = vec![0.0; hw];
             let mut b = vec![0.0; hw];
             let mut edges = Vec::with_capacity(fg.edges.len());
+            let mut scratch = EdgeScratch::new(export);
             for es in &fg.edges {
-                let lin = linearize_edge(export, state, params, es, &mut m, &mut c_data, &mut b);
+                let lin = linearize_edge(
+                    export,
+                    state,
+                    params,
+                    es,
+                    &mut m,
+                    &mut c_data,
+                    &mut b,
+                    &mut scratch,
+                );
                 edges.push((es.e, lin));
             }
             let c = (0..hw)
@@ -236,7 +212,88 @@ pub(crate) fn linearize(
     }
 }
 
+/// Per-task scratch buffers reused across the edges of a frame.
+pub(crate) struct EdgeScratch {
+    /// `e_j(p)` columns, `6 × hw` column-major (`ej[6p + x]`).
+    ej: Vec<f64>,
+    /// `J_j(c)` rows of the valid residuals, row-major `[rows, 6]`.
+    a: Vec<f64>,
+    /// `w_c · J_j(c)`, same layout.
+    aw: Vec<f64>,
+    /// Normalised coordinates `((u − cx)/fx, (v − cy)/fy)` of every pixel.
+    xy: Vec<[f64; 2]>,
+}
+
+impl EdgeScratch {
+    pub(crate) fn new(export: &FrontendExport) -> Self {
+        let hw = export.pixels();
+        let [fx, fy, cx, cy] = export.intrinsics;
+        let xy = (0..hw)
+            .map(|p| {
+                let (v, u) = ((p / export.w) as f64, (p % export.w) as f64);
+                [(u - cx) / fx, (v - cy) / fy]
+            })
+            .collect();
+        EdgeScratch {
+            ej: vec![0.0; 6 * hw],
+            a: vec![0.0; 12 * hw],
+            aw: vec![0.0; 12 * hw],
+            xy,
+        }
+    }
+}
+
+/// [`pixel_terms`] from precomputed normalised coordinates `(xn, yn)`.
+#[inline(always)]
+fn pixel_terms_n(
+    g: &EdgeGeom,
+    intr: &[f64; 4],
+    xn: f64,
+    yn: f64,
+    d: f64,
+    min_depth: f64,
+) -> Option<PixelTerms> {
+    let [fx, fy, cx, cy] = *intr;
+    let r = &g.rot;
+    let t = &g.trans;
+    let x = r[(0, 0)] * xn + r[(0, 1)] * yn + r[(0, 2)] + t.x * d;
+    let y = r[(1, 0)] * xn + r[(1, 1)] * yn + r[(1, 2)] + t.y * d;
+    let z = r[(2, 0)] * xn + r[(2, 1)] * yn + r[(2, 2)] + t.z * d;
+    if z.is_nan() || z < min_depth {
+        return None;
+    }
+    let h = d;
+    let q = 1.0 / z;
+    let q2 = q * q;
+    Some(PixelTerms {
+        proj: [fx * x * q + cx, fy * y * q + cy],
+        jac_j: [
+            [
+                fx * h * q,
+                0.0,
+                -fx * x * h * q2,
+                -fx * x * y * q2,
+                fx * (1.0 + x * x * q2),
+                -fx * y * q,
+            ],
+            [
+                0.0,
+                fy * h * q,
+                -fy * y * h * q2,
+                -fy * (1.0 + y * y * q2),
+                fy * x * y * q2,
+                fy * x * q,
+            ],
+        ],
+        jac_d: [fx * (t.x * q - t.z * x * q2), fy * (t.y * q - t.z * y * q2)],
+    })
+}
+
 /// One edge: accumulates `H_jj`, `g_j`, cost, and the per-pixel `E`, `C`, `b_d` of frame i.
+///
+/// `H_jj = Aᵀ(W A)` with `A` the Jacobian rows (one GEMM), and the pose-i rows of
+/// `E` as `−Adjᵀ · [e_j(p)]_p` (one 6×6 × 6×hw GEMM).
+#[allow(clippy::too_many_arguments)]
 fn linearize_edge(
     export: &FrontendExport,
     state: &BaState,
@@ -245,86 +302,102 @@ fn linearize_edge(
     m: &mut Mat<f64>,
     c_data: &mut [f64],
     b: &mut [f64],
+    scratch: &mut EdgeScratch,
 ) -> EdgeLin {
-    let (h, w) = (export.h, export.w);
-    let hw = h * w;
+    let hw = export.pixels();
     let e = es.e;
     let i = export.ii[e];
     let j = export.jj[e];
     let geom = EdgeGeom::new(&state.poses[i], &state.poses[j]);
     let intr = export.intrinsics;
-    // Upper triangle of H_jj, row-major (21 entries), for speed.
-    let mut hu = [0.0f64; 21];
     let mut gj = [0.0f64; 6];
     let mut cost = 0.0;
     let mut valid = 0usize;
-    let neg_adj_t: Matrix6<f64> = -geom.adj.transpose();
+    let mut rows = 0usize;
     let disps = &state.disps[i * hw..(i + 1) * hw];
     let base = e * hw * 2;
-    for v in 0..h {
-        for u in 0..w {
-            let p = v * w + u;
-            let wx = params.weight_scale * f64::from(export.weight[base + 2 * p]);
-            let wy = params.weight_scale * f64::from(export.weight[base + 2 * p + 1]);
-            if wx <= 0.0 && wy <= 0.0 {
-                continue;
-            }
-            let Some(pt) =
-                pixel_terms(&geom, &intr, u as f64, v as f64, disps[p], params.min_depth)
-            else {
-                continue;
-            };
-            valid += 1;
-            let rx = f64::from(export.target[base + 2 * p]) - pt.proj[0];
-            let ry = f64::from(export.target[base + 2 * p + 1]) - pt.proj[1];
-            cost += 0.5 * (wx * rx * rx + wy * ry * ry);
-            let jx = &pt.jac_j[0];
-            let jy = &pt.jac_j[1];
-            let mut idx = 0;
-            for a in 0..6 {
-                let ax = wx * jx[a];
-                let ay = wy * jy[a];
-                for bb in a..6 {
-                    hu[idx] += ax * jx[bb] + ay * jy[bb];
-                    idx += 1;
-                }
-                gj[a] += ax * rx + ay * ry;
-            }
-            let [dx, dy] = pt.jac_d;
-            c_data[p] += wx * dx * dx + wy * dy * dy;
-            b[p] += wx * rx * dx + wy * ry * dy;
-            let mut ej = [0.0f64; 6];
-            for a in 0..6 {
-                ej[a] = wx * jx[a] * dx + wy * jy[a] * dy;
-            }
-            let mut col = m.col_mut(p);
-            if let Some(sj) = es.slot_j {
-                for a in 0..6 {
-                    col[6 * sj + a] += ej[a];
-                }
-            }
-            if let Some(si) = es.slot_i {
-                for a in 0..6 {
-                    let mut s = 0.0;
-                    for bb in 0..6 {
-                        s += neg_adj_t[(a, bb)] * ej[bb];
-                    }
-                    col[6 * si + a] += s;
-                }
+    let tgt = &export.target[base..base + 2 * hw];
+    let wgt = &export.weight[base..base + 2 * hw];
+    let EdgeScratch { ej, a, aw, xy } = scratch;
+    let ws = params.weight_scale;
+    for (p, ((((col, tw), wp), &d), &[xn, yn])) in ej
+        .chunks_exact_mut(6)
+        .zip(tgt.chunks_exact(2))
+        .zip(wgt.chunks_exact(2))
+        .zip(disps.iter())
+        .zip(xy.iter())
+        .enumerate()
+    {
+        let wx = ws * f64::from(wp[0]);
+        let wy = ws * f64::from(wp[1]);
+        let terms = if wx > 0.0 || wy > 0.0 {
+            pixel_terms_n(&geom, &intr, xn, yn, d, params.min_depth)
+        } else {
+            None
+        };
+        let Some(pt) = terms else {
+            col.fill(0.0);
+            continue;
+        };
+        valid += 1;
+        let rx = f64::from(tw[0]) - pt.proj[0];
+        let ry = f64::from(tw[1]) - pt.proj[1];
+        cost += 0.5 * (wx * rx * rx + wy * ry * ry);
+        let jx = &pt.jac_j[0];
+        let jy = &pt.jac_j[1];
+        let [dx, dy] = pt.jac_d;
+        c_data[p] += wx * dx * dx + wy * dy * dy;
+        b[p] += wx * rx * dx + wy * ry * dy;
+        let (wxd, wyd, wxr, wyr) = (wx * dx, wy * dy, wx * rx, wy * ry);
+        let arow = &mut a[6 * rows..6 * rows + 12];
+        let awrow = &mut aw[6 * rows..6 * rows + 12];
+        for x in 0..6 {
+            col[x] = wxd * jx[x] + wyd * jy[x];
+            gj[x] += wxr * jx[x] + wyr * jy[x];
+            arow[x] = jx[x];
+            arow[6 + x] = jy[x];
+            awrow[x] = wx * jx[x];
+            awrow[6 + x] = wy * jy[x];
+        }
+        rows += 2;
+    }
+    let ej = faer::MatRef::from_column_major_slice(&ej[..], 6, hw);
+    let mut hm = Mat::<f64>::zeros(6, 6);
+    if rows > 0 {
+        let av = faer::MatRef::from_row_major_slice(&a[..6 * rows], rows, 6);
+        let awv = faer::MatRef::from_row_major_slice(&aw[..6 * rows], rows, 6);
+        faer::linalg::matmul::matmul(
+            hm.as_mut(),
+            faer::Accum::Replace,
+            av.transpose(),
+            awv,
+            1.0,
+            faer::Par::Seq,
+        );
+    }
+    if let Some(sj) = es.slot_j {
+        let mut dst = m.as_mut().subrows_mut(6 * sj, 6);
+        for p in 0..hw {
+            let src = ej.col(p);
+            let mut d = dst.rb_mut().col_mut(p);
+            for x in 0..6 {
+                d[x] += src[x];
             }
         }
     }
-    let mut hjj = Matrix6::zeros();
-    let mut idx = 0;
-    for a in 0..6 {
-        for bb in a..6 {
-            hjj[(a, bb)] = hu[idx];
-            hjj[(bb, a)] = hu[idx];
-            idx += 1;
-        }
+    if let Some(si) = es.slot_i {
+        let neg_adj_t = Mat::<f64>::from_fn(6, 6, |r, c| -geom.adj[(c, r)]);
+        faer::linalg::matmul::matmul(
+            m.as_mut().subrows_mut(6 * si, 6),
+            faer::Accum::Add,
+            neg_adj_t.as_ref(),
+            ej,
+            1.0,
+            faer::Par::Seq,
+        );
     }
     EdgeLin {
-        hjj,
+        hjj: Matrix6::from_fn(|r, c| 0.5 * (hm[(r, c)] + hm[(c, r)])),
         gj: Vector6::from_column_slice(&gj),
         adj: geom.adj,
         cost,

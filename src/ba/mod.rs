@@ -145,6 +145,13 @@ pub struct IterationReport {
     pub max_disp_step: f64,
     /// Wall time of the iteration.
     pub seconds: f64,
+    /// Of which: building the reduced system (Schur complement, LM terms).
+    pub seconds_schur: f64,
+    /// Of which: Cholesky solve, back-substitution and retraction.
+    pub seconds_solve: f64,
+    /// Of which: linearisation at the updated state (gives `cost_after`; reused by the
+    /// next iteration).
+    pub seconds_linearize: f64,
 }
 
 /// Summary of a BA run.
@@ -529,7 +536,8 @@ impl LinearSolver {
     }
 }
 
-/// One Gauss–Newton step from a linearisation: returns `(Δξ [6P], Δd per frame group)`.
+/// One Gauss–Newton step from a linearisation: returns `(Δξ [6P], Δd per frame group,
+/// seconds of the Schur step, seconds of the solve + back-substitution)`.
 pub(crate) fn gn_step(
     lin: &mut Linearization,
     graph: &Graph,
@@ -537,12 +545,15 @@ pub(crate) fn gn_step(
     solver: &LinearSolver,
     export: &FrontendExport,
     params: &BaParams,
-) -> Result<(Vec<f64>, Vec<Vec<f64>>), usize> {
+) -> Result<(Vec<f64>, Vec<Vec<f64>>, f64, f64), usize> {
+    let t0 = Instant::now();
     let mut red = schur::build_reduced(lin, graph, pat, &export.ii, &export.jj);
     schur::apply_lm(&mut red, pat, params.lm, params.ep);
+    let t_schur = t0.elapsed().as_secs_f64();
+    let t1 = Instant::now();
     let dxi = solver.solve(&red, pat)?;
     let dd = schur::back_substitute(lin, graph, &dxi, params.skip_first_pose_backsub);
-    Ok((dxi, dd))
+    Ok((dxi, dd, t_schur, t1.elapsed().as_secs_f64()))
 }
 
 /// Applies an update: `T ← Exp(Δξ)·T` for free poses, `d ← max(d + Δd, min_disp)`.
@@ -666,7 +677,7 @@ pub fn solve(
     for it in 0..params.max_iters {
         let t0 = Instant::now();
         let cost_before = lin.cost;
-        let (dxi, dd) =
+        let (dxi, dd, seconds_schur, seconds_solve) =
             gn_step(&mut lin, &graph, &pat, &solver, export, params).map_err(|pivot| {
                 BaError::NotPositiveDefinite {
                     stage: "bundle adjustment".into(),
@@ -682,7 +693,9 @@ pub fn solve(
         let (next, max_pose_step, max_disp_step) =
             retract(&state, &graph, &dxi, &dd, hw, params.min_disp);
         drop(lin);
+        let t_lin = Instant::now();
         let next_lin = linearize::linearize(export, &next, params, &graph);
+        let seconds_linearize = t_lin.elapsed().as_secs_f64();
         let cost_after = next_lin.cost;
         let rep = IterationReport {
             cost_before,
@@ -690,6 +703,9 @@ pub fn solve(
             max_pose_step,
             max_disp_step,
             seconds: t0.elapsed().as_secs_f64(),
+            seconds_schur,
+            seconds_solve,
+            seconds_linearize,
         };
         on_iter(it, &rep);
         iterations.push(rep);

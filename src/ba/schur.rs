@@ -12,6 +12,7 @@
 //! per frame `M_k = E_k C_k^{-1/2}` (`6|N(k)| × hw`) and `S −= M_k M_kᵀ` scattered onto the
 //! blocks `N(k) × N(k)`; the product is one GEMM per frame (the hot path).
 
+use faer::linalg::matmul::triangular::BlockStructure;
 use faer::{Accum, Mat, Par};
 use nalgebra::{Matrix6, Vector6};
 use rayon::prelude::*;
@@ -216,11 +217,15 @@ pub(crate) fn build_reduced(
             }
             fl.scaled = true;
             let mut g = Mat::<f64>::zeros(rows, rows);
-            faer::linalg::matmul::matmul(
+            // Lower triangle only (S is symmetric): half the flops of a full GEMM.
+            faer::linalg::matmul::triangular::matmul(
                 g.as_mut(),
+                BlockStructure::TriangularLower,
                 Accum::Replace,
                 fl.m.as_ref(),
+                BlockStructure::Rectangular,
                 fl.m.as_ref().transpose(),
+                BlockStructure::Rectangular,
                 1.0,
                 Par::Seq,
             );
@@ -240,7 +245,9 @@ pub(crate) fn build_reduced(
                     let blk = &mut blocks[idx];
                     for r in 0..6 {
                         for c in 0..6 {
-                            blk[(r, c)] -= g[(6 * s + r, 6 * t + c)];
+                            // Only g's lower triangle is computed (s ≥ t here).
+                            let (x, y) = (6 * s + r, 6 * t + c);
+                            blk[(r, c)] -= if x >= y { g[(x, y)] } else { g[(y, x)] };
                         }
                     }
                 }
