@@ -536,8 +536,19 @@ impl LinearSolver {
     }
 }
 
-/// One Gauss–Newton step from a linearisation: returns `(Δξ [6P], Δd per frame group,
-/// seconds of the Schur step, seconds of the solve + back-substitution)`.
+/// The result of one Gauss–Newton step.
+pub(crate) struct Step {
+    /// `Δξ`, `6P`.
+    pub dxi: Vec<f64>,
+    /// `Δd` per frame group.
+    pub dd: Vec<Vec<f64>>,
+    /// Seconds of the Schur step.
+    pub t_schur: f64,
+    /// Seconds of the solve and back-substitution.
+    pub t_solve: f64,
+}
+
+/// One Gauss–Newton step from a linearisation.
 pub(crate) fn gn_step(
     lin: &mut Linearization,
     graph: &Graph,
@@ -545,7 +556,7 @@ pub(crate) fn gn_step(
     solver: &LinearSolver,
     export: &FrontendExport,
     params: &BaParams,
-) -> Result<(Vec<f64>, Vec<Vec<f64>>, f64, f64), usize> {
+) -> Result<Step, usize> {
     let t0 = Instant::now();
     let mut red = schur::build_reduced(lin, graph, pat, &export.ii, &export.jj);
     schur::apply_lm(&mut red, pat, params.lm, params.ep);
@@ -553,7 +564,12 @@ pub(crate) fn gn_step(
     let t1 = Instant::now();
     let dxi = solver.solve(&red, pat)?;
     let dd = schur::back_substitute(lin, graph, &dxi, params.skip_first_pose_backsub);
-    Ok((dxi, dd, t_schur, t1.elapsed().as_secs_f64()))
+    Ok(Step {
+        dxi,
+        dd,
+        t_schur,
+        t_solve: t1.elapsed().as_secs_f64(),
+    })
 }
 
 /// Applies an update: `T ← Exp(Δξ)·T` for free poses, `d ← max(d + Δd, min_disp)`.
@@ -677,18 +693,22 @@ pub fn solve(
     for it in 0..params.max_iters {
         let t0 = Instant::now();
         let cost_before = lin.cost;
-        let (dxi, dd, seconds_schur, seconds_solve) =
-            gn_step(&mut lin, &graph, &pat, &solver, export, params).map_err(|pivot| {
-                BaError::NotPositiveDefinite {
-                    stage: "bundle adjustment".into(),
-                    iteration: Some(it),
-                    pivot,
-                    frame: match solver {
-                        LinearSolver::Dense => graph.frame_of_row(pivot),
-                        LinearSolver::Sparse(_) => graph.free_kf.first().copied().unwrap_or(0),
-                    },
-                }
-            })?;
+        let Step {
+            dxi,
+            dd,
+            t_schur: seconds_schur,
+            t_solve: seconds_solve,
+        } = gn_step(&mut lin, &graph, &pat, &solver, export, params).map_err(|pivot| {
+            BaError::NotPositiveDefinite {
+                stage: "bundle adjustment".into(),
+                iteration: Some(it),
+                pivot,
+                frame: match solver {
+                    LinearSolver::Dense => graph.frame_of_row(pivot),
+                    LinearSolver::Sparse(_) => graph.free_kf.first().copied().unwrap_or(0),
+                },
+            }
+        })?;
         check_finite_step(&graph, &dxi, &dd, it)?;
         let (next, max_pose_step, max_disp_step) =
             retract(&state, &graph, &dxi, &dd, hw, params.min_disp);

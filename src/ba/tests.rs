@@ -98,7 +98,7 @@ fn check_schur_vs_dense(fix: usize, skip: bool) {
     let pat = BlockPattern::new(&graph, &export.ii, &export.jj);
     let mut lin = linearize(&export, &state, &params, &graph);
     let solver = LinearSolver::new(SolverChoice::Dense, &pat).unwrap();
-    let (dxi, dd, _, _) = gn_step(&mut lin, &graph, &pat, &solver, &export, &params).unwrap();
+    let Step { dxi, dd, .. } = gn_step(&mut lin, &graph, &pat, &solver, &export, &params).unwrap();
 
     let (mut h, g) = full_normal_equations(&export, &state, &params, &graph);
     let np = 6 * graph.free_kf.len();
