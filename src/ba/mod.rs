@@ -32,6 +32,7 @@
 
 #![allow(clippy::needless_range_loop)] // index loops mirror the equations
 
+pub mod align;
 pub mod linearize;
 pub mod schur;
 pub mod solve;
