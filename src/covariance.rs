@@ -35,7 +35,7 @@ use faer::{Accum, Mat, Par};
 use nalgebra::Matrix6;
 use rayon::prelude::*;
 
-use crate::ba::linearize::linearize;
+use crate::ba::linearize::{linearize, Linearization};
 use crate::ba::schur::{build_reduced, BlockPattern};
 use crate::ba::solve::{dense_cholesky, dense_inverse, BlockCholesky};
 #[cfg(test)]
@@ -53,8 +53,13 @@ pub struct Covariance {
     /// `[N, h, w]`: marginal variance of every coarse inverse depth ((export units⁻¹)²);
     /// NaN for frames whose depth is not optimised (not the source of any edge).
     pub disps_var: Vec<f64>,
-    /// Wall time of the computation (linearisation included).
+    /// Wall time of the computation (linearisation included when [`compute`] did it).
     pub seconds: f64,
+    /// Of which: the linearisation at the state (0 when reused from the BA, see
+    /// [`crate::ba::solve_with_covariance`]).
+    pub seconds_linearize: f64,
+    /// Of which: Schur complement, factorisation and the blocks of `Σ_T`.
+    pub seconds_inverse: f64,
     /// `"dense-inverse"` or `"selected-inversion"`.
     pub method: String,
 }
@@ -115,8 +120,27 @@ fn compute_with(
     }
     let graph = Graph::new(export, params.fix_poses)?;
     let pat = BlockPattern::new(&graph, &export.ii, &export.jj);
-    let mut lin = linearize(export, state, params, &graph);
-    let red = build_reduced(&mut lin, &graph, &pat, &export.ii, &export.jj);
+    let lin = linearize(export, state, params, &graph);
+    let seconds_linearize = t0.elapsed().as_secs_f64();
+    let mut cov = from_linearization(export, params, &graph, &pat, lin, force_dense)?;
+    cov.seconds_linearize = seconds_linearize;
+    cov.seconds = t0.elapsed().as_secs_f64();
+    Ok(cov)
+}
+
+/// The covariance from a linearisation taken at the state of interest (not yet scaled by
+/// the Schur step). `seconds` covers only the work done here.
+pub(crate) fn from_linearization(
+    export: &FrontendExport,
+    params: &BaParams,
+    graph: &Graph,
+    pat: &BlockPattern,
+    mut lin: Linearization,
+    force_dense: Option<bool>,
+) -> Result<Covariance, BaError> {
+    let t0 = Instant::now();
+    let hw = export.pixels();
+    let red = build_reduced(&mut lin, graph, pat, &export.ii, &export.jj);
     let dense = force_dense.unwrap_or_else(|| use_dense(params.solver, pat.p));
     let not_pd = |pivot: usize, frame: usize| BaError::NotPositiveDefinite {
         stage: "covariance".into(),
@@ -127,14 +151,15 @@ fn compute_with(
     let sigma = if pat.p == 0 {
         SigmaT::Dense(Mat::zeros(0, 0))
     } else if dense {
-        let l = dense_cholesky(red.to_dense(&pat))
+        let l = dense_cholesky(red.to_dense(pat))
             .map_err(|e| not_pd(e.pivot, graph.frame_of_row(e.pivot)))?;
         SigmaT::Dense(dense_inverse(&l))
     } else {
-        let f = BlockCholesky::factor(&red, &pat)
+        let f = BlockCholesky::factor(&red, pat)
             .map_err(|e| not_pd(e.pivot, graph.frame_of_row(e.pivot)))?;
         SigmaT::Selected(f.selected_inverse())
     };
+    let seconds_inverse = t0.elapsed().as_secs_f64();
     let method = if dense {
         "dense-inverse"
     } else {
@@ -202,6 +227,8 @@ fn compute_with(
         pose_cov,
         disps_var,
         seconds: t0.elapsed().as_secs_f64(),
+        seconds_linearize: 0.0,
+        seconds_inverse,
         method: method.to_string(),
     })
 }

@@ -637,6 +637,37 @@ pub fn solve(
     params: &BaParams,
     on_iter: &mut dyn FnMut(usize, &IterationReport),
 ) -> Result<(BaState, BaReport), BaError> {
+    solve_impl(export, params, on_iter).map(|r| (r.state, r.report))
+}
+
+/// [`solve`] followed by the covariance at the returned state
+/// ([`crate::covariance::compute`]), reusing the BA's last linearisation, which was taken
+/// exactly at that state (identical results, one linearisation less).
+pub fn solve_with_covariance(
+    export: &FrontendExport,
+    params: &BaParams,
+    on_iter: &mut dyn FnMut(usize, &IterationReport),
+) -> Result<(BaState, BaReport, crate::covariance::Covariance), BaError> {
+    let r = solve_impl(export, params, on_iter)?;
+    let cov = crate::covariance::from_linearization(export, params, &r.graph, &r.pat, r.lin, None)?;
+    Ok((r.state, r.report, cov))
+}
+
+/// Everything a BA run leaves behind.
+struct SolveResult {
+    state: BaState,
+    report: BaReport,
+    graph: Graph,
+    pat: BlockPattern,
+    /// Linearisation at `state` (unscaled).
+    lin: Linearization,
+}
+
+fn solve_impl(
+    export: &FrontendExport,
+    params: &BaParams,
+    on_iter: &mut dyn FnMut(usize, &IterationReport),
+) -> Result<SolveResult, BaError> {
     validate(export)?;
     let graph = Graph::new(export, params.fix_poses)?;
     let pat = BlockPattern::new(&graph, &export.ii, &export.jj);
@@ -784,7 +815,13 @@ pub fn solve(
         excluded_frames: graph.excluded.clone(),
         unobserved_pixels,
     };
-    Ok((state, report))
+    Ok(SolveResult {
+        state,
+        report,
+        graph,
+        pat,
+        lin,
+    })
 }
 
 #[cfg(test)]
@@ -792,3 +829,7 @@ pub(crate) mod testutil;
 
 #[cfg(test)]
 mod tests;
+
+// Enabled once crate::synth is on main:
+// #[cfg(test)]
+// mod synth_tests;

@@ -185,11 +185,46 @@ impl SparseSystem {
     }
 }
 
-/// A 6×6-block sparse Cholesky factor `S = L Lᵀ` in the natural order of the free poses.
+/// Approximate-minimum-degree order of the block graph of `S` (faer's AMD on the `P × P`
+/// block pattern); returns `inv` with free pose `a` at position `inv[a]`. Falls back to the
+/// natural order if AMD fails.
+fn block_amd(pat: &BlockPattern) -> Vec<usize> {
+    let p = pat.p;
+    let natural: Vec<usize> = (0..p).collect();
+    if p < 3 {
+        return natural;
+    }
+    let mut col_ptr = Vec::with_capacity(p + 1);
+    let mut row_idx = Vec::new();
+    col_ptr.push(0usize);
+    for b in 0..p {
+        row_idx.extend(pat.cols[b].iter().copied());
+        col_ptr.push(row_idx.len());
+    }
+    let sym = SymbolicSparseColMatRef::new_checked(p, p, &col_ptr, None, &row_idx);
+    let mut perm = vec![0usize; p];
+    let mut perm_inv = vec![0usize; p];
+    let mut buf = MemBuffer::new(faer::sparse::linalg::amd::order_scratch::<usize>(
+        p,
+        row_idx.len(),
+    ));
+    let stack = MemStack::new(&mut buf);
+    match faer::sparse::linalg::amd::order(&mut perm, &mut perm_inv, sym, Default::default(), stack)
+    {
+        // perm[new] = old, perm_inv[old] = new.
+        Ok(_) => perm_inv,
+        Err(_) => natural,
+    }
+}
+
+/// A 6×6-block sparse Cholesky factor `S = L Lᵀ` in a fill-reducing (AMD) order of the free
+/// poses.
 #[derive(Clone, Debug)]
 pub(crate) struct BlockCholesky {
     /// Number of block columns.
     pub p: usize,
+    /// Fill-reducing permutation: free pose `a` is block column `inv[a]` of the factor.
+    pub inv: Vec<usize>,
     /// Per block column j: the sorted rows `i > j` of the filled pattern (`S_j`).
     pub below: Vec<Vec<usize>>,
     /// Diagonal blocks `L_jj` (lower triangular).
@@ -239,11 +274,21 @@ impl BlockCholesky {
     /// Symbolic (elimination tree) and numeric right-looking factorisation of `S`.
     pub fn factor(red: &Reduced, pat: &BlockPattern) -> Result<Self, NotPd> {
         let p = pat.p;
+        let inv = block_amd(pat);
+        // Pattern in the new order: new column → new rows (lower, incl. diagonal).
+        let mut pcols: Vec<Vec<usize>> = vec![Vec::new(); p];
+        for b in 0..p {
+            for &a in &pat.cols[b] {
+                let (na, nb) = (inv[a], inv[b]);
+                let (hi, lo) = if na >= nb { (na, nb) } else { (nb, na) };
+                pcols[lo].push(hi);
+            }
+        }
         // Symbolic: S_j = rows of A below j ∪ children's S_c \ {j}.
         let mut below: Vec<Vec<usize>> = Vec::with_capacity(p);
         let mut children: Vec<Vec<usize>> = vec![Vec::new(); p];
         for j in 0..p {
-            let mut s: Vec<usize> = pat.cols[j].iter().copied().filter(|&i| i > j).collect();
+            let mut s: Vec<usize> = pcols[j].iter().copied().filter(|&i| i > j).collect();
             for &c in &children[j] {
                 let cs: &Vec<usize> = &below[c];
                 s.extend(cs.iter().copied().filter(|&i| i > j));
@@ -265,15 +310,22 @@ impl BlockCholesky {
         for b in 0..p {
             for (o, &a) in pat.cols[b].iter().enumerate() {
                 let blk = red.blocks[pat.col_start[b] + o];
+                let (na, nb) = (inv[a], inv[b]);
                 if a == b {
-                    diag[a] = blk;
-                } else if let Some(x) = off.get_mut(&(a, b)) {
-                    *x = blk;
+                    diag[na] = blk;
+                } else if na > nb {
+                    if let Some(x) = off.get_mut(&(na, nb)) {
+                        *x = blk;
+                    }
+                } else if let Some(x) = off.get_mut(&(nb, na)) {
+                    *x = blk.transpose();
                 }
             }
         }
         for k in 0..p {
-            let lkk = chol6(&diag[k]).ok_or(NotPd { pivot: 6 * k })?;
+            let lkk = chol6(&diag[k]).ok_or_else(|| NotPd {
+                pivot: 6 * inv.iter().position(|&x| x == k).unwrap_or(k),
+            })?;
             let inv_t = lower_inv6(&lkk).transpose();
             diag[k] = lkk;
             let sk = below[k].clone();
@@ -296,6 +348,7 @@ impl BlockCholesky {
         }
         Ok(BlockCholesky {
             p,
+            inv,
             below,
             diag,
             off,
@@ -357,13 +410,19 @@ impl BlockCholesky {
                 off.insert((i, j), zcol[x]);
             }
         }
-        SelectedInverse { diag, off }
+        SelectedInverse {
+            inv: self.inv.clone(),
+            diag,
+            off,
+        }
     }
 }
 
 /// Blocks of `S⁻¹` on a pattern (diagonal blocks and `(i, j)`, `i > j`).
 #[derive(Clone, Debug)]
 pub(crate) struct SelectedInverse {
+    /// Free pose → position in the factor's order.
+    pub inv: Vec<usize>,
     pub diag: Vec<Matrix6<f64>>,
     pub off: FxHashMap<(usize, usize), Matrix6<f64>>,
 }
@@ -371,6 +430,7 @@ pub(crate) struct SelectedInverse {
 impl SelectedInverse {
     /// Block `(a, b)` of `S⁻¹`, if inside the pattern.
     pub fn block(&self, a: usize, b: usize) -> Option<Matrix6<f64>> {
+        let (a, b) = (*self.inv.get(a)?, *self.inv.get(b)?);
         if a == b {
             self.diag.get(a).copied()
         } else if a > b {

@@ -430,3 +430,21 @@ fn results_do_not_depend_on_thread_count() {
         .zip(&c2.disps_var)
         .all(|(a, b)| a.to_bits() == b.to_bits()));
 }
+
+#[test]
+fn solve_with_covariance_equals_separate_calls() {
+    let (export, _) = random_problem(13, 5, 4, 5, 0.3, 0.02);
+    let params = BaParams::default();
+    let (s1, r1) = solve(&export, &params, &mut |_, _| {}).unwrap();
+    let c1 = crate::covariance::compute(&export, &s1, &params).unwrap();
+    let (s2, r2, c2) = solve_with_covariance(&export, &params, &mut |_, _| {}).unwrap();
+    assert_eq!(s1.poses, s2.poses);
+    assert_eq!(r1.final_cost, r2.final_cost);
+    assert_eq!(c1.pose_cov, c2.pose_cov);
+    assert!(c1
+        .disps_var
+        .iter()
+        .zip(&c2.disps_var)
+        .all(|(a, b)| a.to_bits() == b.to_bits()));
+    assert_eq!(c2.seconds_linearize, 0.0);
+}
