@@ -137,9 +137,17 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(5usize);
     let t = Instant::now();
-    // crate::synth is not on this branch yet: built-in graph only.
-    let use_synth = false;
-    let export = euroc_sized(300, 5, 48, 64, 1);
+    let use_synth = !args.iter().any(|a| a == "--builtin");
+    let export = if use_synth {
+        pvfusion::synth::generate_in_memory(&pvfusion::synth::SynthOptions::new(
+            pvfusion::synth::Preset::Euroc,
+            1,
+        ))
+        .expect("synth euroc")
+        .export
+    } else {
+        euroc_sized(300, 5, 48, 64, 1)
+    };
     println!(
         "input: {}",
         if use_synth {

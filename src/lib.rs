@@ -19,9 +19,11 @@
 pub mod ba;
 pub mod covariance;
 pub mod error;
+pub mod eval;
 pub mod geom;
 pub mod io;
 pub mod mesh;
+pub mod pipeline;
 pub mod synth;
 
 pub use error::{Error, Result};

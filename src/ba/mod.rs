@@ -830,6 +830,5 @@ pub(crate) mod testutil;
 #[cfg(test)]
 mod tests;
 
-// Enabled once crate::synth is on main:
-// #[cfg(test)]
-// mod synth_tests;
+#[cfg(test)]
+mod synth_tests;
