@@ -30,6 +30,14 @@ pub enum Error {
     /// Evaluation against ground truth failed.
     #[error(transparent)]
     Eval(#[from] crate::eval::EvalError),
+    /// The bundle adjustment or the covariance failed on an export.
+    #[error("{}: {source}", path.display())]
+    Ba {
+        /// The export file.
+        path: PathBuf,
+        /// What failed.
+        source: crate::ba::BaError,
+    },
     /// A plain I/O failure on a named file.
     #[error("{}: {source}", path.display())]
     Io {

@@ -3,5 +3,6 @@
 
 mod check;
 mod cli;
+mod reconstruct;
 mod synth;
 mod util;

@@ -3,5 +3,6 @@
 
 pub mod check;
 pub mod memory;
+pub mod reconstruct;
 
 pub use check::{check, CheckReport};

@@ -20,7 +20,7 @@ use std::time::Instant;
 use serde::Serialize;
 
 use crate::ba::{self, BaParams, BaReport, BaState};
-use crate::covariance::{self, Covariance};
+use crate::covariance::Covariance;
 use crate::error::{Error, Result};
 use crate::io::frontend::{read_export, FrontendExport};
 use crate::io::safetensors::{ContainerError, Dtype, SafeTensorsWriter, TensorSpec};
@@ -125,26 +125,31 @@ pub fn reconstruct(
     crate::io::euroc::EurocDataset::open(dataset)?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     progress("read", 1, 1);
-    stages.push(StageTime { stage: "read".into(), seconds: t.elapsed().as_secs_f64() });
+    stages.push(StageTime {
+        stage: "read".into(),
+        seconds: t.elapsed().as_secs_f64(),
+    });
 
     let t = Instant::now();
     let iters = params.ba.max_iters as u64;
     progress("ba", 0, iters);
-    let mut done = 0u64;
-    let (state, ba_report) = ba::solve(&export, &params.ba, &mut |i, _r| {
-        done = (i as u64 + 1).min(iters);
-        progress("ba", done, iters);
+    let (state, ba_report, cov) = ba::solve_with_covariance(&export, &params.ba, &mut |i, _r| {
+        progress("ba", (i as u64 + 1).min(iters), iters);
     })
-    .map_err(|e| Error::Invalid(format!("{}: {e}", frontend.display())))?;
+    .map_err(|source| Error::Ba {
+        path: frontend.to_path_buf(),
+        source,
+    })?;
     progress("ba", iters, iters);
-    stages.push(StageTime { stage: "ba".into(), seconds: t.elapsed().as_secs_f64() });
-
-    let t = Instant::now();
-    progress("covariance", 0, 1);
-    let cov = covariance::compute(&export, &state, &params.ba)
-        .map_err(|e| Error::Invalid(format!("{}: covariance: {e}", frontend.display())))?;
-    progress("covariance", 1, 1);
-    stages.push(StageTime { stage: "covariance".into(), seconds: t.elapsed().as_secs_f64() });
+    let total = t.elapsed().as_secs_f64();
+    stages.push(StageTime {
+        stage: "ba".into(),
+        seconds: total - cov.seconds,
+    });
+    stages.push(StageTime {
+        stage: "covariance".into(),
+        seconds: cov.seconds,
+    });
 
     let t = Instant::now();
     let mut outputs = Vec::new();
@@ -155,7 +160,10 @@ pub fn reconstruct(
         write_depths(&out.join("depths.safetensors"), &export, &state, &cov)?;
         outputs.push("depths.safetensors".to_string());
     }
-    stages.push(StageTime { stage: "write".into(), seconds: t.elapsed().as_secs_f64() });
+    stages.push(StageTime {
+        stage: "write".into(),
+        seconds: t.elapsed().as_secs_f64(),
+    });
     outputs.push("report.json".to_string());
 
     let report = ReconstructReport {
@@ -180,14 +188,20 @@ pub fn reconstruct(
         stages,
         outputs,
     };
-    let json = serde_json::to_vec_pretty(&report).map_err(|e| Error::Invalid(format!("report.json: {e}")))?;
+    let json = serde_json::to_vec_pretty(&report)
+        .map_err(|e| Error::Invalid(format!("report.json: {e}")))?;
     atomic::write_bytes_atomic(&out.join("report.json"), &json)?;
     Ok(report)
 }
 
 /// Writes the keyframe trajectory (TUM, `world_from_cam`, export frame), skipping the
 /// keyframes left out of the reconstruction.
-pub fn write_trajectory(path: &Path, export: &FrontendExport, state: &BaState, skip: &[usize]) -> Result<()> {
+pub fn write_trajectory(
+    path: &Path,
+    export: &FrontendExport,
+    state: &BaState,
+    skip: &[usize],
+) -> Result<()> {
     let rows: Vec<(i64, crate::geom::Se3)> = (0..export.n)
         .filter(|k| !skip.contains(k))
         .map(|k| (export.timestamps[k], state.poses[k].inverse()))
@@ -205,7 +219,12 @@ pub fn write_trajectory(path: &Path, export: &FrontendExport, state: &BaState, s
 /// | `disps_var` | [N, h, w] | marginal variance of each inverse depth; NaN where not optimised |
 /// | `pose_cov` | [N, 6, 6] | marginal pose covariance, tangent `[translation, rotation]`, left perturbation; zeros for fixed poses |
 /// | `timestamps` | [N] | I64, the export's keyframe timestamps |
-pub fn write_depths(path: &Path, export: &FrontendExport, state: &BaState, cov: &Covariance) -> Result<()> {
+pub fn write_depths(
+    path: &Path,
+    export: &FrontendExport,
+    state: &BaState,
+    cov: &Covariance,
+) -> Result<()> {
     let (n, h, w) = (export.n, export.h, export.w);
     let mut meta = BTreeMap::new();
     meta.insert("format".to_string(), "pvfusion-depths".to_string());
@@ -223,15 +242,18 @@ pub fn write_depths(path: &Path, export: &FrontendExport, state: &BaState, cov: 
         .iter()
         .flat_map(|m| (0..6).flat_map(move |r| (0..6).map(move |c| m[(r, c)])))
         .collect();
-    SafeTensorsWriter::new(meta, specs).write(path, |i, sink| -> std::result::Result<(), ContainerError> {
-        match i {
-            0 => sink.write_f64s(&poses),
-            1 => sink.write_f64s(&state.disps),
-            2 => sink.write_f64s(&cov.disps_var),
-            3 => sink.write_f64s(&pose_cov),
-            _ => sink.write_i64s(&export.timestamps),
-        }
-    })?;
+    SafeTensorsWriter::new(meta, specs).write(
+        path,
+        |i, sink| -> std::result::Result<(), ContainerError> {
+            match i {
+                0 => sink.write_f64s(&poses),
+                1 => sink.write_f64s(&state.disps),
+                2 => sink.write_f64s(&cov.disps_var),
+                3 => sink.write_f64s(&pose_cov),
+                _ => sink.write_i64s(&export.timestamps),
+            }
+        },
+    )?;
     Ok(())
 }
 
@@ -278,7 +300,10 @@ mod tests {
     #[test]
     fn percentiles_by_nearest_rank() {
         let mut v = vec![5.0, 1.0, 3.0, 2.0, 4.0];
-        assert_eq!(percentiles(&mut v, &[0.0, 50.0, 100.0]), vec![1.0, 3.0, 5.0]);
+        assert_eq!(
+            percentiles(&mut v, &[0.0, 50.0, 100.0]),
+            vec![1.0, 3.0, 5.0]
+        );
         assert!(percentiles(&mut [], &[50.0])[0].is_nan());
     }
 }

@@ -2,6 +2,7 @@
 //! One file per subcommand.
 
 mod check;
+mod reconstruct;
 mod synth;
 
 use std::process::ExitCode;
@@ -15,7 +16,7 @@ use super::EXIT_FAILURE;
 pub fn run(cli: &Cli) -> Result<ExitCode> {
     let quiet = cli.global.quiet;
     match &cli.command {
-        Command::Reconstruct(_) => not_implemented("reconstruct"),
+        Command::Reconstruct(a) => reconstruct::run(a, quiet, cli.global.verbose),
         Command::Remesh(_) => not_implemented("remesh"),
         Command::Evaluate(_) => not_implemented("evaluate"),
         Command::Synth(a) => synth::run(a, quiet),

@@ -1,0 +1,123 @@
+//! `pvfusion reconstruct` through the binary on synth `tiny`.
+
+use std::path::Path;
+
+use pvfusion::ba::{BaParams, BaState};
+use pvfusion::geom::Se3;
+use pvfusion::io::frontend::read_export;
+use pvfusion::io::safetensors::SafeTensorsFile;
+
+use crate::util::{pvfusion, stderr, stdout};
+
+fn synth_tiny(dir: &Path) -> std::path::PathBuf {
+    let seq = dir.join("seq");
+    let o = pvfusion()
+        .args(["-q", "synth", "--preset", "tiny", "--seed", "5", "--out"])
+        .arg(&seq)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    seq
+}
+
+#[test]
+fn writes_trajectory_report_and_depths_with_consistent_covariance() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let out = dir.path().join("rec");
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .arg("--save-depths")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}\n{}", stdout(&o), stderr(&o));
+    assert!(stdout(&o).contains("bundle adjustment:"), "{}", stdout(&o));
+
+    // trajectory.txt: one TUM line per keyframe, first pose at the origin (the gauge).
+    let traj = pvfusion::io::trajectory::read_tum(&out.join("trajectory.txt")).unwrap();
+    assert_eq!(traj.len(), 8);
+    assert!(traj[0].1.translation.norm() < 1e-12);
+
+    // report.json: the ba section with a cost per iteration that never increases.
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    let iters = report["ba"]["iterations"].as_array().unwrap();
+    assert!(!iters.is_empty());
+    for it in iters {
+        assert!(
+            it["cost_after"].as_f64().unwrap()
+                <= it["cost_before"].as_f64().unwrap() * (1.0 + 1e-12)
+        );
+    }
+    assert!(
+        report["ba"]["final_cost"].as_f64().unwrap()
+            < report["ba"]["initial_cost"].as_f64().unwrap()
+    );
+
+    // depths.safetensors: F64 state and covariance; recomputing the covariance from the
+    // export at the written state gives the written variances.
+    let f = SafeTensorsFile::open(out.join("depths.safetensors")).unwrap();
+    let export = read_export(&seq.join("frontend.safetensors")).unwrap();
+    let (n, h, w) = (export.n, export.h, export.w);
+    let poses = f.tensor("poses").unwrap();
+    assert_eq!(poses.shape(), &[n, 7]);
+    assert_eq!(f.tensor("disps_var").unwrap().shape(), &[n, h, w]);
+    assert_eq!(f.tensor("pose_cov").unwrap().shape(), &[n, 6, 6]);
+    let p = poses.to_f64_vec();
+    let state = BaState {
+        poses: p
+            .chunks(7)
+            .map(|c| Se3::from_txyz_qxyzw(&[c[0], c[1], c[2], c[3], c[4], c[5], c[6]]))
+            .collect(),
+        disps: f.tensor("disps").unwrap().to_f64_vec(),
+    };
+    let cov = pvfusion::covariance::compute(&export, &state, &BaParams::default()).unwrap();
+    let written = f.tensor("disps_var").unwrap().to_f64_vec();
+    let mut checked = 0;
+    for (a, b) in cov.disps_var.iter().zip(&written) {
+        if a.is_finite() {
+            assert!((a - b).abs() <= 1e-6 * a.abs().max(1e-300), "{a} vs {b}");
+            checked += 1;
+        }
+    }
+    assert!(checked > n * h * w / 2);
+    let pc = f.tensor("pose_cov").unwrap().to_f64_vec();
+    assert!(
+        pc[..36].iter().all(|&v| v == 0.0),
+        "fixed pose 0 has zero covariance"
+    );
+}
+
+#[test]
+fn bad_options_and_inputs_exit_2_without_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("rec");
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(dir.path())
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("frontend.safetensors"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(!out.join("report.json").exists());
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(dir.path())
+        .arg("--out")
+        .arg(&out)
+        .arg("--fix-poses")
+        .arg("0")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--fix-poses"), "{}", stderr(&o));
+}
