@@ -60,7 +60,7 @@ fn writes_trajectory_report_and_depths_with_consistent_covariance() {
     // depths.safetensors: F64 state and covariance; recomputing the covariance from the
     // export at the written state gives the written variances.
     let f = SafeTensorsFile::open(out.join("depths.safetensors")).unwrap();
-    let export = read_export(&seq.join("frontend.safetensors")).unwrap();
+    let export = read_export(seq.join("frontend.safetensors")).unwrap();
     let (n, h, w) = (export.n, export.h, export.w);
     let poses = f.tensor("poses").unwrap();
     assert_eq!(poses.shape(), &[n, 7]);
