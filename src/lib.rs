@@ -19,10 +19,13 @@
 pub mod ba;
 pub mod covariance;
 pub mod error;
+pub mod filter;
 pub mod geom;
 pub mod io;
 pub mod mesh;
 pub mod synth;
+pub mod tsdf;
+pub mod upsample;
 
 pub use error::{Error, Result};
 pub use nalgebra;

@@ -1,5 +1,8 @@
 //! Triangle meshes and point clouds as the library passes them around.
 
+pub mod marching_cubes;
+mod tables;
+
 /// A triangle mesh or (with no faces) a point cloud, in the frame and units of its producer
 /// (the export's world frame for reconstructions, the ground-truth world in metres for
 /// EuRoC clouds).

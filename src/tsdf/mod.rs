@@ -1,0 +1,758 @@
+//! Sparse voxel-block TSDF with uncertainty-weighted fusion (the paper's σ-fusion).
+//!
+//! **Layout.** Voxels live in dense blocks of 8³ ([`Block`]), found through a
+//! `FxHashMap<[i32; 3], u32>` from block coordinate to the index in a `Vec<Block>`. Blocks are
+//! appended in a deterministic order (per frame: sorted by coordinate); meshing and saving
+//! iterate blocks sorted by coordinate, so outputs do not depend on the storage order.
+//!
+//! **Voxel convention.** Global voxel index `g ∈ ℤ³` has its sample point ("centre") at the
+//! lattice point `g · s` in world units (`s` = voxel size; no half-voxel offset, as Open3D's
+//! VoxelBlockGrid). Voxel `g` lives in block `b = ⌊g / 8⌋` at local index `l = g − 8b`, linear
+//! index `lx + 8 (ly + 8 lz)`.
+//!
+//! **Update** (one keyframe, full-resolution depth `z_m`, its std `σ_z`, `cam_from_world`
+//! `T = (R, t)`, intrinsics `fx, fy, cx, cy`). For every voxel of the blocks the frame touches:
+//!
+//! ```text
+//! p_c = R (g s) + t;  skip if p_c.z ≤ 0
+//! (u, v) = round(fx p_c.x / p_c.z + cx, fy p_c.y / p_c.z + cy); skip if outside the image
+//! skip unless 0 < z_m(u,v) ≤ max_depth and σ_z(u,v) finite and > 0
+//! sdf = z_m − p_c.z                         (projective z-difference, export units)
+//! skip if sdf < −τ;  sdf ← min(sdf, τ)
+//! w   = 1/σ_z | 1/σ_z² | 1                  (Weighting)
+//! D ← (W D + w sdf) / (W + w),  C ← (W C + w rgb) / (W + w)
+//! Q ← Q + w² σ_z²,              W ← W + w
+//! ```
+//!
+//! With a weight cap `W_max`, after the update `W > W_max` is scaled to `W_max` and `Q` by
+//! `(W_max / W)²` (all past weights scaled by the same factor, so `√Q / W` is unchanged).
+//!
+//! `√Q / W` is the standard deviation of the weighted mean `D` when the measurement errors are
+//! independent with std `σ_z` (`Var(Σ wᵢ xᵢ / Σ wᵢ) = Σ wᵢ² σᵢ² / (Σ wᵢ)²`), for any weighting.
+//! A voxel is *observed* when `W > 0`.
+//!
+//! **Threads.** Each voxel is updated by exactly one task (tasks = blocks), in frame order;
+//! results are bit-identical for any thread count.
+
+// `!(x > 0.0)` is used on purpose: it also rejects NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
+use crate::geom::Se3;
+use rayon::prelude::*;
+use rustc_hash::FxHashMap;
+
+pub mod io;
+
+/// Voxels per block side.
+pub const BLOCK: usize = 8;
+/// Voxels per block (8³).
+pub const BLOCK_VOXELS: usize = BLOCK * BLOCK * BLOCK;
+
+/// Per-pixel measurement weight.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Weighting {
+    /// `w = 1/σ_z` (the paper, NeRF-SLAM's code; default).
+    #[default]
+    InvSigma,
+    /// `w = 1/σ_z²`.
+    InvVar,
+    /// `w = 1` (plain TSDF fusion, the raw baseline).
+    Uniform,
+}
+
+impl Weighting {
+    /// The weight of a measurement with depth std `sigma` (export units).
+    #[inline]
+    pub fn weight(self, sigma: f64) -> f64 {
+        match self {
+            Weighting::InvSigma => 1.0 / sigma,
+            Weighting::InvVar => 1.0 / (sigma * sigma),
+            Weighting::Uniform => 1.0,
+        }
+    }
+
+    /// Stable name (`inv-sigma`, `inv-var`, `uniform`), as stored in `volume.safetensors`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Weighting::InvSigma => "inv-sigma",
+            Weighting::InvVar => "inv-var",
+            Weighting::Uniform => "uniform",
+        }
+    }
+
+    /// Inverse of [`Weighting::name`].
+    pub fn from_name(s: &str) -> Option<Self> {
+        match s {
+            "inv-sigma" => Some(Weighting::InvSigma),
+            "inv-var" => Some(Weighting::InvVar),
+            "uniform" => Some(Weighting::Uniform),
+            _ => None,
+        }
+    }
+}
+
+/// Parameters of a [`Volume`]. Lengths are in export world units.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct VolumeParams {
+    /// Voxel size `s`.
+    pub voxel_size: f64,
+    /// Truncation distance `τ`.
+    pub truncation: f64,
+    /// Depths above this are ignored (may be `f64::INFINITY`).
+    pub max_depth: f64,
+    /// Per-pixel weight.
+    pub weighting: Weighting,
+    /// Optional cap on the accumulated weight `W` (off by default).
+    pub weight_cap: Option<f64>,
+    /// Pixel stride of the block-allocation pass (default 2; 1 samples every pixel). Only the
+    /// allocation is subsampled: every voxel of an allocated block is updated from its own
+    /// nearest pixel.
+    pub alloc_stride: usize,
+}
+
+impl VolumeParams {
+    /// Parameters with the given voxel size and truncation, no depth limit, `inv-sigma`
+    /// weights, no cap, allocation stride 2.
+    pub fn new(voxel_size: f64, truncation: f64) -> Self {
+        VolumeParams {
+            voxel_size,
+            truncation,
+            max_depth: f64::INFINITY,
+            weighting: Weighting::InvSigma,
+            weight_cap: None,
+            alloc_stride: 2,
+        }
+    }
+
+    /// Checks that all values are usable.
+    pub fn validate(&self) -> Result<(), TsdfError> {
+        let bad = |m: String| Err(TsdfError::Params(m));
+        if !(self.voxel_size.is_finite() && self.voxel_size > 0.0) {
+            return bad(format!("voxel size must be > 0, got {}", self.voxel_size));
+        }
+        if !(self.truncation.is_finite() && self.truncation > 0.0) {
+            return bad(format!("truncation must be > 0, got {}", self.truncation));
+        }
+        if !(self.max_depth > 0.0) {
+            return bad(format!("max depth must be > 0, got {}", self.max_depth));
+        }
+        if let Some(c) = self.weight_cap {
+            if !(c.is_finite() && c > 0.0) {
+                return bad(format!("weight cap must be > 0, got {c}"));
+            }
+        }
+        if self.alloc_stride == 0 {
+            return bad("allocation stride must be ≥ 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Errors of the TSDF module.
+#[derive(Debug, thiserror::Error)]
+pub enum TsdfError {
+    /// Invalid volume parameters.
+    #[error("TSDF parameters: {0}")]
+    Params(String),
+    /// A frame's maps do not match its stated size.
+    #[error("TSDF frame: {0}")]
+    Frame(String),
+    /// No valid depth to derive automatic parameters from.
+    #[error("TSDF auto parameters: no valid (finite, > 0) depth sample")]
+    NoDepth,
+    /// Reading or writing `volume.safetensors`.
+    #[error(transparent)]
+    Io(#[from] io::VolumeIoError),
+}
+
+/// One dense 8³ block. Arrays are indexed by `lx + 8 (ly + 8 lz)`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Block {
+    /// Block coordinate `b` (voxels `8b … 8b + 7`).
+    pub coord: [i32; 3],
+    /// Fused SDF `D` (export units, in `[−τ, τ]`; 0 where unobserved).
+    pub sdf: [f32; BLOCK_VOXELS],
+    /// Accumulated weight `W = Σ w` (0 = unobserved).
+    pub weight: [f32; BLOCK_VOXELS],
+    /// `Q = Σ w² σ_z²`.
+    pub q: [f32; BLOCK_VOXELS],
+    /// Fused colour, RGB in `[0, 255]`.
+    pub color: [[f32; 3]; BLOCK_VOXELS],
+}
+
+impl Block {
+    /// An empty (unobserved) block.
+    pub fn new(coord: [i32; 3]) -> Self {
+        Block {
+            coord,
+            sdf: [0.0; BLOCK_VOXELS],
+            weight: [0.0; BLOCK_VOXELS],
+            q: [0.0; BLOCK_VOXELS],
+            color: [[0.0; 3]; BLOCK_VOXELS],
+        }
+    }
+
+    /// Linear index of local voxel `(lx, ly, lz)`, each in `0..8`.
+    #[inline]
+    pub fn index(lx: usize, ly: usize, lz: usize) -> usize {
+        lx + BLOCK * (ly + BLOCK * lz)
+    }
+}
+
+/// `1/W` of a voxel (the paper's uncertainty), `+∞` when unobserved.
+#[inline]
+pub fn inv_weight(weight: f32) -> f64 {
+    if weight > 0.0 {
+        1.0 / weight as f64
+    } else {
+        f64::INFINITY
+    }
+}
+
+/// The fused SDF's standard deviation `√Q / W` in voxel units, `+∞` when unobserved.
+#[inline]
+pub fn std_voxels(q: f32, weight: f32, voxel_size: f64) -> f64 {
+    if weight > 0.0 {
+        (q.max(0.0) as f64).sqrt() / weight as f64 / voxel_size
+    } else {
+        f64::INFINITY
+    }
+}
+
+/// One keyframe's full-resolution inputs to [`Volume::integrate`].
+#[derive(Clone, Copy, Debug)]
+pub struct DepthFrame<'a> {
+    /// Image width `W` (pixels).
+    pub width: usize,
+    /// Image height `H` (pixels).
+    pub height: usize,
+    /// Depth along the optical axis, `[H, W]`, export units; ≤ 0 or non-finite = invalid.
+    pub depth: &'a [f32],
+    /// Depth standard deviation `σ_z`, `[H, W]`, export units; must be finite and > 0.
+    pub depth_sigma: &'a [f32],
+    /// Optional colour image, `W × H`.
+    pub color: Option<&'a image::RgbImage>,
+    /// Full-resolution pinhole intrinsics `[fx, fy, cx, cy]` (pixels).
+    pub intrinsics: [f64; 4],
+    /// Pose of the keyframe, `cam_from_world`.
+    pub cam_from_world: Se3,
+}
+
+/// What one [`Volume::integrate`] call did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct IntegrateStats {
+    /// Blocks the frame's truncation band touched.
+    pub touched_blocks: usize,
+    /// Of those, newly allocated blocks.
+    pub new_blocks: usize,
+    /// Voxel updates performed.
+    pub updated_voxels: u64,
+}
+
+/// Percentiles of the per-voxel uncertainty over the observed voxels.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VolumeStats {
+    /// Allocated blocks.
+    pub blocks: usize,
+    /// Observed voxels (`W > 0`).
+    pub observed_voxels: usize,
+    /// The percentiles requested (0–100).
+    pub percentiles: Vec<f64>,
+    /// `1/W` at those percentiles (export units of `1/weight`).
+    pub inv_weight: Vec<f64>,
+    /// `√Q / W` in voxel units at those percentiles.
+    pub std_voxels: Vec<f64>,
+}
+
+/// Automatic voxel size and truncation from a sample of depths (export units):
+/// `s = median(z) / 200`, `τ = 4 s`.
+///
+/// Both scale with the depth distribution, so they are the same relative to the scene for a
+/// metric export and for DROID's normalised scale. At EuRoC's median depth of ≈ 2–3 m this
+/// gives 1–1.5 cm voxels (NeRF-SLAM uses 1.17 cm) and a 4–6 cm band (4 voxels as voxblox,
+/// nvblox and InfiniTAM). Non-finite and non-positive samples are ignored.
+pub fn auto_params(depth_samples: &[f32]) -> Result<(f64, f64), TsdfError> {
+    let mut v: Vec<f32> = depth_samples
+        .iter()
+        .copied()
+        .filter(|z| z.is_finite() && *z > 0.0)
+        .collect();
+    if v.is_empty() {
+        return Err(TsdfError::NoDepth);
+    }
+    let mid = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    let voxel = *m as f64 / 200.0;
+    Ok((voxel, 4.0 * voxel))
+}
+
+/// A sparse TSDF volume.
+#[derive(Clone, Debug)]
+pub struct Volume {
+    params: VolumeParams,
+    map: FxHashMap<[i32; 3], u32>,
+    blocks: Vec<Block>,
+    has_color: bool,
+}
+
+impl Volume {
+    /// An empty volume.
+    pub fn new(params: VolumeParams) -> Result<Self, TsdfError> {
+        params.validate()?;
+        Ok(Volume {
+            params,
+            map: FxHashMap::default(),
+            blocks: Vec::new(),
+            has_color: false,
+        })
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &VolumeParams {
+        &self.params
+    }
+
+    /// All blocks, in storage (insertion) order.
+    pub fn blocks(&self) -> &[Block] {
+        &self.blocks
+    }
+
+    /// Mutable access to block `idx` (storage order).
+    pub fn block_mut(&mut self, idx: usize) -> Option<&mut Block> {
+        self.blocks.get_mut(idx)
+    }
+
+    /// Storage index of the block at `coord`.
+    #[inline]
+    pub fn block_index(&self, coord: [i32; 3]) -> Option<usize> {
+        self.map.get(&coord).map(|&i| i as usize)
+    }
+
+    /// The block at `coord`.
+    #[inline]
+    pub fn block(&self, coord: [i32; 3]) -> Option<&Block> {
+        self.block_index(coord).map(|i| &self.blocks[i])
+    }
+
+    /// Storage index of the block at `coord`, allocating an empty one if needed.
+    pub fn insert_block(&mut self, coord: [i32; 3]) -> usize {
+        if let Some(i) = self.block_index(coord) {
+            return i;
+        }
+        let i = self.blocks.len();
+        self.blocks.push(Block::new(coord));
+        self.map.insert(coord, i as u32);
+        i
+    }
+
+    /// Whether any integrated frame carried colour (or it was set explicitly).
+    pub fn has_color(&self) -> bool {
+        self.has_color
+    }
+
+    /// Marks the volume as carrying colour (for volumes filled by hand or loaded).
+    pub fn set_has_color(&mut self, c: bool) {
+        self.has_color = c;
+    }
+
+    /// Storage indices of all blocks sorted by coordinate (lexicographic x, y, z).
+    pub fn sorted_block_indices(&self) -> Vec<usize> {
+        let mut idx: Vec<usize> = (0..self.blocks.len()).collect();
+        idx.sort_unstable_by_key(|&i| self.blocks[i].coord);
+        idx
+    }
+
+    /// Number of observed voxels (`W > 0`).
+    pub fn observed_voxels(&self) -> usize {
+        self.blocks
+            .iter()
+            .map(|b| b.weight.iter().filter(|&&w| w > 0.0).count())
+            .sum()
+    }
+
+    /// Integrates one keyframe (see the module documentation for the update).
+    pub fn integrate(&mut self, frame: &DepthFrame) -> Result<IntegrateStats, TsdfError> {
+        let (wd, ht) = (frame.width, frame.height);
+        let n = wd * ht;
+        if frame.depth.len() != n || frame.depth_sigma.len() != n {
+            return Err(TsdfError::Frame(format!(
+                "depth has {} and depth_sigma {} values, expected {ht}x{wd}",
+                frame.depth.len(),
+                frame.depth_sigma.len()
+            )));
+        }
+        if let Some(img) = frame.color {
+            if img.width() as usize != wd || img.height() as usize != ht {
+                return Err(TsdfError::Frame(format!(
+                    "colour image is {}x{}, depth is {wd}x{ht}",
+                    img.width(),
+                    img.height()
+                )));
+            }
+        }
+        let [fx, fy, cx, cy] = frame.intrinsics;
+        if !(fx.is_finite() && fy.is_finite() && cx.is_finite() && cy.is_finite())
+            || fx == 0.0
+            || fy == 0.0
+        {
+            return Err(TsdfError::Frame(format!(
+                "invalid intrinsics {:?}",
+                frame.intrinsics
+            )));
+        }
+        let p = self.params;
+        let max_depth = p.max_depth;
+        let valid = |i: usize| -> bool {
+            let z = frame.depth[i];
+            let s = frame.depth_sigma[i];
+            z > 0.0 && z.is_finite() && (z as f64) <= max_depth && s.is_finite() && s > 0.0
+        };
+
+        // (a) Blocks touched by the truncation band [z − τ, z + τ] of the valid pixels.
+        let world_from_cam = frame.cam_from_world.inverse();
+        let rw = world_from_cam.rotation_matrix();
+        let tw = world_from_cam.translation;
+        let block_len = BLOCK as f64 * p.voxel_size;
+        let samples = ((2.0 * p.truncation) / (0.5 * block_len)).ceil() as usize + 1;
+        let stride = p.alloc_stride;
+        let rows: Vec<usize> = (0..ht).step_by(stride).collect();
+        let per_row: Vec<Vec<[i32; 3]>> = rows
+            .par_iter()
+            .map(|&y| {
+                let mut out: Vec<[i32; 3]> = Vec::new();
+                for x in (0..wd).step_by(stride) {
+                    let i = y * wd + x;
+                    if !valid(i) {
+                        continue;
+                    }
+                    let z = frame.depth[i] as f64;
+                    let ray =
+                        nalgebra::Vector3::new((x as f64 - cx) / fx, (y as f64 - cy) / fy, 1.0);
+                    let z0 = (z - p.truncation).max(0.0);
+                    let z1 = z + p.truncation;
+                    for k in 0..samples {
+                        let zk = z0 + (z1 - z0) * k as f64 / (samples - 1).max(1) as f64;
+                        let pw = rw * (ray * zk) + tw;
+                        let b = [
+                            block_coord(pw.x, block_len),
+                            block_coord(pw.y, block_len),
+                            block_coord(pw.z, block_len),
+                        ];
+                        if let Some(b) = b[0].zip(b[1]).zip(b[2]).map(|((a, b), c)| [a, b, c]) {
+                            if out.last() != Some(&b) {
+                                out.push(b);
+                            }
+                        }
+                    }
+                }
+                out.sort_unstable();
+                out.dedup();
+                out
+            })
+            .collect();
+        let mut coords: Vec<[i32; 3]> = per_row.into_iter().flatten().collect();
+        coords.sort_unstable();
+        coords.dedup();
+        let before = self.blocks.len();
+        let mut touched = vec![false; before + coords.len()];
+        for &c in &coords {
+            let i = self.insert_block(c);
+            touched[i] = true;
+        }
+        touched.truncate(self.blocks.len());
+        let new_blocks = self.blocks.len() - before;
+
+        // (b) Update the voxels of the touched blocks, one task per block.
+        let r = frame.cam_from_world.rotation_matrix();
+        let t = frame.cam_from_world.translation;
+        let s = p.voxel_size;
+        let ax = r.column(0) * s;
+        let ay = r.column(1) * s;
+        let az = r.column(2) * s;
+        let tau = p.truncation;
+        let weighting = p.weighting;
+        let cap = p.weight_cap;
+        let updated: u64 = self
+            .blocks
+            .par_iter_mut()
+            .zip(touched.par_iter())
+            .filter(|(_, &t)| t)
+            .map(|(blk, _)| {
+                let g0 = [
+                    blk.coord[0] as f64 * BLOCK as f64,
+                    blk.coord[1] as f64 * BLOCK as f64,
+                    blk.coord[2] as f64 * BLOCK as f64,
+                ];
+                // p_c(l) = R (g s) + t = base + lx ax + ly ay + lz az
+                let base = r * nalgebra::Vector3::new(g0[0] * s, g0[1] * s, g0[2] * s) + t;
+                let mut count = 0u64;
+                for lz in 0..BLOCK {
+                    for ly in 0..BLOCK {
+                        let row = base + ay * ly as f64 + az * lz as f64;
+                        for lx in 0..BLOCK {
+                            let pc = row + ax * lx as f64;
+                            if !(pc.z > 0.0) {
+                                continue;
+                            }
+                            let u = (fx * pc.x / pc.z + cx).round();
+                            let v = (fy * pc.y / pc.z + cy).round();
+                            if !(u >= 0.0 && v >= 0.0 && u < wd as f64 && v < ht as f64) {
+                                continue;
+                            }
+                            let (u, v) = (u as usize, v as usize);
+                            let pix = v * wd + u;
+                            if !valid(pix) {
+                                continue;
+                            }
+                            let zm = frame.depth[pix] as f64;
+                            let mut sdf = zm - pc.z;
+                            if sdf < -tau {
+                                continue;
+                            }
+                            if sdf > tau {
+                                sdf = tau;
+                            }
+                            let sigma = frame.depth_sigma[pix] as f64;
+                            let w = weighting.weight(sigma);
+                            if !(w.is_finite() && w > 0.0) {
+                                continue;
+                            }
+                            let vi = Block::index(lx, ly, lz);
+                            let w_old = blk.weight[vi] as f64;
+                            let mut w_new = w_old + w;
+                            blk.sdf[vi] = ((w_old * blk.sdf[vi] as f64 + w * sdf) / w_new) as f32;
+                            if let Some(img) = frame.color {
+                                let px = img.get_pixel(u as u32, v as u32).0;
+                                for (cv, &pc) in blk.color[vi].iter_mut().zip(&px) {
+                                    *cv = ((w_old * *cv as f64 + w * pc as f64) / w_new) as f32;
+                                }
+                            }
+                            let mut q_new = blk.q[vi] as f64 + w * w * sigma * sigma;
+                            if let Some(c) = cap {
+                                if w_new > c {
+                                    let a = c / w_new;
+                                    q_new *= a * a;
+                                    w_new = c;
+                                }
+                            }
+                            blk.weight[vi] = w_new as f32;
+                            blk.q[vi] = q_new as f32;
+                            count += 1;
+                        }
+                    }
+                }
+                count
+            })
+            .sum();
+        if frame.color.is_some() {
+            self.has_color = true;
+        }
+        Ok(IntegrateStats {
+            touched_blocks: coords.len(),
+            new_blocks,
+            updated_voxels: updated,
+        })
+    }
+
+    /// Percentiles (0–100, nearest rank on the sorted values: index `round(p/100 · (n−1))`) of
+    /// `1/W` and of `√Q / W` in voxel units over the observed voxels. Empty vectors of NaN when
+    /// nothing is observed.
+    pub fn stats(&self, percentiles: &[f64]) -> VolumeStats {
+        let s = self.params.voxel_size;
+        let mut iw: Vec<f64> = Vec::new();
+        let mut sd: Vec<f64> = Vec::new();
+        for b in &self.blocks {
+            for i in 0..BLOCK_VOXELS {
+                if b.weight[i] > 0.0 {
+                    iw.push(inv_weight(b.weight[i]));
+                    sd.push(std_voxels(b.q[i], b.weight[i], s));
+                }
+            }
+        }
+        iw.sort_unstable_by(|a, b| a.total_cmp(b));
+        sd.sort_unstable_by(|a, b| a.total_cmp(b));
+        let pick = |v: &Vec<f64>, p: f64| -> f64 {
+            if v.is_empty() {
+                return f64::NAN;
+            }
+            let k = ((p.clamp(0.0, 100.0) / 100.0) * (v.len() - 1) as f64).round() as usize;
+            v[k.min(v.len() - 1)]
+        };
+        VolumeStats {
+            blocks: self.blocks.len(),
+            observed_voxels: iw.len(),
+            percentiles: percentiles.to_vec(),
+            inv_weight: percentiles.iter().map(|&p| pick(&iw, p)).collect(),
+            std_voxels: percentiles.iter().map(|&p| pick(&sd, p)).collect(),
+        }
+    }
+}
+
+/// `⌊x / block_len⌋` as a block coordinate; `None` if not finite or out of `i32` range.
+#[inline]
+fn block_coord(x: f64, block_len: f64) -> Option<i32> {
+    let b = (x / block_len).floor();
+    if b.is_finite() && b > i32::MIN as f64 / 2.0 && b < i32::MAX as f64 / 2.0 {
+        Some(b as i32)
+    } else {
+        None
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    /// A pose looking from `eye` towards `target` (camera z forward, y down), cam_from_world.
+    pub(crate) fn look_at(eye: Vector3<f64>, target: Vector3<f64>) -> Se3 {
+        let z = (target - eye).normalize();
+        let up = if z.y.abs() > 0.9 {
+            Vector3::new(0.0, 0.0, 1.0)
+        } else {
+            Vector3::new(0.0, -1.0, 0.0)
+        };
+        let x = up.cross(&z).normalize();
+        let y = z.cross(&x);
+        // world_from_cam rotation has columns x, y, z.
+        let m = nalgebra::Matrix3::from_columns(&[x, y, z]);
+        let rot = UnitQuaternion::from_matrix(&m);
+        Se3::new(rot, eye).inverse()
+    }
+
+    #[test]
+    fn single_frame_of_a_plane_gives_exact_z_difference_and_weights() {
+        let mut params = VolumeParams::new(0.05, 0.2);
+        params.alloc_stride = 1;
+        let mut vol = Volume::new(params).unwrap();
+        let (w, h) = (64, 48);
+        let depth = vec![2.0f32; w * h];
+        let sigma = vec![0.1f32; w * h];
+        let frame = DepthFrame {
+            width: w,
+            height: h,
+            depth: &depth,
+            depth_sigma: &sigma,
+            color: None,
+            intrinsics: [50.0, 50.0, 31.5, 23.5],
+            cam_from_world: Se3::identity(),
+        };
+        let st = vol.integrate(&frame).unwrap();
+        assert!(st.new_blocks > 0 && st.updated_voxels > 0);
+        vol.integrate(&frame).unwrap();
+        let mut seen = 0;
+        for b in vol.blocks() {
+            for lz in 0..8 {
+                for ly in 0..8 {
+                    for lx in 0..8 {
+                        let i = Block::index(lx, ly, lz);
+                        if b.weight[i] == 0.0 {
+                            continue;
+                        }
+                        seen += 1;
+                        let z = (b.coord[2] * 8 + lz as i32) as f64 * 0.05;
+                        let expect = (2.0 - z).min(0.2);
+                        assert!(2.0 - z >= -0.2 - 1e-9);
+                        assert!((b.sdf[i] as f64 - expect).abs() < 1e-5);
+                        // Two frames, w = 1/σ = 10 each: W = 20, Q = 2·100·0.01 = 2.
+                        assert!((b.weight[i] - 20.0).abs() < 1e-4);
+                        assert!((b.q[i] - 2.0).abs() < 1e-5);
+                        // std = √2/20 / 0.05 voxels = σ/√2 / s.
+                        let sd = std_voxels(b.q[i], b.weight[i], 0.05);
+                        assert!((sd - 0.1 / 2f64.sqrt() / 0.05).abs() < 1e-4);
+                    }
+                }
+            }
+        }
+        assert!(seen > 1000);
+        // Voxels on the plane z = 2 (index 40) at the image centre are observed.
+        let b = vol.block([0, 0, 5]).unwrap();
+        assert!(b.weight[Block::index(0, 0, 0)] > 0.0);
+    }
+
+    #[test]
+    fn weight_cap_and_weightings() {
+        for (weighting, wexp) in [
+            (Weighting::InvSigma, 5.0),
+            (Weighting::InvVar, 25.0),
+            (Weighting::Uniform, 1.0),
+        ] {
+            let mut params = VolumeParams::new(0.05, 0.2);
+            params.weighting = weighting;
+            params.weight_cap = Some(1.5 * wexp);
+            let mut vol = Volume::new(params).unwrap();
+            let (w, h) = (16, 12);
+            let depth = vec![1.0f32; w * h];
+            let sigma = vec![0.2f32; w * h];
+            let frame = DepthFrame {
+                width: w,
+                height: h,
+                depth: &depth,
+                depth_sigma: &sigma,
+                color: None,
+                intrinsics: [10.0, 10.0, 7.5, 5.5],
+                cam_from_world: Se3::identity(),
+            };
+            vol.integrate(&frame).unwrap();
+            let b = vol.block([0, 0, 2]).unwrap();
+            let i = Block::index(0, 0, 4); // z = 20·0.05 = 1.0, on the surface
+            assert!((b.weight[i] as f64 - wexp).abs() < 1e-3 * wexp);
+            vol.integrate(&frame).unwrap();
+            let b = vol.block([0, 0, 2]).unwrap();
+            // Capped at 1.5 w; std unchanged by the cap: σ/√2.
+            assert!((b.weight[i] as f64 - 1.5 * wexp).abs() < 1e-3 * wexp);
+            let sd = std_voxels(b.q[i], b.weight[i], 1.0);
+            assert!((sd - 0.2 / 2f64.sqrt()).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn auto_params_and_stats() {
+        let (s, t) = auto_params(&[0.0, f32::NAN, 1.0, 2.0, 3.0]).unwrap();
+        assert!((s - 0.01).abs() < 1e-12 && (t - 0.04).abs() < 1e-12);
+        assert!(matches!(auto_params(&[0.0, -1.0]), Err(TsdfError::NoDepth)));
+        let mut vol = Volume::new(VolumeParams::new(0.5, 1.0)).unwrap();
+        let i = vol.insert_block([0, 0, 0]);
+        let b = vol.block_mut(i).unwrap();
+        for k in 0..10 {
+            b.weight[k] = (k + 1) as f32; // 1/W = 1, 1/2, …, 1/10
+            b.q[k] = 1.0;
+        }
+        let st = vol.stats(&[0.0, 50.0, 100.0]);
+        assert_eq!(st.observed_voxels, 10);
+        assert!((st.inv_weight[0] - 0.1).abs() < 1e-9);
+        assert!((st.inv_weight[2] - 1.0).abs() < 1e-9);
+        // index round(0.5·9) = 5 (rounds half away from zero) → 6th smallest 1/W = 1/5
+        assert!((st.inv_weight[1] - 0.2).abs() < 1e-9);
+        // std = 1/W / 0.5
+        assert!((st.std_voxels[2] - 2.0).abs() < 1e-9);
+        assert!(Volume::new(VolumeParams::new(0.0, 1.0)).is_err());
+    }
+
+    #[test]
+    fn frame_shape_errors() {
+        let mut vol = Volume::new(VolumeParams::new(0.1, 0.4)).unwrap();
+        let d = vec![1.0f32; 10];
+        let frame = DepthFrame {
+            width: 4,
+            height: 3,
+            depth: &d,
+            depth_sigma: &d,
+            color: None,
+            intrinsics: [1.0, 1.0, 1.0, 1.0],
+            cam_from_world: Se3::identity(),
+        };
+        assert!(matches!(vol.integrate(&frame), Err(TsdfError::Frame(_))));
+    }
+
+    #[test]
+    fn look_at_points_camera_at_target() {
+        let eye = Vector3::new(1.0, 2.0, -3.0);
+        let target = Vector3::new(0.5, 0.0, 1.0);
+        let t = look_at(eye, target);
+        let pc = t.transform_point(&target);
+        assert!(pc.x.abs() < 1e-9 && pc.y.abs() < 1e-9 && pc.z > 0.0);
+        let pe = t.transform_point(&eye);
+        assert!(pe.norm() < 1e-9);
+    }
+}

@@ -1,0 +1,499 @@
+//! Convex ×8 upsampling of coarse inverse depth and its variance (DROID-SLAM's `upmask`),
+//! with a bilinear fallback, followed by the conversion to depth and depth standard deviation.
+//!
+//! Grid conventions (see `docs/fusion.md`): the coarse grid is `h × w`, the full-resolution
+//! grid `H × W = 8h × 8w`. Coarse pixel `(u, v)` sits at full-resolution pixel `(8u, 8v)`.
+//! All maps are row-major, `[row, column]`.
+//!
+//! Units: inverse depth `d` is in 1 / (export world units) (DROID normalises the mean to ≈ 1),
+//! its variance `σ²_d` in the square of that; depth `z = 1/d` is in export world units along
+//! the camera's optical axis and `σ_z` in the same units.
+//!
+//! **Convex upsampling** (mask present). For coarse pixel `(i, j)` and sub-pixel offset
+//! `(dy, dx) ∈ [0, 8)²`, the logits `l_k = mask[k·64 + dy·8 + dx, i, j]` over the 3×3
+//! neighbourhood `k = ky·3 + kx`, neighbour `(i + ky − 1, j + kx − 1)`, give the softmax
+//! weights `w_k = exp(l_k) / Σ_m exp(l_m)` and
+//!
+//! ```text
+//! d(8i+dy, 8j+dx)  = Σ_k w_k d_k
+//! σ²(8i+dy, 8j+dx) = Σ_k w_k² σ²_k      (Independent, the paper: independent neighbours)
+//!                  = Σ_k w_k  σ²_k      (Convex, NeRF-SLAM's code)
+//! ```
+//!
+//! Neighbours outside the grid are either excluded and the remaining weights renormalised
+//! ([`Padding::Renormalize`], logits −∞) or enter the sums with value 0 and variance 0 but keep
+//! their weight ([`Padding::Zero`], DROID's `F.unfold(padding=1)`; it lowers the inverse depth
+//! at the image border).
+//!
+//! **Bilinear fallback** (no mask). Full-resolution pixel `(x, y)` samples the coarse grid at
+//! `(x/8, y/8)`, clamped to `[0, w−1] × [0, h−1]` (the last 7 columns and rows replicate the
+//! last coarse column/row). The four bilinear weights play the role of `w_k` above, with the
+//! same variance propagation.
+//!
+//! **Depth**: `z = 1/d` and, to first order, `σ_z = |∂z/∂d| σ_d = σ_d / d²`. A pixel with
+//! `d ≤ 0` or a non-finite `d`/`σ²_d` gets `z = 0` and `σ_z = +∞` (invalid: fusion skips it).
+
+// `!(x > 0.0)` is used on purpose: it also rejects NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
+use rayon::prelude::*;
+
+/// Number of mask channels: 9 neighbours × 8 × 8 sub-pixels.
+pub const MASK_CHANNELS: usize = 576;
+/// Upsampling factor between the coarse and the full-resolution grids.
+pub const FACTOR: usize = 8;
+
+/// How the convex upsampling treats neighbours outside the coarse grid.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Padding {
+    /// Out-of-grid neighbours are excluded and the remaining weights renormalised (default).
+    #[default]
+    Renormalize,
+    /// Out-of-grid neighbours contribute value 0 (and variance 0) with their softmax weight
+    /// (DROID-SLAM).
+    Zero,
+}
+
+/// How the variance of a weighted combination is computed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum VariancePropagation {
+    /// `σ² = Σ w_k² σ_k²`: the neighbours' errors are independent (the paper; default).
+    #[default]
+    Independent,
+    /// `σ² = Σ w_k σ_k²`: a convex combination of variances (NeRF-SLAM's code).
+    Convex,
+}
+
+/// Options of [`upsample`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct UpsampleOptions {
+    /// Border handling of the convex upsampling (ignored by the bilinear fallback, which clamps).
+    pub padding: Padding,
+    /// Variance propagation (used by both the convex and the bilinear paths).
+    pub variance: VariancePropagation,
+}
+
+/// Full-resolution maps produced by [`upsample`], each `[H, W]` row-major with `H = 8h`,
+/// `W = 8w`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct UpsampledDepth {
+    /// Full-resolution height `H = 8h`.
+    pub height: usize,
+    /// Full-resolution width `W = 8w`.
+    pub width: usize,
+    /// Inverse depth `d` (1 / export units).
+    pub inv_depth: Vec<f32>,
+    /// Variance of the inverse depth `σ²_d`.
+    pub inv_depth_var: Vec<f32>,
+    /// Depth `z = 1/d` along the optical axis (export units); 0 where invalid.
+    pub depth: Vec<f32>,
+    /// Depth standard deviation `σ_z = σ_d / d²` (export units); +∞ where invalid.
+    pub depth_sigma: Vec<f32>,
+}
+
+/// Errors of [`upsample`].
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum UpsampleError {
+    /// A map's length does not match the grid.
+    #[error("upsampling: {name} has {len} values, expected {expected} for a {h}x{w} grid")]
+    Shape {
+        /// Which input (`inv_depth`, `inv_depth_var`, `upmask`).
+        name: &'static str,
+        /// Its length.
+        len: usize,
+        /// The expected length.
+        expected: usize,
+        /// Coarse height.
+        h: usize,
+        /// Coarse width.
+        w: usize,
+    },
+    /// The grid is empty.
+    #[error("upsampling: empty coarse grid {h}x{w}")]
+    Empty {
+        /// Coarse height.
+        h: usize,
+        /// Coarse width.
+        w: usize,
+    },
+}
+
+/// Upsamples a coarse inverse-depth map `d` `[h, w]` and its variance `var` `[h, w]` by 8,
+/// convexly with `mask` (`[576, h, w]` logits) or bilinearly without, and converts to depth.
+///
+/// `T` is `f32` or `f64`. See the module documentation for the equations.
+pub fn upsample<T>(
+    d: &[T],
+    var: &[T],
+    h: usize,
+    w: usize,
+    mask: Option<&[f32]>,
+    opts: &UpsampleOptions,
+) -> Result<UpsampledDepth, UpsampleError>
+where
+    T: Copy + Into<f64> + Sync,
+{
+    if h == 0 || w == 0 {
+        return Err(UpsampleError::Empty { h, w });
+    }
+    let n = h * w;
+    let check = |name: &'static str, len: usize, expected: usize| {
+        if len == expected {
+            Ok(())
+        } else {
+            Err(UpsampleError::Shape {
+                name,
+                len,
+                expected,
+                h,
+                w,
+            })
+        }
+    };
+    check("inv_depth", d.len(), n)?;
+    check("inv_depth_var", var.len(), n)?;
+    if let Some(m) = mask {
+        check("upmask", m.len(), MASK_CHANNELS * n)?;
+    }
+    let big_h = FACTOR * h;
+    let big_w = FACTOR * w;
+    let mut inv_depth = vec![0f32; big_h * big_w];
+    let mut inv_var = vec![0f32; big_h * big_w];
+
+    // One task per coarse row i: it writes the 8 full-resolution rows 8i..8i+8.
+    let row_len = FACTOR * big_w;
+    inv_depth
+        .par_chunks_mut(row_len)
+        .zip(inv_var.par_chunks_mut(row_len))
+        .enumerate()
+        .for_each(|(i, (out_d, out_v))| match mask {
+            Some(m) => convex_row(d, var, h, w, m, opts, i, out_d, out_v),
+            None => bilinear_row(d, var, h, w, opts.variance, i, out_d, out_v),
+        });
+
+    let mut depth = vec![0f32; big_h * big_w];
+    let mut depth_sigma = vec![0f32; big_h * big_w];
+    depth
+        .par_iter_mut()
+        .zip(depth_sigma.par_iter_mut())
+        .zip(inv_depth.par_iter().zip(inv_var.par_iter()))
+        .for_each(|((z, sz), (&di, &vi))| {
+            let (zz, ss) = to_depth(di as f64, vi as f64);
+            *z = zz;
+            *sz = ss;
+        });
+    Ok(UpsampledDepth {
+        height: big_h,
+        width: big_w,
+        inv_depth,
+        inv_depth_var: inv_var,
+        depth,
+        depth_sigma,
+    })
+}
+
+/// `z = 1/d`, `σ_z = σ_d / d²`; `(0, +∞)` when `d ≤ 0` or anything is non-finite.
+pub fn to_depth(d: f64, var_d: f64) -> (f32, f32) {
+    if !(d > 0.0) || !d.is_finite() || !var_d.is_finite() || var_d < 0.0 {
+        return (0.0, f32::INFINITY);
+    }
+    let z = 1.0 / d;
+    let s = var_d.sqrt() / (d * d);
+    let (z32, s32) = (z as f32, s as f32);
+    if !z32.is_finite() || !s32.is_finite() {
+        return (0.0, f32::INFINITY);
+    }
+    (z32, s32)
+}
+
+#[inline]
+fn combine_var(prop: VariancePropagation, wk: f64, vk: f64) -> f64 {
+    match prop {
+        VariancePropagation::Independent => wk * wk * vk,
+        VariancePropagation::Convex => wk * vk,
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn convex_row<T: Copy + Into<f64>>(
+    d: &[T],
+    var: &[T],
+    h: usize,
+    w: usize,
+    mask: &[f32],
+    opts: &UpsampleOptions,
+    i: usize,
+    out_d: &mut [f32],
+    out_v: &mut [f32],
+) {
+    let n = h * w;
+    let big_w = FACTOR * w;
+    for j in 0..w {
+        // Neighbour values; `None` outside the grid.
+        let mut nb: [Option<(f64, f64)>; 9] = [None; 9];
+        for (k, slot) in nb.iter_mut().enumerate() {
+            let ii = i as isize + (k / 3) as isize - 1;
+            let jj = j as isize + (k % 3) as isize - 1;
+            if ii >= 0 && jj >= 0 && (ii as usize) < h && (jj as usize) < w {
+                let p = ii as usize * w + jj as usize;
+                *slot = Some((d[p].into(), var[p].into()));
+            }
+        }
+        for dy in 0..FACTOR {
+            for dx in 0..FACTOR {
+                let sub = dy * FACTOR + dx;
+                let logit = |k: usize| mask[(k * 64 + sub) * n + i * w + j] as f64;
+                // Stable softmax: subtract the max over the participating logits.
+                let mut lmax = f64::NEG_INFINITY;
+                for (k, v) in nb.iter().enumerate() {
+                    if v.is_some() || opts.padding == Padding::Zero {
+                        lmax = lmax.max(logit(k));
+                    }
+                }
+                let mut e = [0f64; 9];
+                let mut sum = 0.0;
+                for (k, v) in nb.iter().enumerate() {
+                    if v.is_some() || opts.padding == Padding::Zero {
+                        e[k] = (logit(k) - lmax).exp();
+                        sum += e[k];
+                    }
+                }
+                let (mut acc_d, mut acc_v) = (0.0, 0.0);
+                for (k, v) in nb.iter().enumerate() {
+                    if let Some((dk, vk)) = v {
+                        let wk = e[k] / sum;
+                        acc_d += wk * dk;
+                        acc_v += combine_var(opts.variance, wk, *vk);
+                    }
+                }
+                let o = dy * big_w + FACTOR * j + dx;
+                out_d[o] = acc_d as f32;
+                out_v[o] = acc_v as f32;
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn bilinear_row<T: Copy + Into<f64>>(
+    d: &[T],
+    var: &[T],
+    h: usize,
+    w: usize,
+    prop: VariancePropagation,
+    i: usize,
+    out_d: &mut [f32],
+    out_v: &mut [f32],
+) {
+    let big_w = FACTOR * w;
+    for dy in 0..FACTOR {
+        let y = (FACTOR * i + dy) as f64 / FACTOR as f64;
+        let y = y.min((h - 1) as f64);
+        let i0 = y.floor() as usize;
+        let i1 = (i0 + 1).min(h - 1);
+        let ty = y - i0 as f64;
+        for x_full in 0..big_w {
+            let x = (x_full as f64 / FACTOR as f64).min((w - 1) as f64);
+            let j0 = x.floor() as usize;
+            let j1 = (j0 + 1).min(w - 1);
+            let tx = x - j0 as f64;
+            let taps = [
+                (i0, j0, (1.0 - ty) * (1.0 - tx)),
+                (i0, j1, (1.0 - ty) * tx),
+                (i1, j0, ty * (1.0 - tx)),
+                (i1, j1, ty * tx),
+            ];
+            let (mut acc_d, mut acc_v) = (0.0, 0.0);
+            for (ii, jj, wk) in taps {
+                if wk == 0.0 {
+                    continue;
+                }
+                let p = ii * w + jj;
+                acc_d += wk * d[p].into();
+                acc_v += combine_var(prop, wk, var[p].into());
+            }
+            out_d[dy * big_w + x_full] = acc_d as f32;
+            out_v[dy * big_w + x_full] = acc_v as f32;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn random_field(n: usize, seed: u64, lo: f64, hi: f64) -> Vec<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        (0..n).map(|_| rng.random_range(lo..hi)).collect()
+    }
+
+    /// A mask whose logits are `big` on neighbour `k_hot` and 0 elsewhere.
+    fn hot_mask(h: usize, w: usize, k_hot: usize, big: f32) -> Vec<f32> {
+        let n = h * w;
+        let mut m = vec![0f32; MASK_CHANNELS * n];
+        for sub in 0..64 {
+            for p in 0..n {
+                m[(k_hot * 64 + sub) * n + p] = big;
+            }
+        }
+        m
+    }
+
+    #[test]
+    fn centre_mask_reproduces_nearest_values() {
+        let (h, w) = (5, 7);
+        let d = random_field(h * w, 1, 0.2, 2.0);
+        let v = random_field(h * w, 2, 0.01, 0.1);
+        let mask = hot_mask(h, w, 4, 60.0);
+        for padding in [Padding::Renormalize, Padding::Zero] {
+            let opts = UpsampleOptions {
+                padding,
+                ..Default::default()
+            };
+            let up = upsample(&d, &v, h, w, Some(&mask), &opts).unwrap();
+            assert_eq!((up.height, up.width), (40, 56));
+            for y in 0..up.height {
+                for x in 0..up.width {
+                    let p = (y / 8) * w + x / 8;
+                    let o = y * up.width + x;
+                    assert!((up.inv_depth[o] as f64 - d[p]).abs() < 1e-6);
+                    assert!((up.inv_depth_var[o] as f64 - v[p]).abs() < 1e-6);
+                    assert!((up.depth[o] as f64 - 1.0 / d[p]).abs() < 1e-4 / d[p]);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn constant_field_stays_constant_with_renormalisation_and_zero_padding_lowers_borders() {
+        let (h, w) = (4, 6);
+        let d = vec![0.8f64; h * w];
+        let v = vec![0.0f64; h * w];
+        // Random logits.
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mask: Vec<f32> = (0..MASK_CHANNELS * h * w)
+            .map(|_| rng.random_range(-3.0..3.0))
+            .collect();
+        let up = upsample(&d, &v, h, w, Some(&mask), &UpsampleOptions::default()).unwrap();
+        for &x in &up.inv_depth {
+            assert!((x - 0.8).abs() < 1e-6, "{x}");
+        }
+        let zero = UpsampleOptions {
+            padding: Padding::Zero,
+            ..Default::default()
+        };
+        let upz = upsample(&d, &v, h, w, Some(&mask), &zero).unwrap();
+        for y in 0..upz.height {
+            for x in 0..upz.width {
+                let val = upz.inv_depth[y * upz.width + x];
+                let border = y < 8 || x < 8 || y >= upz.height - 8 || x >= upz.width - 8;
+                if border {
+                    assert!(val < 0.8 - 1e-4, "border ({x},{y}) = {val}");
+                } else {
+                    assert!((val - 0.8).abs() < 1e-6);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn variance_propagation_matches_hand_computation() {
+        // 3x3 grid, evaluate the centre coarse pixel, sub-pixel (dy, dx) = (2, 5).
+        let (h, w) = (3, 3);
+        let d: Vec<f64> = (0..9).map(|k| 0.5 + 0.1 * k as f64).collect();
+        let v: Vec<f64> = (0..9).map(|k| 0.01 * (k + 1) as f64).collect();
+        let mut mask = vec![0f32; MASK_CHANNELS * 9];
+        let logits: Vec<f32> = (0..9).map(|k| 0.3 * k as f32 - 1.0).collect();
+        let (dy, dx) = (2usize, 5usize);
+        for k in 0..9 {
+            mask[(k * 64 + dy * 8 + dx) * 9 + 4] = logits[k];
+        }
+        let sum: f64 = logits.iter().map(|&l| (l as f64).exp()).sum();
+        let wts: Vec<f64> = logits.iter().map(|&l| (l as f64).exp() / sum).collect();
+        let exp_d: f64 = (0..9).map(|k| wts[k] * d[k]).sum();
+        let exp_ind: f64 = (0..9).map(|k| wts[k] * wts[k] * v[k]).sum();
+        let exp_cvx: f64 = (0..9).map(|k| wts[k] * v[k]).sum();
+        let o = (8 + dy) * 24 + 8 + dx;
+        for (prop, expected) in [
+            (VariancePropagation::Independent, exp_ind),
+            (VariancePropagation::Convex, exp_cvx),
+        ] {
+            let opts = UpsampleOptions {
+                variance: prop,
+                ..Default::default()
+            };
+            let up = upsample(&d, &v, h, w, Some(&mask), &opts).unwrap();
+            assert!((up.inv_depth[o] as f64 - exp_d).abs() < 1e-6);
+            assert!((up.inv_depth_var[o] as f64 - expected).abs() < 1e-7);
+            // σ_z = σ_d / d².
+            let sz = expected.sqrt() / (exp_d * exp_d);
+            assert!((up.depth_sigma[o] as f64 - sz).abs() < 1e-5 * sz);
+            assert!((up.depth[o] as f64 - 1.0 / exp_d).abs() < 1e-5);
+        }
+        // Renormalisation at a corner: coarse (0,0) has neighbours k ∈ {4, 5, 7, 8} only.
+        let mut mask = vec![0f32; MASK_CHANNELS * 9];
+        for k in 0..9 {
+            mask[(k * 64) * 9] = logits[k];
+        }
+        let inside = [4usize, 5, 7, 8];
+        let nb = [0usize, 1, 3, 4]; // grid index of neighbour k
+        let s: f64 = inside.iter().map(|&k| (logits[k] as f64).exp()).sum();
+        let exp_d: f64 = inside
+            .iter()
+            .zip(nb)
+            .map(|(&k, p)| (logits[k] as f64).exp() / s * d[p])
+            .sum();
+        let up = upsample(&d, &v, h, w, Some(&mask), &UpsampleOptions::default()).unwrap();
+        assert!((up.inv_depth[0] as f64 - exp_d).abs() < 1e-6);
+    }
+
+    #[test]
+    fn bilinear_fallback_is_exact_on_a_ramp_and_clamps_at_borders() {
+        let (h, w) = (4, 5);
+        // d(u, v) = 1 + 0.1 u + 0.05 v at coarse (u, v), i.e. at full-res (8u, 8v).
+        let d: Vec<f64> = (0..h * w)
+            .map(|p| 1.0 + 0.1 * (p % w) as f64 + 0.05 * (p / w) as f64)
+            .collect();
+        let v = vec![0.04f64; h * w];
+        let up = upsample(&d, &v, h, w, None, &UpsampleOptions::default()).unwrap();
+        for y in 0..up.height {
+            for x in 0..up.width {
+                let xc = (x as f64 / 8.0).min((w - 1) as f64);
+                let yc = (y as f64 / 8.0).min((h - 1) as f64);
+                let expect = 1.0 + 0.1 * xc + 0.05 * yc;
+                let o = y * up.width + x;
+                assert!((up.inv_depth[o] as f64 - expect).abs() < 1e-6);
+            }
+        }
+        // Independent propagation at the midpoint between 4 samples: 4 · (1/4)² · σ².
+        let o = 4 * up.width + 4;
+        assert!((up.inv_depth_var[o] as f64 - 0.01).abs() < 1e-7);
+        let convex = UpsampleOptions {
+            variance: VariancePropagation::Convex,
+            ..Default::default()
+        };
+        let upc = upsample(&d, &v, h, w, None, &convex).unwrap();
+        assert!((upc.inv_depth_var[o] as f64 - 0.04).abs() < 1e-7);
+    }
+
+    #[test]
+    fn invalid_inputs_are_reported() {
+        let d = vec![1.0f32; 6];
+        assert!(matches!(
+            upsample(&d, &d[..5], 2, 3, None, &UpsampleOptions::default()),
+            Err(UpsampleError::Shape {
+                name: "inv_depth_var",
+                ..
+            })
+        ));
+        let m = vec![0f32; 10];
+        assert!(matches!(
+            upsample(&d, &d, 2, 3, Some(&m), &UpsampleOptions::default()),
+            Err(UpsampleError::Shape { name: "upmask", .. })
+        ));
+        assert_eq!(to_depth(-1.0, 0.1), (0.0, f32::INFINITY));
+        assert_eq!(to_depth(1.0, f64::NAN), (0.0, f32::INFINITY));
+    }
+}
