@@ -291,7 +291,7 @@ pub fn auto_params(depth_samples: &[f32]) -> Result<(f64, f64), TsdfError> {
 pub struct Volume {
     params: VolumeParams,
     map: FxHashMap<[i32; 3], u32>,
-    blocks: Vec<Block>,
+    blocks: Vec<Box<Block>>,
     has_color: bool,
 }
 
@@ -312,14 +312,14 @@ impl Volume {
         &self.params
     }
 
-    /// All blocks, in storage (insertion) order.
-    pub fn blocks(&self) -> &[Block] {
+    /// All blocks, in storage (insertion) order (boxed: growing the list never copies voxels).
+    pub fn blocks(&self) -> &[Box<Block>] {
         &self.blocks
     }
 
     /// Mutable access to block `idx` (storage order).
     pub fn block_mut(&mut self, idx: usize) -> Option<&mut Block> {
-        self.blocks.get_mut(idx)
+        self.blocks.get_mut(idx).map(|b| &mut **b)
     }
 
     /// Storage index of the block at `coord`.
@@ -331,7 +331,7 @@ impl Volume {
     /// The block at `coord`.
     #[inline]
     pub fn block(&self, coord: [i32; 3]) -> Option<&Block> {
-        self.block_index(coord).map(|i| &self.blocks[i])
+        self.block_index(coord).map(|i| &*self.blocks[i])
     }
 
     /// Storage index of the block at `coord`, allocating an empty one if needed.
@@ -340,7 +340,7 @@ impl Volume {
             return i;
         }
         let i = self.blocks.len();
-        self.blocks.push(Block::new(coord));
+        self.blocks.push(Box::new(Block::new(coord)));
         self.map.insert(coord, i as u32);
         i
     }
@@ -402,17 +402,33 @@ impl Volume {
         }
         let p = self.params;
         let max_depth = p.max_depth;
-        let valid = |i: usize| -> bool {
-            let z = frame.depth[i];
-            let s = frame.depth_sigma[i];
-            z > 0.0 && z.is_finite() && (z as f64) <= max_depth && s.is_finite() && s > 0.0
-        };
+        let weighting = p.weighting;
+        // Per-pixel measurement [z, w, w² σ²]; z = 0 marks an invalid pixel.
+        let meas: Vec<[f32; 3]> = frame
+            .depth
+            .par_iter()
+            .zip(frame.depth_sigma.par_iter())
+            .map(|(&z, &s)| {
+                let ok =
+                    z > 0.0 && z.is_finite() && (z as f64) <= max_depth && s.is_finite() && s > 0.0;
+                let w = weighting.weight(s as f64);
+                if ok && w.is_finite() && w > 0.0 {
+                    let ws = w * s as f64;
+                    [z, w as f32, (ws * ws) as f32]
+                } else {
+                    [0.0; 3]
+                }
+            })
+            .collect();
+        let valid = |i: usize| -> bool { meas[i][0] > 0.0 };
 
         // (a) Blocks touched by the truncation band [z − τ, z + τ] of the valid pixels.
         let world_from_cam = frame.cam_from_world.inverse();
         let rw = world_from_cam.rotation_matrix();
         let tw = world_from_cam.translation;
         let block_len = BLOCK as f64 * p.voxel_size;
+        let inv_block_len = 1.0 / block_len;
+        let origin_b = tw * inv_block_len;
         let samples = ((2.0 * p.truncation) / (0.5 * block_len)).ceil() as usize + 1;
         let stride = p.alloc_stride;
         let rows: Vec<usize> = (0..ht).step_by(stride).collect();
@@ -420,26 +436,27 @@ impl Volume {
             .par_iter()
             .map(|&y| {
                 let mut out: Vec<[i32; 3]> = Vec::new();
+                // Neighbouring pixels mostly hit the same blocks at the same sample.
+                let mut last: Vec<Option<[i32; 3]>> = vec![None; samples];
                 for x in (0..wd).step_by(stride) {
                     let i = y * wd + x;
                     if !valid(i) {
                         continue;
                     }
                     let z = frame.depth[i] as f64;
+                    // World direction of the pixel's ray at unit camera depth, in block units.
                     let ray =
                         nalgebra::Vector3::new((x as f64 - cx) / fx, (y as f64 - cy) / fy, 1.0);
+                    let dir = (rw * ray) * inv_block_len;
                     let z0 = (z - p.truncation).max(0.0);
                     let z1 = z + p.truncation;
                     for k in 0..samples {
                         let zk = z0 + (z1 - z0) * k as f64 / (samples - 1).max(1) as f64;
-                        let pw = rw * (ray * zk) + tw;
-                        let b = [
-                            block_coord(pw.x, block_len),
-                            block_coord(pw.y, block_len),
-                            block_coord(pw.z, block_len),
-                        ];
+                        let pb = origin_b + dir * zk; // world position / block length
+                        let b = [block_coord(pb.x), block_coord(pb.y), block_coord(pb.z)];
                         if let Some(b) = b[0].zip(b[1]).zip(b[2]).map(|((a, b), c)| [a, b, c]) {
-                            if out.last() != Some(&b) {
+                            if last[k] != Some(b) {
+                                last[k] = Some(b);
                                 out.push(b);
                             }
                         }
@@ -470,8 +487,8 @@ impl Volume {
         let ay = r.column(1) * s;
         let az = r.column(2) * s;
         let tau = p.truncation;
-        let weighting = p.weighting;
         let cap = p.weight_cap;
+        let (wd_f, ht_f) = (wd as f64, ht as f64);
         let updated: u64 = self
             .blocks
             .par_iter_mut()
@@ -494,29 +511,26 @@ impl Volume {
                             if !(pc.z > 0.0) {
                                 continue;
                             }
-                            let u = (fx * pc.x / pc.z + cx).round();
-                            let v = (fy * pc.y / pc.z + cy).round();
-                            if !(u >= 0.0 && v >= 0.0 && u < wd as f64 && v < ht as f64) {
+                            // Nearest pixel: round(x) = ⌊x + 0.5⌋ for x > −0.5.
+                            let inv_z = 1.0 / pc.z;
+                            let uf = fx * pc.x * inv_z + cx + 0.5;
+                            let vf = fy * pc.y * inv_z + cy + 0.5;
+                            if !(uf >= 0.0 && vf >= 0.0 && uf < wd_f && vf < ht_f) {
                                 continue;
                             }
-                            let (u, v) = (u as usize, v as usize);
-                            let pix = v * wd + u;
-                            if !valid(pix) {
+                            let (u, v) = (uf as usize, vf as usize);
+                            let [zm, w, w2s2] = meas[v * wd + u];
+                            if !(zm > 0.0) {
                                 continue;
                             }
-                            let zm = frame.depth[pix] as f64;
-                            let mut sdf = zm - pc.z;
+                            let mut sdf = zm as f64 - pc.z;
                             if sdf < -tau {
                                 continue;
                             }
                             if sdf > tau {
                                 sdf = tau;
                             }
-                            let sigma = frame.depth_sigma[pix] as f64;
-                            let w = weighting.weight(sigma);
-                            if !(w.is_finite() && w > 0.0) {
-                                continue;
-                            }
+                            let w = w as f64;
                             let vi = Block::index(lx, ly, lz);
                             let w_old = blk.weight[vi] as f64;
                             let mut w_new = w_old + w;
@@ -527,7 +541,7 @@ impl Volume {
                                     *cv = ((w_old * *cv as f64 + w * pc as f64) / w_new) as f32;
                                 }
                             }
-                            let mut q_new = blk.q[vi] as f64 + w * w * sigma * sigma;
+                            let mut q_new = blk.q[vi] as f64 + w2s2 as f64;
                             if let Some(c) = cap {
                                 if w_new > c {
                                     let a = c / w_new;
@@ -588,15 +602,15 @@ impl Volume {
     }
 }
 
-/// `⌊x / block_len⌋` as a block coordinate; `None` if not finite or out of `i32` range.
+/// `⌊x⌋` (a position in block units) as a block coordinate; `None` if not finite or out of
+/// `i32` range. (Casts instead of `f64::floor`, which is a libm call on baseline x86-64.)
 #[inline]
-fn block_coord(x: f64, block_len: f64) -> Option<i32> {
-    let b = (x / block_len).floor();
-    if b.is_finite() && b > i32::MIN as f64 / 2.0 && b < i32::MAX as f64 / 2.0 {
-        Some(b as i32)
-    } else {
-        None
+fn block_coord(x: f64) -> Option<i32> {
+    if !(x > -1.0e9 && x < 1.0e9) {
+        return None;
     }
+    let t = x as i32; // truncation towards zero
+    Some(if (t as f64) > x { t - 1 } else { t })
 }
 
 #[cfg(test)]
@@ -708,6 +722,10 @@ pub(crate) mod tests {
 
     #[test]
     fn auto_params_and_stats() {
+        for x in [-2.5, -2.0, -0.5, 0.0, 0.3, 7.9, 8.0] {
+            assert_eq!(block_coord(x), Some((x as f64).floor() as i32));
+        }
+        assert_eq!(block_coord(f64::NAN), None);
         let (s, t) = auto_params(&[0.0, f32::NAN, 1.0, 2.0, 3.0]).unwrap();
         assert!((s - 0.01).abs() < 1e-12 && (t - 0.04).abs() < 1e-12);
         assert!(matches!(auto_params(&[0.0, -1.0]), Err(TsdfError::NoDepth)));
