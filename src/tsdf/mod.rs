@@ -450,13 +450,13 @@ impl Volume {
                     let dir = (rw * ray) * inv_block_len;
                     let z0 = (z - p.truncation).max(0.0);
                     let z1 = z + p.truncation;
-                    for k in 0..samples {
+                    for (k, last_k) in last.iter_mut().enumerate() {
                         let zk = z0 + (z1 - z0) * k as f64 / (samples - 1).max(1) as f64;
                         let pb = origin_b + dir * zk; // world position / block length
                         let b = [block_coord(pb.x), block_coord(pb.y), block_coord(pb.z)];
                         if let Some(b) = b[0].zip(b[1]).zip(b[2]).map(|((a, b), c)| [a, b, c]) {
-                            if last[k] != Some(b) {
-                                last[k] = Some(b);
+                            if *last_k != Some(b) {
+                                *last_k = Some(b);
                                 out.push(b);
                             }
                         }
@@ -723,7 +723,7 @@ pub(crate) mod tests {
     #[test]
     fn auto_params_and_stats() {
         for x in [-2.5, -2.0, -0.5, 0.0, 0.3, 7.9, 8.0] {
-            assert_eq!(block_coord(x), Some((x as f64).floor() as i32));
+            assert_eq!(block_coord(x), Some(x.floor() as i32));
         }
         assert_eq!(block_coord(f64::NAN), None);
         let (s, t) = auto_params(&[0.0, f32::NAN, 1.0, 2.0, 3.0]).unwrap();
