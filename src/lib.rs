@@ -23,6 +23,7 @@ pub mod filter;
 pub mod geom;
 pub mod io;
 pub mod mesh;
+pub mod pipeline;
 pub mod synth;
 pub mod tsdf;
 pub mod upsample;
