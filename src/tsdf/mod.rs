@@ -685,6 +685,43 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn colours_are_weighted_averages_and_reach_the_mesh() {
+        let mut vol = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
+        let (w, h) = (32, 24);
+        let depth = vec![1.0f32; w * h];
+        let s1 = vec![0.1f32; w * h]; // w = 10
+        let s2 = vec![0.4f32; w * h]; // w = 2.5
+        let img1 = image::RgbImage::from_pixel(w as u32, h as u32, image::Rgb([10, 20, 30]));
+        let img2 = image::RgbImage::from_pixel(w as u32, h as u32, image::Rgb([110, 220, 130]));
+        for (sig, img) in [(&s1, &img1), (&s2, &img2)] {
+            let frame = DepthFrame {
+                width: w,
+                height: h,
+                depth: &depth,
+                depth_sigma: sig,
+                color: Some(img),
+                intrinsics: [20.0, 20.0, 15.5, 11.5],
+                cam_from_world: Se3::identity(),
+            };
+            vol.integrate(&frame).unwrap();
+        }
+        assert!(vol.has_color());
+        let b = vol.block([0, 0, 2]).unwrap();
+        let c = b.color[Block::index(0, 0, 4)];
+        // (10·10 + 2.5·110) / 12.5 = 30, (10·20 + 2.5·220)/12.5 = 60, (300 + 325)/12.5 = 50
+        for (got, want) in c.iter().zip([30.0f32, 60.0, 50.0]) {
+            assert!((got - want).abs() < 1e-3, "{c:?}");
+        }
+        let mesh = crate::mesh::marching_cubes::extract_mesh(
+            &vol,
+            crate::mesh::marching_cubes::MeshBound::MaxUncertainty(f64::INFINITY),
+        );
+        let cols = mesh.colors.as_ref().unwrap();
+        assert!(!cols.is_empty());
+        assert!(cols.iter().all(|&c| c == [30, 60, 50]));
+    }
+
+    #[test]
     fn weight_cap_and_weightings() {
         for (weighting, wexp) in [
             (Weighting::InvSigma, 5.0),
