@@ -67,6 +67,24 @@ fn vm_hwm_kib() -> Option<u64> {
     line.split_whitespace().nth(1)?.parse().ok()
 }
 
+/// User + system CPU time of the process in seconds (from /proc/self/stat, 10 ms ticks).
+fn cpu_seconds() -> f64 {
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
+        return f64::NAN;
+    };
+    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
+    let Some(rest) = s.rfind(')').map(|i| &s[i + 2..]) else {
+        return f64::NAN;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| {
+        f.get(i)
+            .and_then(|v| v.parse::<f64>().ok())
+            .unwrap_or(f64::NAN)
+    };
+    (tick(11) + tick(12)) / 100.0
+}
+
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -80,6 +98,7 @@ fn main() {
         .and_then(|i| args.get(i + 1))
         .and_then(|s| s.parse().ok())
         .unwrap_or(20usize);
+    let skip_mesh = args.iter().any(|a| a == "--skip-mesh");
     let poses: Vec<Se3> = (0..frames)
         .map(|k| {
             let a = k as f64 / frames as f64 * std::f64::consts::TAU;
@@ -106,6 +125,7 @@ fn main() {
     for voxel in [0.02, 0.01] {
         let mut vol = Volume::new(VolumeParams::new(voxel, 4.0 * voxel)).expect("params");
         let mut times = Vec::new();
+        let cpu0 = cpu_seconds();
         for (k, pose) in poses.iter().enumerate() {
             let frame = DepthFrame {
                 width: W,
@@ -120,13 +140,22 @@ fn main() {
             vol.integrate(&frame).expect("integrate");
             times.push(t.elapsed().as_secs_f64() * 1e3);
         }
+        let cpu_ms = (cpu_seconds() - cpu0) * 1e3 / frames as f64;
         let mean = times.iter().sum::<f64>() / times.len() as f64;
         let med = median(&mut times);
+        if skip_mesh {
+            println!(
+                "| {:.0} cm | {} | {med:.1} | {mean:.1} | {cpu_ms:.1} | - | - | - |",
+                voxel * 100.0,
+                vol.blocks().len()
+            );
+            continue;
+        }
         let t = Instant::now();
         let mesh = extract_mesh(&vol, MeshBound::MaxUncertainty(f64::INFINITY));
         let mesh_ms = t.elapsed().as_secs_f64() * 1e3;
         println!(
-            "| {:.0} cm | {} | {med:.1} | {mean:.1} | {mesh_ms:.0} | {} | {:.0} |",
+            "| {:.0} cm | {} | {med:.1} | {mean:.1} | {cpu_ms:.1} | {mesh_ms:.0} | {} | {:.0} |",
             voxel * 100.0,
             vol.blocks().len(),
             mesh.faces.len(),

@@ -480,41 +480,57 @@ impl Volume {
         let new_blocks = self.blocks.len() - before;
 
         // (b) Update the voxels of the touched blocks, one task per block.
+        // Camera coordinates are carried premultiplied by the intrinsics,
+        // h = (fx x + cx z, fy y + cy z, z), so that (u, v) = (h₀/h₂, h₁/h₂); h is affine in the
+        // voxel index: h(l) = h(base) + lx h(ax) + ly h(ay) + lz h(az). Inner loop in f32.
         let r = frame.cam_from_world.rotation_matrix();
         let t = frame.cam_from_world.translation;
         let s = p.voxel_size;
-        let ax = r.column(0) * s;
-        let ay = r.column(1) * s;
-        let az = r.column(2) * s;
-        let tau = p.truncation;
-        let cap = p.weight_cap;
-        let (wd_f, ht_f) = (wd as f64, ht as f64);
+        let kmul = |v: nalgebra::Vector3<f64>| -> [f32; 3] {
+            [
+                (fx * v.x + cx * v.z) as f32,
+                (fy * v.y + cy * v.z) as f32,
+                v.z as f32,
+            ]
+        };
+        let hax = kmul(r.column(0) * s);
+        let hay = kmul(r.column(1) * s);
+        let haz = kmul(r.column(2) * s);
+        let tau = p.truncation as f32;
+        let cap = p.weight_cap.map(|c| c as f32);
+        let (wd_f, ht_f) = (wd as f32, ht as f32);
         let updated: u64 = self
             .blocks
             .par_iter_mut()
             .zip(touched.par_iter())
             .filter(|(_, &t)| t)
             .map(|(blk, _)| {
-                let g0 = [
-                    blk.coord[0] as f64 * BLOCK as f64,
-                    blk.coord[1] as f64 * BLOCK as f64,
-                    blk.coord[2] as f64 * BLOCK as f64,
-                ];
-                // p_c(l) = R (g s) + t = base + lx ax + ly ay + lz az
-                let base = r * nalgebra::Vector3::new(g0[0] * s, g0[1] * s, g0[2] * s) + t;
+                let g0 = blk.coord.map(|c| c as f64 * BLOCK as f64 * s);
+                // p_c(g) = R (g s) + t at the block's first voxel.
+                let hb = kmul(r * nalgebra::Vector3::new(g0[0], g0[1], g0[2]) + t);
                 let mut count = 0u64;
                 for lz in 0..BLOCK {
                     for ly in 0..BLOCK {
-                        let row = base + ay * ly as f64 + az * lz as f64;
+                        let (fy_, fz_) = (ly as f32, lz as f32);
+                        let row = [
+                            hb[0] + hay[0] * fy_ + haz[0] * fz_,
+                            hb[1] + hay[1] * fy_ + haz[1] * fz_,
+                            hb[2] + hay[2] * fy_ + haz[2] * fz_,
+                        ];
                         for lx in 0..BLOCK {
-                            let pc = row + ax * lx as f64;
-                            if !(pc.z > 0.0) {
+                            let fx_ = lx as f32;
+                            let h = [
+                                row[0] + hax[0] * fx_,
+                                row[1] + hax[1] * fx_,
+                                row[2] + hax[2] * fx_,
+                            ];
+                            if !(h[2] > 0.0) {
                                 continue;
                             }
                             // Nearest pixel: round(x) = ⌊x + 0.5⌋ for x > −0.5.
-                            let inv_z = 1.0 / pc.z;
-                            let uf = fx * pc.x * inv_z + cx + 0.5;
-                            let vf = fy * pc.y * inv_z + cy + 0.5;
+                            let inv_z = 1.0 / h[2];
+                            let uf = h[0] * inv_z + 0.5;
+                            let vf = h[1] * inv_z + 0.5;
                             if !(uf >= 0.0 && vf >= 0.0 && uf < wd_f && vf < ht_f) {
                                 continue;
                             }
@@ -523,25 +539,23 @@ impl Volume {
                             if !(zm > 0.0) {
                                 continue;
                             }
-                            let mut sdf = zm as f64 - pc.z;
+                            let sdf = zm - h[2];
                             if sdf < -tau {
                                 continue;
                             }
-                            if sdf > tau {
-                                sdf = tau;
-                            }
-                            let w = w as f64;
+                            let sdf = sdf.min(tau);
                             let vi = Block::index(lx, ly, lz);
-                            let w_old = blk.weight[vi] as f64;
+                            let w_old = blk.weight[vi];
                             let mut w_new = w_old + w;
-                            blk.sdf[vi] = ((w_old * blk.sdf[vi] as f64 + w * sdf) / w_new) as f32;
+                            let inv_w = 1.0 / w_new;
+                            blk.sdf[vi] = (w_old * blk.sdf[vi] + w * sdf) * inv_w;
                             if let Some(img) = frame.color {
                                 let px = img.get_pixel(u as u32, v as u32).0;
                                 for (cv, &pc) in blk.color[vi].iter_mut().zip(&px) {
-                                    *cv = ((w_old * *cv as f64 + w * pc as f64) / w_new) as f32;
+                                    *cv = (w_old * *cv + w * pc as f32) * inv_w;
                                 }
                             }
-                            let mut q_new = blk.q[vi] as f64 + w2s2 as f64;
+                            let mut q_new = blk.q[vi] + w2s2;
                             if let Some(c) = cap {
                                 if w_new > c {
                                     let a = c / w_new;
@@ -549,8 +563,8 @@ impl Volume {
                                     w_new = c;
                                 }
                             }
-                            blk.weight[vi] = w_new as f32;
-                            blk.q[vi] = q_new as f32;
+                            blk.weight[vi] = w_new;
+                            blk.q[vi] = q_new;
                             count += 1;
                         }
                     }
