@@ -657,17 +657,17 @@ mod tests {
             assert!(x
                 .sdf
                 .iter()
-                .zip(&y.sdf)
+                .zip(y.sdf.iter())
                 .all(|(a, b)| a.to_bits() == b.to_bits()));
             assert!(x
                 .weight
                 .iter()
-                .zip(&y.weight)
+                .zip(y.weight.iter())
                 .all(|(a, b)| a.to_bits() == b.to_bits()));
             assert!(x
                 .q
                 .iter()
-                .zip(&y.q)
+                .zip(y.q.iter())
                 .all(|(a, b)| a.to_bits() == b.to_bits()));
         }
         assert_eq!(m1, m2);

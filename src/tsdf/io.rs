@@ -89,9 +89,9 @@ impl Volume {
                 let blk = &self.blocks[bi];
                 match i {
                     0 => sink.write_i64s(&blk.coord.map(i64::from))?,
-                    1 => sink.write_f32s(&blk.sdf)?,
-                    2 => sink.write_f32s(&blk.weight)?,
-                    3 => sink.write_f32s(&blk.q)?,
+                    1 => sink.write_f32s(&blk.sdf[..])?,
+                    2 => sink.write_f32s(&blk.weight[..])?,
+                    3 => sink.write_f32s(&blk.q[..])?,
                     _ => sink.write_f32s(blk.color.as_flattened())?,
                 }
             }

@@ -171,31 +171,49 @@ pub struct Block {
     /// Block coordinate `b` (voxels `8b … 8b + 7`).
     pub coord: [i32; 3],
     /// Fused SDF `D` (export units, in `[−τ, τ]`; 0 where unobserved).
-    pub sdf: [f32; BLOCK_VOXELS],
+    pub sdf: Box<[f32; BLOCK_VOXELS]>,
     /// Accumulated weight `W = Σ w` (0 = unobserved).
-    pub weight: [f32; BLOCK_VOXELS],
+    pub weight: Box<[f32; BLOCK_VOXELS]>,
     /// `Q = Σ w² σ_z²`.
-    pub q: [f32; BLOCK_VOXELS],
+    pub q: Box<[f32; BLOCK_VOXELS]>,
     /// Fused colour, RGB in `[0, 255]`.
-    pub color: [[f32; 3]; BLOCK_VOXELS],
+    pub color: Box<[[f32; 3]; BLOCK_VOXELS]>,
 }
 
 impl Block {
-    /// An empty (unobserved) block.
+    /// An empty (unobserved) block. The arrays are allocated zeroed on the heap directly
+    /// (no 12 KiB stack temporary).
     pub fn new(coord: [i32; 3]) -> Self {
         Block {
             coord,
-            sdf: [0.0; BLOCK_VOXELS],
-            weight: [0.0; BLOCK_VOXELS],
-            q: [0.0; BLOCK_VOXELS],
-            color: [[0.0; 3]; BLOCK_VOXELS],
+            sdf: zeroed(),
+            weight: zeroed(),
+            q: zeroed(),
+            color: zeroed(),
         }
+    }
+
+    /// [`Block::new`] on the heap.
+    pub fn boxed(coord: [i32; 3]) -> Box<Self> {
+        Box::new(Block::new(coord))
     }
 
     /// Linear index of local voxel `(lx, ly, lz)`, each in `0..8`.
     #[inline]
     pub fn index(lx: usize, ly: usize, lz: usize) -> usize {
         lx + BLOCK * (ly + BLOCK * lz)
+    }
+}
+
+/// A zeroed `[T; 512]` allocated directly on the heap.
+fn zeroed<T: Clone + Default>() -> Box<[T; BLOCK_VOXELS]> {
+    match vec![T::default(); BLOCK_VOXELS]
+        .into_boxed_slice()
+        .try_into()
+    {
+        Ok(b) => b,
+        // The vector has exactly BLOCK_VOXELS elements.
+        Err(_) => unreachable!("zeroed block array has the wrong length"),
     }
 }
 
@@ -340,7 +358,7 @@ impl Volume {
             return i;
         }
         let i = self.blocks.len();
-        self.blocks.push(Box::new(Block::new(coord)));
+        self.blocks.push(Block::boxed(coord));
         self.map.insert(coord, i as u32);
         i
     }
@@ -508,6 +526,16 @@ impl Volume {
                 let g0 = blk.coord.map(|c| c as f64 * BLOCK as f64 * s);
                 // p_c(g) = R (g s) + t at the block's first voxel.
                 let hb = kmul(r * nalgebra::Vector3::new(g0[0], g0[1], g0[2]) + t);
+                // Disjoint &mut views of the arrays (lets the compiler keep the pointers).
+                let Block {
+                    sdf: b_sdf,
+                    weight: b_weight,
+                    q: b_q,
+                    color: b_color,
+                    ..
+                } = &mut **blk;
+                let (b_sdf, b_weight, b_q, b_color) =
+                    (&mut **b_sdf, &mut **b_weight, &mut **b_q, &mut **b_color);
                 let mut count = 0u64;
                 for lz in 0..BLOCK {
                     for ly in 0..BLOCK {
@@ -545,17 +573,17 @@ impl Volume {
                             }
                             let sdf = sdf.min(tau);
                             let vi = Block::index(lx, ly, lz);
-                            let w_old = blk.weight[vi];
+                            let w_old = b_weight[vi];
                             let mut w_new = w_old + w;
                             let inv_w = 1.0 / w_new;
-                            blk.sdf[vi] = (w_old * blk.sdf[vi] + w * sdf) * inv_w;
+                            b_sdf[vi] = (w_old * b_sdf[vi] + w * sdf) * inv_w;
                             if let Some(img) = frame.color {
                                 let px = img.get_pixel(u as u32, v as u32).0;
-                                for (cv, &pc) in blk.color[vi].iter_mut().zip(&px) {
+                                for (cv, &pc) in b_color[vi].iter_mut().zip(&px) {
                                     *cv = (w_old * *cv + w * pc as f32) * inv_w;
                                 }
                             }
-                            let mut q_new = blk.q[vi] + w2s2;
+                            let mut q_new = b_q[vi] + w2s2;
                             if let Some(c) = cap {
                                 if w_new > c {
                                     let a = c / w_new;
@@ -563,8 +591,8 @@ impl Volume {
                                     w_new = c;
                                 }
                             }
-                            blk.weight[vi] = w_new;
-                            blk.q[vi] = q_new;
+                            b_weight[vi] = w_new;
+                            b_q[vi] = q_new;
                             count += 1;
                         }
                     }
