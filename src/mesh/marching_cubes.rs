@@ -643,7 +643,7 @@ mod tests {
             pool.install(|| {
                 let (vol, _) = fuse_scene(0.05);
                 let mesh = extract_mesh(&vol, MeshBound::MaxStd(f64::INFINITY));
-                let mut blocks: Vec<Block> = vol.blocks().iter().map(|b| (**b).clone()).collect();
+                let mut blocks: Vec<Block> = vol.blocks().to_vec();
                 blocks.sort_by_key(|b| b.coord);
                 (mesh, blocks)
             })

@@ -223,7 +223,7 @@ impl Volume {
                     format!("block {k}: duplicate coordinate {coord:?}"),
                 ));
             }
-            let mut blk = Box::new(Block::new(coord));
+            let mut blk = Block::new(coord);
             let row = |name: &str, t: &crate::io::safetensors::TensorView<'_>| {
                 t.row(k)
                     .map(|r| r.to_f32_vec())
@@ -321,7 +321,7 @@ mod tests {
         let coords: Vec<[i32; 3]> = back.blocks().iter().map(|b| b.coord).collect();
         assert_eq!(coords, vec![[-1, 2, 0], [0, 0, 0], [0, 1, 0], [1, 0, 0]]);
         for b in back.blocks() {
-            assert_eq!(**b, *vol.block(b.coord).unwrap());
+            assert_eq!(b, vol.block(b.coord).unwrap());
         }
         for bound in [
             MeshBound::MaxUncertainty(f64::INFINITY),

@@ -193,11 +193,6 @@ impl Block {
         }
     }
 
-    /// [`Block::new`] on the heap.
-    pub fn boxed(coord: [i32; 3]) -> Box<Self> {
-        Box::new(Block::new(coord))
-    }
-
     /// Linear index of local voxel `(lx, ly, lz)`, each in `0..8`.
     #[inline]
     pub fn index(lx: usize, ly: usize, lz: usize) -> usize {
@@ -309,7 +304,7 @@ pub fn auto_params(depth_samples: &[f32]) -> Result<(f64, f64), TsdfError> {
 pub struct Volume {
     params: VolumeParams,
     map: FxHashMap<[i32; 3], u32>,
-    blocks: Vec<Box<Block>>,
+    blocks: Vec<Block>,
     has_color: bool,
 }
 
@@ -330,14 +325,15 @@ impl Volume {
         &self.params
     }
 
-    /// All blocks, in storage (insertion) order (boxed: growing the list never copies voxels).
-    pub fn blocks(&self) -> &[Box<Block>] {
+    /// All blocks, in storage (insertion) order (a block's arrays are on the heap, so growing
+    /// the list never copies voxels).
+    pub fn blocks(&self) -> &[Block] {
         &self.blocks
     }
 
     /// Mutable access to block `idx` (storage order).
     pub fn block_mut(&mut self, idx: usize) -> Option<&mut Block> {
-        self.blocks.get_mut(idx).map(|b| &mut **b)
+        self.blocks.get_mut(idx)
     }
 
     /// Storage index of the block at `coord`.
@@ -349,7 +345,7 @@ impl Volume {
     /// The block at `coord`.
     #[inline]
     pub fn block(&self, coord: [i32; 3]) -> Option<&Block> {
-        self.block_index(coord).map(|i| &*self.blocks[i])
+        self.block_index(coord).map(|i| &self.blocks[i])
     }
 
     /// Storage index of the block at `coord`, allocating an empty one if needed.
@@ -358,7 +354,7 @@ impl Volume {
             return i;
         }
         let i = self.blocks.len();
-        self.blocks.push(Block::boxed(coord));
+        self.blocks.push(Block::new(coord));
         self.map.insert(coord, i as u32);
         i
     }
@@ -533,7 +529,7 @@ impl Volume {
                     q: b_q,
                     color: b_color,
                     ..
-                } = &mut **blk;
+                } = blk;
                 let (b_sdf, b_weight, b_q, b_color) =
                     (&mut **b_sdf, &mut **b_weight, &mut **b_q, &mut **b_color);
                 let mut count = 0u64;
