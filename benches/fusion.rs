@@ -119,9 +119,9 @@ fn main() {
         t0.elapsed().as_secs_f64()
     );
     println!(
-        "| voxel | blocks | integrate ms/kf (median) | mean | mesh ms | triangles | VmHWM MiB |"
+        "| voxel | blocks | integrate ms/kf (median wall) | mean wall | CPU ms/kf | mesh ms | triangles | VmHWM MiB |"
     );
-    println!("|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|");
     for voxel in [0.02, 0.01] {
         let mut vol = Volume::new(VolumeParams::new(voxel, 4.0 * voxel)).expect("params");
         let mut times = Vec::new();
