@@ -607,35 +607,46 @@ impl Volume {
     }
 
     /// Percentiles (0–100, nearest rank on the sorted values: index `round(p/100 · (n−1))`) of
-    /// `1/W` and of `√Q / W` in voxel units over the observed voxels. Empty vectors of NaN when
-    /// nothing is observed.
+    /// `1/W` and of `√Q / W` in voxel units over the observed voxels (computed in f32
+    /// precision). NaN entries when nothing is observed.
     pub fn stats(&self, percentiles: &[f64]) -> VolumeStats {
         let s = self.params.voxel_size;
-        let mut iw: Vec<f64> = Vec::new();
-        let mut sd: Vec<f64> = Vec::new();
-        for b in &self.blocks {
-            for i in 0..BLOCK_VOXELS {
-                if b.weight[i] > 0.0 {
-                    iw.push(inv_weight(b.weight[i]));
-                    sd.push(std_voxels(b.q[i], b.weight[i], s));
+        // One quantity at a time, as f32 (4 bytes per observed voxel), selected in O(n) per
+        // percentile.
+        let collect = |f: &dyn Fn(f32, f32) -> f64| -> Vec<f32> {
+            let mut v = Vec::new();
+            for b in &self.blocks {
+                for i in 0..BLOCK_VOXELS {
+                    if b.weight[i] > 0.0 {
+                        v.push(f(b.weight[i], b.q[i]) as f32);
+                    }
                 }
             }
-        }
-        iw.sort_unstable_by(|a, b| a.total_cmp(b));
-        sd.sort_unstable_by(|a, b| a.total_cmp(b));
-        let pick = |v: &Vec<f64>, p: f64| -> f64 {
-            if v.is_empty() {
-                return f64::NAN;
-            }
-            let k = ((p.clamp(0.0, 100.0) / 100.0) * (v.len() - 1) as f64).round() as usize;
-            v[k.min(v.len() - 1)]
+            v
         };
+        let pick = |mut v: Vec<f32>| -> (usize, Vec<f64>) {
+            let n = v.len();
+            let out = percentiles
+                .iter()
+                .map(|&p| {
+                    if n == 0 {
+                        return f64::NAN;
+                    }
+                    let k = ((p.clamp(0.0, 100.0) / 100.0) * (n - 1) as f64).round() as usize;
+                    let (_, x, _) = v.select_nth_unstable_by(k.min(n - 1), |a, b| a.total_cmp(b));
+                    *x as f64
+                })
+                .collect();
+            (n, out)
+        };
+        let (observed, inv_weight_p) = pick(collect(&|w, _| inv_weight(w)));
+        let (_, std_p) = pick(collect(&|w, q| std_voxels(q, w, s)));
         VolumeStats {
             blocks: self.blocks.len(),
-            observed_voxels: iw.len(),
+            observed_voxels: observed,
             percentiles: percentiles.to_vec(),
-            inv_weight: percentiles.iter().map(|&p| pick(&iw, p)).collect(),
-            std_voxels: percentiles.iter().map(|&p| pick(&sd, p)).collect(),
+            inv_weight: inv_weight_p,
+            std_voxels: std_p,
         }
     }
 }
@@ -813,12 +824,18 @@ pub(crate) mod tests {
         }
         let st = vol.stats(&[0.0, 50.0, 100.0]);
         assert_eq!(st.observed_voxels, 10);
-        assert!((st.inv_weight[0] - 0.1).abs() < 1e-9);
-        assert!((st.inv_weight[2] - 1.0).abs() < 1e-9);
+        assert!((st.inv_weight[0] - 0.1).abs() < 1e-7);
+        assert!((st.inv_weight[2] - 1.0).abs() < 1e-7);
         // index round(0.5·9) = 5 (rounds half away from zero) → 6th smallest 1/W = 1/5
-        assert!((st.inv_weight[1] - 0.2).abs() < 1e-9);
+        assert!((st.inv_weight[1] - 0.2).abs() < 1e-7);
         // std = 1/W / 0.5
-        assert!((st.std_voxels[2] - 2.0).abs() < 1e-9);
+        assert!((st.std_voxels[2] - 2.0).abs() < 1e-7);
+        assert!((st.std_voxels[0] - 0.2).abs() < 1e-7);
+        let empty = Volume::new(VolumeParams::new(0.5, 1.0))
+            .unwrap()
+            .stats(&[50.0]);
+        assert_eq!(empty.observed_voxels, 0);
+        assert!(empty.inv_weight[0].is_nan());
         assert!(Volume::new(VolumeParams::new(0.0, 1.0)).is_err());
     }
 
