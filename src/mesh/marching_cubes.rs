@@ -577,7 +577,7 @@ mod tests {
         }
     }
 
-    fn fuse_scene(s: f64) -> (Volume, Scene) {
+    fn fuse_scene(s: f64, alloc_stride: usize) -> (Volume, Scene) {
         let scene = Scene {
             radius: 2.0,
             floor_y: 1.1,
@@ -585,7 +585,7 @@ mod tests {
         let (w, h) = (200, 150);
         let k = [150.0, 150.0, 99.5, 74.5];
         let mut params = VolumeParams::new(s, 4.0 * s);
-        params.alloc_stride = 1;
+        params.alloc_stride = alloc_stride;
         let mut vol = Volume::new(params).unwrap();
         let views = [
             (Vector3::new(-0.3, -0.2, 0.1), Vector3::new(0.0, 0.3, 2.0)),
@@ -615,22 +615,24 @@ mod tests {
     #[test]
     fn fused_exact_depth_maps_put_vertices_on_the_surface() {
         let s = 0.04;
-        let (vol, scene) = fuse_scene(s);
-        let mesh = extract_mesh(&vol, MeshBound::MaxUncertainty(f64::INFINITY));
-        assert!(mesh.faces.len() > 5000, "{} faces", mesh.faces.len());
-        let mut worst = 0f64;
-        for p in &mesh.positions {
-            let d = scene.distance(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64));
-            worst = worst.max(d);
+        for stride in [1, 2] {
+            let (vol, scene) = fuse_scene(s, stride);
+            let mesh = extract_mesh(&vol, MeshBound::MaxUncertainty(f64::INFINITY));
+            assert!(mesh.faces.len() > 5000, "{} faces", mesh.faces.len());
+            let mut worst = 0f64;
+            for p in &mesh.positions {
+                let d = scene.distance(&Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+                worst = worst.max(d);
+            }
+            assert!(worst < 0.5 * s, "worst vertex {worst} (voxel {s})");
+            // Both surfaces are present.
+            let on_floor = mesh
+                .positions
+                .iter()
+                .filter(|p| (p[1] as f64 - scene.floor_y).abs() < 0.5 * s)
+                .count();
+            assert!(on_floor > 200 && on_floor + 200 < mesh.len(), "{on_floor}");
         }
-        assert!(worst < 0.5 * s, "worst vertex {worst} (voxel {s})");
-        // Both surfaces are present.
-        let on_floor = mesh
-            .positions
-            .iter()
-            .filter(|p| (p[1] as f64 - scene.floor_y).abs() < 0.5 * s)
-            .count();
-        assert!(on_floor > 200 && on_floor + 200 < mesh.len(), "{on_floor}");
     }
 
     #[test]
@@ -641,7 +643,7 @@ mod tests {
                 .build()
                 .unwrap();
             pool.install(|| {
-                let (vol, _) = fuse_scene(0.05);
+                let (vol, _) = fuse_scene(0.05, 2);
                 let mesh = extract_mesh(&vol, MeshBound::MaxStd(f64::INFINITY));
                 let mut blocks: Vec<Block> = vol.blocks().to_vec();
                 blocks.sort_by_key(|b| b.coord);
