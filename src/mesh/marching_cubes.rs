@@ -36,6 +36,7 @@ use super::TriMesh;
 use crate::tsdf::{inv_weight, std_voxels, Block, Volume, BLOCK};
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
+use std::cell::Cell;
 
 /// Which voxels may be meshed.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -73,22 +74,52 @@ impl MeshBound {
 
 type EdgeKey = ([i64; 3], u8);
 
-/// Finds the voxel with global index `g`.
-#[inline]
-fn voxel(volume: &Volume, g: [i64; 3]) -> Option<(&Block, usize)> {
-    let b = BLOCK as i64;
-    let bc = [g[0].div_euclid(b), g[1].div_euclid(b), g[2].div_euclid(b)];
-    let coord = [
-        i32::try_from(bc[0]).ok()?,
-        i32::try_from(bc[1]).ok()?,
-        i32::try_from(bc[2]).ok()?,
-    ];
-    let blk = volume.block(coord)?;
-    let l = [g[0] - bc[0] * b, g[1] - bc[1] * b, g[2] - bc[2] * b];
-    Some((
-        blk,
-        Block::index(l[0] as usize, l[1] as usize, l[2] as usize),
-    ))
+/// Voxel lookup with a one-block cache (consecutive lookups are mostly in the same block).
+/// Results never depend on the cache.
+struct Lookup<'a> {
+    volume: &'a Volume,
+    last: Cell<Option<([i32; 3], Option<&'a Block>)>>,
+}
+
+impl<'a> Lookup<'a> {
+    fn new(volume: &'a Volume) -> Self {
+        Lookup {
+            volume,
+            last: Cell::new(None),
+        }
+    }
+
+    /// Finds the voxel with global index `g`.
+    #[inline]
+    fn voxel(&self, g: [i64; 3]) -> Option<(&'a Block, usize)> {
+        let b = BLOCK as i64;
+        let bc = [g[0].div_euclid(b), g[1].div_euclid(b), g[2].div_euclid(b)];
+        let coord = [
+            i32::try_from(bc[0]).ok()?,
+            i32::try_from(bc[1]).ok()?,
+            i32::try_from(bc[2]).ok()?,
+        ];
+        let blk = match self.last.get() {
+            Some((c, blk)) if c == coord => blk,
+            _ => {
+                let blk = self.volume.block(coord);
+                self.last.set(Some((coord, blk)));
+                blk
+            }
+        }?;
+        let l = [g[0] - bc[0] * b, g[1] - bc[1] * b, g[2] - bc[2] * b];
+        Some((
+            blk,
+            Block::index(l[0] as usize, l[1] as usize, l[2] as usize),
+        ))
+    }
+
+    /// SDF of voxel `g` if it is observed.
+    #[inline]
+    fn observed_sdf(&self, g: [i64; 3]) -> Option<f32> {
+        let (b, i) = self.voxel(g)?;
+        (b.weight[i] > 0.0).then_some(b.sdf[i])
+    }
 }
 
 /// Triangles (as edge keys) of one block's cubes, in cube order.
@@ -164,23 +195,16 @@ fn block_triangles(volume: &Volume, blk: &Block, bound: &MeshBound) -> Vec<[Edge
     out
 }
 
-/// SDF of voxel `g` if it is observed.
-#[inline]
-fn observed_sdf(volume: &Volume, g: [i64; 3]) -> Option<f32> {
-    let (b, i) = voxel(volume, g)?;
-    (b.weight[i] > 0.0).then_some(b.sdf[i])
-}
-
 /// SDF gradient at voxel `g` (per voxel, central differences; one-sided where a neighbour is
 /// unobserved; 0 along an axis with no observed neighbour).
-fn gradient(volume: &Volume, g: [i64; 3], d0: f32) -> [f64; 3] {
+fn gradient(lk: &Lookup<'_>, g: [i64; 3], d0: f32) -> [f64; 3] {
     let mut out = [0.0; 3];
     for (a, o) in out.iter_mut().enumerate() {
         let mut gp = g;
         gp[a] += 1;
         let mut gm = g;
         gm[a] -= 1;
-        *o = match (observed_sdf(volume, gp), observed_sdf(volume, gm)) {
+        *o = match (lk.observed_sdf(gp), lk.observed_sdf(gm)) {
             (Some(p), Some(m)) => (p as f64 - m as f64) * 0.5,
             (Some(p), None) => p as f64 - d0 as f64,
             (None, Some(m)) => d0 as f64 - m as f64,
@@ -197,14 +221,14 @@ struct VertexOut {
     uncertainty: f32,
 }
 
-fn vertex(volume: &Volume, key: &EdgeKey, bound: &MeshBound) -> VertexOut {
-    let s = volume.params().voxel_size;
+fn vertex(lk: &Lookup<'_>, key: &EdgeKey, bound: &MeshBound) -> VertexOut {
+    let s = lk.volume.params().voxel_size;
     let (g0, axis) = (key.0, key.1 as usize);
     let mut g1 = g0;
     g1[axis] += 1;
     // Both endpoints belong to a meshed cube, hence are allocated and observed.
-    let v0 = voxel(volume, g0);
-    let v1 = voxel(volume, g1);
+    let v0 = lk.voxel(g0);
+    let v1 = lk.voxel(g1);
     let (Some((b0, i0)), Some((b1, i1))) = (v0, v1) else {
         // Unreachable by construction; a degenerate vertex rather than a panic.
         return VertexOut {
@@ -223,8 +247,8 @@ fn vertex(volume: &Volume, key: &EdgeKey, bound: &MeshBound) -> VertexOut {
     };
     let mut pos = [g0[0] as f64, g0[1] as f64, g0[2] as f64];
     pos[axis] += t;
-    let n0 = gradient(volume, g0, d0);
-    let n1 = gradient(volume, g1, d1);
+    let n0 = gradient(lk, g0, d0);
+    let n1 = gradient(lk, g1, d1);
     let mut n = [0.0; 3];
     for k in 0..3 {
         n[k] = n0[k] + t * (n1[k] - n0[k]);
@@ -278,7 +302,10 @@ pub fn extract_mesh(volume: &Volume, bound: MeshBound) -> TriMesh {
             faces.push(f);
         }
     }
-    let verts: Vec<VertexOut> = keys.par_iter().map(|k| vertex(volume, k, &bound)).collect();
+    let verts: Vec<VertexOut> = keys
+        .par_iter()
+        .map_init(|| Lookup::new(volume), |lk, k| vertex(lk, k, &bound))
+        .collect();
     let mut mesh = TriMesh {
         positions: verts.iter().map(|v| v.position).collect(),
         normals: Some(verts.iter().map(|v| v.normal).collect()),
