@@ -4,7 +4,7 @@
 //! `g + {0,1}³` (corners in the +x/+y/+z neighbour blocks are looked up in the hash map). A cube
 //! is meshed only if all 8 corners are allocated, observed (`W > 0`) and pass the
 //! [`MeshBound`]. The case index has bit `i` set when corner `i` has `sdf < 0`; the triangles
-//! come from [`super::tables`].
+//! come from `mesh::tables` (private; see `docs/fusion.md`).
 //!
 //! **Vertices.** A vertex lies on a voxel edge and is keyed by (global voxel index of the
 //! edge's lower endpoint, axis), so cubes in different blocks share it: the mesh is welded,
