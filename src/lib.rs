@@ -20,11 +20,14 @@ pub mod ba;
 pub mod covariance;
 pub mod error;
 pub mod eval;
+pub mod filter;
 pub mod geom;
 pub mod io;
 pub mod mesh;
 pub mod pipeline;
 pub mod synth;
+pub mod tsdf;
+pub mod upsample;
 
 pub use error::{Error, Result};
 pub use nalgebra;
