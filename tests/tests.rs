@@ -4,4 +4,6 @@
 mod check;
 mod cli;
 mod evaluate;
+mod reconstruct;
+mod synth;
 mod util;

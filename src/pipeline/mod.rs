@@ -4,5 +4,6 @@
 pub mod check;
 pub mod evaluate;
 pub mod memory;
+pub mod reconstruct;
 
 pub use check::{check, CheckReport};

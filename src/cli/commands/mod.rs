@@ -3,6 +3,8 @@
 
 mod check;
 mod evaluate;
+mod reconstruct;
+mod synth;
 
 use std::process::ExitCode;
 
@@ -15,10 +17,10 @@ use super::EXIT_FAILURE;
 pub fn run(cli: &Cli) -> Result<ExitCode> {
     let quiet = cli.global.quiet;
     match &cli.command {
-        Command::Reconstruct(_) => not_implemented("reconstruct"),
+        Command::Reconstruct(a) => reconstruct::run(a, quiet, cli.global.verbose),
         Command::Remesh(_) => not_implemented("remesh"),
         Command::Evaluate(a) => evaluate::run(a, quiet),
-        Command::Synth(_) => not_implemented("synth"),
+        Command::Synth(a) => synth::run(a, quiet),
         Command::Check(a) => check::run(a, quiet),
     }
 }

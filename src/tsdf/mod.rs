@@ -1,0 +1,868 @@
+//! Sparse voxel-block TSDF with uncertainty-weighted fusion (the paper's σ-fusion).
+//!
+//! **Layout.** Voxels live in dense blocks of 8³ ([`Block`]), found through a
+//! `FxHashMap<[i32; 3], u32>` from block coordinate to the index in a `Vec<Block>`. Blocks are
+//! appended in a deterministic order (per frame: sorted by coordinate); meshing and saving
+//! iterate blocks sorted by coordinate, so outputs do not depend on the storage order.
+//!
+//! **Voxel convention.** Global voxel index `g ∈ ℤ³` has its sample point ("centre") at the
+//! lattice point `g · s` in world units (`s` = voxel size; no half-voxel offset, as Open3D's
+//! VoxelBlockGrid). Voxel `g` lives in block `b = ⌊g / 8⌋` at local index `l = g − 8b`, linear
+//! index `lx + 8 (ly + 8 lz)`.
+//!
+//! **Update** (one keyframe, full-resolution depth `z_m`, its std `σ_z`, `cam_from_world`
+//! `T = (R, t)`, intrinsics `fx, fy, cx, cy`). For every voxel of the blocks the frame touches:
+//!
+//! ```text
+//! p_c = R (g s) + t;  skip if p_c.z ≤ 0
+//! (u, v) = round(fx p_c.x / p_c.z + cx, fy p_c.y / p_c.z + cy); skip if outside the image
+//! skip unless 0 < z_m(u,v) ≤ max_depth and σ_z(u,v) finite and > 0
+//! sdf = z_m − p_c.z                         (projective z-difference, export units)
+//! skip if sdf < −τ;  sdf ← min(sdf, τ)
+//! w   = 1/σ_z | 1/σ_z² | 1                  (Weighting)
+//! D ← (W D + w sdf) / (W + w),  C ← (W C + w rgb) / (W + w)
+//! Q ← Q + w² σ_z²,              W ← W + w
+//! ```
+//!
+//! With a weight cap `W_max`, after the update `W > W_max` is scaled to `W_max` and `Q` by
+//! `(W_max / W)²` (all past weights scaled by the same factor, so `√Q / W` is unchanged).
+//!
+//! `√Q / W` is the standard deviation of the weighted mean `D` when the measurement errors are
+//! independent with std `σ_z` (`Var(Σ wᵢ xᵢ / Σ wᵢ) = Σ wᵢ² σᵢ² / (Σ wᵢ)²`), for any weighting.
+//! A voxel is *observed* when `W > 0`.
+//!
+//! **Threads.** Each voxel is updated by exactly one task (tasks = blocks), in frame order;
+//! results are bit-identical for any thread count.
+
+// `!(x > 0.0)` is used on purpose: it also rejects NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
+use crate::geom::Se3;
+use rayon::prelude::*;
+use rustc_hash::FxHashMap;
+
+pub mod io;
+
+/// Voxels per block side.
+pub const BLOCK: usize = 8;
+/// Voxels per block (8³).
+pub const BLOCK_VOXELS: usize = BLOCK * BLOCK * BLOCK;
+
+/// Per-pixel measurement weight.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Weighting {
+    /// `w = 1/σ_z` (the paper, NeRF-SLAM's code; default).
+    #[default]
+    InvSigma,
+    /// `w = 1/σ_z²`.
+    InvVar,
+    /// `w = 1` (plain TSDF fusion, the raw baseline).
+    Uniform,
+}
+
+impl Weighting {
+    /// The weight of a measurement with depth std `sigma` (export units).
+    #[inline]
+    pub fn weight(self, sigma: f64) -> f64 {
+        match self {
+            Weighting::InvSigma => 1.0 / sigma,
+            Weighting::InvVar => 1.0 / (sigma * sigma),
+            Weighting::Uniform => 1.0,
+        }
+    }
+
+    /// Stable name (`inv-sigma`, `inv-var`, `uniform`), as stored in `volume.safetensors`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Weighting::InvSigma => "inv-sigma",
+            Weighting::InvVar => "inv-var",
+            Weighting::Uniform => "uniform",
+        }
+    }
+
+    /// Inverse of [`Weighting::name`].
+    pub fn from_name(s: &str) -> Option<Self> {
+        match s {
+            "inv-sigma" => Some(Weighting::InvSigma),
+            "inv-var" => Some(Weighting::InvVar),
+            "uniform" => Some(Weighting::Uniform),
+            _ => None,
+        }
+    }
+}
+
+/// Parameters of a [`Volume`]. Lengths are in export world units.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct VolumeParams {
+    /// Voxel size `s`.
+    pub voxel_size: f64,
+    /// Truncation distance `τ`.
+    pub truncation: f64,
+    /// Depths above this are ignored (may be `f64::INFINITY`).
+    pub max_depth: f64,
+    /// Per-pixel weight.
+    pub weighting: Weighting,
+    /// Optional cap on the accumulated weight `W` (off by default).
+    pub weight_cap: Option<f64>,
+    /// Pixel stride of the block-allocation pass (default 2; 1 samples every pixel). Only the
+    /// allocation is subsampled: every voxel of an allocated block is updated from its own
+    /// nearest pixel.
+    pub alloc_stride: usize,
+}
+
+impl VolumeParams {
+    /// Parameters with the given voxel size and truncation, no depth limit, `inv-sigma`
+    /// weights, no cap, allocation stride 2.
+    pub fn new(voxel_size: f64, truncation: f64) -> Self {
+        VolumeParams {
+            voxel_size,
+            truncation,
+            max_depth: f64::INFINITY,
+            weighting: Weighting::InvSigma,
+            weight_cap: None,
+            alloc_stride: 2,
+        }
+    }
+
+    /// Checks that all values are usable.
+    pub fn validate(&self) -> Result<(), TsdfError> {
+        let bad = |m: String| Err(TsdfError::Params(m));
+        if !(self.voxel_size.is_finite() && self.voxel_size > 0.0) {
+            return bad(format!("voxel size must be > 0, got {}", self.voxel_size));
+        }
+        if !(self.truncation.is_finite() && self.truncation > 0.0) {
+            return bad(format!("truncation must be > 0, got {}", self.truncation));
+        }
+        if !(self.max_depth > 0.0) {
+            return bad(format!("max depth must be > 0, got {}", self.max_depth));
+        }
+        if let Some(c) = self.weight_cap {
+            if !(c.is_finite() && c > 0.0) {
+                return bad(format!("weight cap must be > 0, got {c}"));
+            }
+        }
+        if self.alloc_stride == 0 {
+            return bad("allocation stride must be ≥ 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Errors of the TSDF module.
+#[derive(Debug, thiserror::Error)]
+pub enum TsdfError {
+    /// Invalid volume parameters.
+    #[error("TSDF parameters: {0}")]
+    Params(String),
+    /// A frame's maps do not match its stated size.
+    #[error("TSDF frame: {0}")]
+    Frame(String),
+    /// No valid depth to derive automatic parameters from.
+    #[error("TSDF auto parameters: no valid (finite, > 0) depth sample")]
+    NoDepth,
+    /// Reading or writing `volume.safetensors`.
+    #[error(transparent)]
+    Io(#[from] io::VolumeIoError),
+}
+
+/// One dense 8³ block. Arrays are indexed by `lx + 8 (ly + 8 lz)`.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Block {
+    /// Block coordinate `b` (voxels `8b … 8b + 7`).
+    pub coord: [i32; 3],
+    /// Fused SDF `D` (export units, in `[−τ, τ]`; 0 where unobserved).
+    pub sdf: Box<[f32; BLOCK_VOXELS]>,
+    /// Accumulated weight `W = Σ w` (0 = unobserved).
+    pub weight: Box<[f32; BLOCK_VOXELS]>,
+    /// `Q = Σ w² σ_z²`.
+    pub q: Box<[f32; BLOCK_VOXELS]>,
+    /// Fused colour, RGB in `[0, 255]`.
+    pub color: Box<[[f32; 3]; BLOCK_VOXELS]>,
+}
+
+impl Block {
+    /// An empty (unobserved) block. The arrays are allocated zeroed on the heap directly
+    /// (no 12 KiB stack temporary).
+    pub fn new(coord: [i32; 3]) -> Self {
+        Block {
+            coord,
+            sdf: zeroed(),
+            weight: zeroed(),
+            q: zeroed(),
+            color: zeroed(),
+        }
+    }
+
+    /// Linear index of local voxel `(lx, ly, lz)`, each in `0..8`.
+    #[inline]
+    pub fn index(lx: usize, ly: usize, lz: usize) -> usize {
+        lx + BLOCK * (ly + BLOCK * lz)
+    }
+}
+
+/// A zeroed `[T; 512]` allocated directly on the heap.
+fn zeroed<T: Clone + Default>() -> Box<[T; BLOCK_VOXELS]> {
+    match vec![T::default(); BLOCK_VOXELS]
+        .into_boxed_slice()
+        .try_into()
+    {
+        Ok(b) => b,
+        // The vector has exactly BLOCK_VOXELS elements.
+        Err(_) => unreachable!("zeroed block array has the wrong length"),
+    }
+}
+
+/// `1/W` of a voxel (the paper's uncertainty), `+∞` when unobserved.
+#[inline]
+pub fn inv_weight(weight: f32) -> f64 {
+    if weight > 0.0 {
+        1.0 / weight as f64
+    } else {
+        f64::INFINITY
+    }
+}
+
+/// The fused SDF's standard deviation `√Q / W` in voxel units, `+∞` when unobserved.
+#[inline]
+pub fn std_voxels(q: f32, weight: f32, voxel_size: f64) -> f64 {
+    if weight > 0.0 {
+        (q.max(0.0) as f64).sqrt() / weight as f64 / voxel_size
+    } else {
+        f64::INFINITY
+    }
+}
+
+/// One keyframe's full-resolution inputs to [`Volume::integrate`].
+#[derive(Clone, Copy, Debug)]
+pub struct DepthFrame<'a> {
+    /// Image width `W` (pixels).
+    pub width: usize,
+    /// Image height `H` (pixels).
+    pub height: usize,
+    /// Depth along the optical axis, `[H, W]`, export units; ≤ 0 or non-finite = invalid.
+    pub depth: &'a [f32],
+    /// Depth standard deviation `σ_z`, `[H, W]`, export units; must be finite and > 0.
+    pub depth_sigma: &'a [f32],
+    /// Optional colour image, `W × H`.
+    pub color: Option<&'a image::RgbImage>,
+    /// Full-resolution pinhole intrinsics `[fx, fy, cx, cy]` (pixels).
+    pub intrinsics: [f64; 4],
+    /// Pose of the keyframe, `cam_from_world`.
+    pub cam_from_world: Se3,
+}
+
+/// What one [`Volume::integrate`] call did.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct IntegrateStats {
+    /// Blocks the frame's truncation band touched.
+    pub touched_blocks: usize,
+    /// Of those, newly allocated blocks.
+    pub new_blocks: usize,
+    /// Voxel updates performed.
+    pub updated_voxels: u64,
+}
+
+/// Percentiles of the per-voxel uncertainty over the observed voxels.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VolumeStats {
+    /// Allocated blocks.
+    pub blocks: usize,
+    /// Observed voxels (`W > 0`).
+    pub observed_voxels: usize,
+    /// The percentiles requested (0–100).
+    pub percentiles: Vec<f64>,
+    /// `1/W` at those percentiles (export units of `1/weight`).
+    pub inv_weight: Vec<f64>,
+    /// `√Q / W` in voxel units at those percentiles.
+    pub std_voxels: Vec<f64>,
+}
+
+/// Automatic voxel size and truncation from a sample of depths (export units):
+/// `s = median(z) / 200`, `τ = 4 s`.
+///
+/// Both scale with the depth distribution, so they are the same relative to the scene for a
+/// metric export and for DROID's normalised scale. At EuRoC's median depth of ≈ 2–3 m this
+/// gives 1–1.5 cm voxels (NeRF-SLAM uses 1.17 cm) and a 4–6 cm band (4 voxels as voxblox,
+/// nvblox and InfiniTAM). Non-finite and non-positive samples are ignored.
+pub fn auto_params(depth_samples: &[f32]) -> Result<(f64, f64), TsdfError> {
+    let mut v: Vec<f32> = depth_samples
+        .iter()
+        .copied()
+        .filter(|z| z.is_finite() && *z > 0.0)
+        .collect();
+    if v.is_empty() {
+        return Err(TsdfError::NoDepth);
+    }
+    let mid = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    let voxel = *m as f64 / 200.0;
+    Ok((voxel, 4.0 * voxel))
+}
+
+/// A sparse TSDF volume.
+#[derive(Clone, Debug)]
+pub struct Volume {
+    params: VolumeParams,
+    map: FxHashMap<[i32; 3], u32>,
+    blocks: Vec<Block>,
+    has_color: bool,
+}
+
+impl Volume {
+    /// An empty volume.
+    pub fn new(params: VolumeParams) -> Result<Self, TsdfError> {
+        params.validate()?;
+        Ok(Volume {
+            params,
+            map: FxHashMap::default(),
+            blocks: Vec::new(),
+            has_color: false,
+        })
+    }
+
+    /// The parameters.
+    pub fn params(&self) -> &VolumeParams {
+        &self.params
+    }
+
+    /// All blocks, in storage (insertion) order (a block's arrays are on the heap, so growing
+    /// the list never copies voxels).
+    pub fn blocks(&self) -> &[Block] {
+        &self.blocks
+    }
+
+    /// Mutable access to block `idx` (storage order).
+    pub fn block_mut(&mut self, idx: usize) -> Option<&mut Block> {
+        self.blocks.get_mut(idx)
+    }
+
+    /// Storage index of the block at `coord`.
+    #[inline]
+    pub fn block_index(&self, coord: [i32; 3]) -> Option<usize> {
+        self.map.get(&coord).map(|&i| i as usize)
+    }
+
+    /// The block at `coord`.
+    #[inline]
+    pub fn block(&self, coord: [i32; 3]) -> Option<&Block> {
+        self.block_index(coord).map(|i| &self.blocks[i])
+    }
+
+    /// Storage index of the block at `coord`, allocating an empty one if needed.
+    pub fn insert_block(&mut self, coord: [i32; 3]) -> usize {
+        if let Some(i) = self.block_index(coord) {
+            return i;
+        }
+        let i = self.blocks.len();
+        self.blocks.push(Block::new(coord));
+        self.map.insert(coord, i as u32);
+        i
+    }
+
+    /// Whether any integrated frame carried colour (or it was set explicitly).
+    pub fn has_color(&self) -> bool {
+        self.has_color
+    }
+
+    /// Marks the volume as carrying colour (for volumes filled by hand or loaded).
+    pub fn set_has_color(&mut self, c: bool) {
+        self.has_color = c;
+    }
+
+    /// Storage indices of all blocks sorted by coordinate (lexicographic x, y, z).
+    pub fn sorted_block_indices(&self) -> Vec<usize> {
+        let mut idx: Vec<usize> = (0..self.blocks.len()).collect();
+        idx.sort_unstable_by_key(|&i| self.blocks[i].coord);
+        idx
+    }
+
+    /// Number of observed voxels (`W > 0`).
+    pub fn observed_voxels(&self) -> usize {
+        self.blocks
+            .iter()
+            .map(|b| b.weight.iter().filter(|&&w| w > 0.0).count())
+            .sum()
+    }
+
+    /// Integrates one keyframe (see the module documentation for the update).
+    pub fn integrate(&mut self, frame: &DepthFrame) -> Result<IntegrateStats, TsdfError> {
+        let (wd, ht) = (frame.width, frame.height);
+        let n = wd * ht;
+        if frame.depth.len() != n || frame.depth_sigma.len() != n {
+            return Err(TsdfError::Frame(format!(
+                "depth has {} and depth_sigma {} values, expected {ht}x{wd}",
+                frame.depth.len(),
+                frame.depth_sigma.len()
+            )));
+        }
+        if let Some(img) = frame.color {
+            if img.width() as usize != wd || img.height() as usize != ht {
+                return Err(TsdfError::Frame(format!(
+                    "colour image is {}x{}, depth is {wd}x{ht}",
+                    img.width(),
+                    img.height()
+                )));
+            }
+        }
+        let [fx, fy, cx, cy] = frame.intrinsics;
+        if !(fx.is_finite() && fy.is_finite() && cx.is_finite() && cy.is_finite())
+            || fx == 0.0
+            || fy == 0.0
+        {
+            return Err(TsdfError::Frame(format!(
+                "invalid intrinsics {:?}",
+                frame.intrinsics
+            )));
+        }
+        let p = self.params;
+        let max_depth = p.max_depth;
+        let weighting = p.weighting;
+        // Per-pixel measurement [z, w, w² σ²]; z = 0 marks an invalid pixel.
+        let meas: Vec<[f32; 3]> = frame
+            .depth
+            .par_iter()
+            .zip(frame.depth_sigma.par_iter())
+            .map(|(&z, &s)| {
+                let ok =
+                    z > 0.0 && z.is_finite() && (z as f64) <= max_depth && s.is_finite() && s > 0.0;
+                let w = weighting.weight(s as f64);
+                if ok && w.is_finite() && w > 0.0 {
+                    let ws = w * s as f64;
+                    [z, w as f32, (ws * ws) as f32]
+                } else {
+                    [0.0; 3]
+                }
+            })
+            .collect();
+        let valid = |i: usize| -> bool { meas[i][0] > 0.0 };
+
+        // (a) Blocks touched by the truncation band [z − τ, z + τ] of the valid pixels.
+        let world_from_cam = frame.cam_from_world.inverse();
+        let rw = world_from_cam.rotation_matrix();
+        let tw = world_from_cam.translation;
+        let block_len = BLOCK as f64 * p.voxel_size;
+        let inv_block_len = 1.0 / block_len;
+        let origin_b = tw * inv_block_len;
+        let samples = ((2.0 * p.truncation) / (0.5 * block_len)).ceil() as usize + 1;
+        let stride = p.alloc_stride;
+        let rows: Vec<usize> = (0..ht).step_by(stride).collect();
+        let per_row: Vec<Vec<[i32; 3]>> = rows
+            .par_iter()
+            .map(|&y| {
+                let mut out: Vec<[i32; 3]> = Vec::new();
+                // Neighbouring pixels mostly hit the same blocks at the same sample.
+                let mut last: Vec<Option<[i32; 3]>> = vec![None; samples];
+                for x in (0..wd).step_by(stride) {
+                    let i = y * wd + x;
+                    if !valid(i) {
+                        continue;
+                    }
+                    let z = frame.depth[i] as f64;
+                    // World direction of the pixel's ray at unit camera depth, in block units.
+                    let ray =
+                        nalgebra::Vector3::new((x as f64 - cx) / fx, (y as f64 - cy) / fy, 1.0);
+                    let dir = (rw * ray) * inv_block_len;
+                    let z0 = (z - p.truncation).max(0.0);
+                    let z1 = z + p.truncation;
+                    for (k, last_k) in last.iter_mut().enumerate() {
+                        let zk = z0 + (z1 - z0) * k as f64 / (samples - 1).max(1) as f64;
+                        let pb = origin_b + dir * zk; // world position / block length
+                        let b = [block_coord(pb.x), block_coord(pb.y), block_coord(pb.z)];
+                        if let Some(b) = b[0].zip(b[1]).zip(b[2]).map(|((a, b), c)| [a, b, c]) {
+                            if *last_k != Some(b) {
+                                *last_k = Some(b);
+                                out.push(b);
+                            }
+                        }
+                    }
+                }
+                out.sort_unstable();
+                out.dedup();
+                out
+            })
+            .collect();
+        let mut coords: Vec<[i32; 3]> = per_row.into_iter().flatten().collect();
+        coords.sort_unstable();
+        coords.dedup();
+        let before = self.blocks.len();
+        let mut touched = vec![false; before + coords.len()];
+        for &c in &coords {
+            let i = self.insert_block(c);
+            touched[i] = true;
+        }
+        touched.truncate(self.blocks.len());
+        let new_blocks = self.blocks.len() - before;
+
+        // (b) Update the voxels of the touched blocks, one task per block.
+        // Camera coordinates are carried premultiplied by the intrinsics,
+        // h = (fx x + cx z, fy y + cy z, z), so that (u, v) = (h₀/h₂, h₁/h₂); h is affine in the
+        // voxel index: h(l) = h(base) + lx h(ax) + ly h(ay) + lz h(az). Inner loop in f32.
+        let r = frame.cam_from_world.rotation_matrix();
+        let t = frame.cam_from_world.translation;
+        let s = p.voxel_size;
+        let kmul = |v: nalgebra::Vector3<f64>| -> [f32; 3] {
+            [
+                (fx * v.x + cx * v.z) as f32,
+                (fy * v.y + cy * v.z) as f32,
+                v.z as f32,
+            ]
+        };
+        let hax = kmul(r.column(0) * s);
+        let hay = kmul(r.column(1) * s);
+        let haz = kmul(r.column(2) * s);
+        let tau = p.truncation as f32;
+        let cap = p.weight_cap.map(|c| c as f32);
+        let (wd_f, ht_f) = (wd as f32, ht as f32);
+        let updated: u64 = self
+            .blocks
+            .par_iter_mut()
+            .zip(touched.par_iter())
+            .filter(|(_, &t)| t)
+            .map(|(blk, _)| {
+                let g0 = blk.coord.map(|c| c as f64 * BLOCK as f64 * s);
+                // p_c(g) = R (g s) + t at the block's first voxel.
+                let hb = kmul(r * nalgebra::Vector3::new(g0[0], g0[1], g0[2]) + t);
+                // Disjoint &mut views of the arrays (lets the compiler keep the pointers).
+                let Block {
+                    sdf: b_sdf,
+                    weight: b_weight,
+                    q: b_q,
+                    color: b_color,
+                    ..
+                } = blk;
+                let (b_sdf, b_weight, b_q, b_color) =
+                    (&mut **b_sdf, &mut **b_weight, &mut **b_q, &mut **b_color);
+                let mut count = 0u64;
+                for lz in 0..BLOCK {
+                    for ly in 0..BLOCK {
+                        let (fy_, fz_) = (ly as f32, lz as f32);
+                        let row = [
+                            hb[0] + hay[0] * fy_ + haz[0] * fz_,
+                            hb[1] + hay[1] * fy_ + haz[1] * fz_,
+                            hb[2] + hay[2] * fy_ + haz[2] * fz_,
+                        ];
+                        for lx in 0..BLOCK {
+                            let fx_ = lx as f32;
+                            let h = [
+                                row[0] + hax[0] * fx_,
+                                row[1] + hax[1] * fx_,
+                                row[2] + hax[2] * fx_,
+                            ];
+                            if !(h[2] > 0.0) {
+                                continue;
+                            }
+                            // Nearest pixel: round(x) = ⌊x + 0.5⌋ for x > −0.5.
+                            let inv_z = 1.0 / h[2];
+                            let uf = h[0] * inv_z + 0.5;
+                            let vf = h[1] * inv_z + 0.5;
+                            if !(uf >= 0.0 && vf >= 0.0 && uf < wd_f && vf < ht_f) {
+                                continue;
+                            }
+                            let (u, v) = (uf as usize, vf as usize);
+                            let [zm, w, w2s2] = meas[v * wd + u];
+                            if !(zm > 0.0) {
+                                continue;
+                            }
+                            let sdf = zm - h[2];
+                            if sdf < -tau {
+                                continue;
+                            }
+                            let sdf = sdf.min(tau);
+                            let vi = Block::index(lx, ly, lz);
+                            let w_old = b_weight[vi];
+                            let mut w_new = w_old + w;
+                            let inv_w = 1.0 / w_new;
+                            b_sdf[vi] = (w_old * b_sdf[vi] + w * sdf) * inv_w;
+                            if let Some(img) = frame.color {
+                                let px = img.get_pixel(u as u32, v as u32).0;
+                                for (cv, &pc) in b_color[vi].iter_mut().zip(&px) {
+                                    *cv = (w_old * *cv + w * pc as f32) * inv_w;
+                                }
+                            }
+                            let mut q_new = b_q[vi] + w2s2;
+                            if let Some(c) = cap {
+                                if w_new > c {
+                                    let a = c / w_new;
+                                    q_new *= a * a;
+                                    w_new = c;
+                                }
+                            }
+                            b_weight[vi] = w_new;
+                            b_q[vi] = q_new;
+                            count += 1;
+                        }
+                    }
+                }
+                count
+            })
+            .sum();
+        if frame.color.is_some() {
+            self.has_color = true;
+        }
+        Ok(IntegrateStats {
+            touched_blocks: coords.len(),
+            new_blocks,
+            updated_voxels: updated,
+        })
+    }
+
+    /// Percentiles (0–100, nearest rank on the sorted values: index `round(p/100 · (n−1))`) of
+    /// `1/W` and of `√Q / W` in voxel units over the observed voxels (computed in f32
+    /// precision). NaN entries when nothing is observed.
+    pub fn stats(&self, percentiles: &[f64]) -> VolumeStats {
+        let s = self.params.voxel_size;
+        // One quantity at a time, as f32 (4 bytes per observed voxel), selected in O(n) per
+        // percentile.
+        let collect = |f: &dyn Fn(f32, f32) -> f64| -> Vec<f32> {
+            let mut v = Vec::new();
+            for b in &self.blocks {
+                for i in 0..BLOCK_VOXELS {
+                    if b.weight[i] > 0.0 {
+                        v.push(f(b.weight[i], b.q[i]) as f32);
+                    }
+                }
+            }
+            v
+        };
+        let pick = |mut v: Vec<f32>| -> (usize, Vec<f64>) {
+            let n = v.len();
+            let out = percentiles
+                .iter()
+                .map(|&p| {
+                    if n == 0 {
+                        return f64::NAN;
+                    }
+                    let k = ((p.clamp(0.0, 100.0) / 100.0) * (n - 1) as f64).round() as usize;
+                    let (_, x, _) = v.select_nth_unstable_by(k.min(n - 1), |a, b| a.total_cmp(b));
+                    *x as f64
+                })
+                .collect();
+            (n, out)
+        };
+        let (observed, inv_weight_p) = pick(collect(&|w, _| inv_weight(w)));
+        let (_, std_p) = pick(collect(&|w, q| std_voxels(q, w, s)));
+        VolumeStats {
+            blocks: self.blocks.len(),
+            observed_voxels: observed,
+            percentiles: percentiles.to_vec(),
+            inv_weight: inv_weight_p,
+            std_voxels: std_p,
+        }
+    }
+}
+
+/// `⌊x⌋` (a position in block units) as a block coordinate; `None` if not finite or out of
+/// `i32` range. (Casts instead of `f64::floor`, which is a libm call on baseline x86-64.)
+#[inline]
+fn block_coord(x: f64) -> Option<i32> {
+    if !(x > -1.0e9 && x < 1.0e9) {
+        return None;
+    }
+    let t = x as i32; // truncation towards zero
+    Some(if (t as f64) > x { t - 1 } else { t })
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    /// A pose looking from `eye` towards `target` (camera z forward, y down), cam_from_world.
+    pub(crate) fn look_at(eye: Vector3<f64>, target: Vector3<f64>) -> Se3 {
+        let z = (target - eye).normalize();
+        let up = if z.y.abs() > 0.9 {
+            Vector3::new(0.0, 0.0, 1.0)
+        } else {
+            Vector3::new(0.0, -1.0, 0.0)
+        };
+        let x = up.cross(&z).normalize();
+        let y = z.cross(&x);
+        // world_from_cam rotation has columns x, y, z.
+        let m = nalgebra::Matrix3::from_columns(&[x, y, z]);
+        let rot = UnitQuaternion::from_matrix(&m);
+        Se3::new(rot, eye).inverse()
+    }
+
+    #[test]
+    fn single_frame_of_a_plane_gives_exact_z_difference_and_weights() {
+        let mut params = VolumeParams::new(0.05, 0.2);
+        params.alloc_stride = 1;
+        let mut vol = Volume::new(params).unwrap();
+        let (w, h) = (64, 48);
+        let depth = vec![2.0f32; w * h];
+        let sigma = vec![0.1f32; w * h];
+        let frame = DepthFrame {
+            width: w,
+            height: h,
+            depth: &depth,
+            depth_sigma: &sigma,
+            color: None,
+            intrinsics: [50.0, 50.0, 31.5, 23.5],
+            cam_from_world: Se3::identity(),
+        };
+        let st = vol.integrate(&frame).unwrap();
+        assert!(st.new_blocks > 0 && st.updated_voxels > 0);
+        vol.integrate(&frame).unwrap();
+        let mut seen = 0;
+        for b in vol.blocks() {
+            for lz in 0..8 {
+                for ly in 0..8 {
+                    for lx in 0..8 {
+                        let i = Block::index(lx, ly, lz);
+                        if b.weight[i] == 0.0 {
+                            continue;
+                        }
+                        seen += 1;
+                        let z = (b.coord[2] * 8 + lz as i32) as f64 * 0.05;
+                        let expect = (2.0 - z).min(0.2);
+                        assert!(2.0 - z >= -0.2 - 1e-9);
+                        assert!((b.sdf[i] as f64 - expect).abs() < 1e-5);
+                        // Two frames, w = 1/σ = 10 each: W = 20, Q = 2·100·0.01 = 2.
+                        assert!((b.weight[i] - 20.0).abs() < 1e-4);
+                        assert!((b.q[i] - 2.0).abs() < 1e-5);
+                        // std = √2/20 / 0.05 voxels = σ/√2 / s.
+                        let sd = std_voxels(b.q[i], b.weight[i], 0.05);
+                        assert!((sd - 0.1 / 2f64.sqrt() / 0.05).abs() < 1e-4);
+                    }
+                }
+            }
+        }
+        assert!(seen > 1000);
+        // Voxels on the plane z = 2 (index 40) at the image centre are observed.
+        let b = vol.block([0, 0, 5]).unwrap();
+        assert!(b.weight[Block::index(0, 0, 0)] > 0.0);
+    }
+
+    #[test]
+    fn colours_are_weighted_averages_and_reach_the_mesh() {
+        let mut vol = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
+        let (w, h) = (32, 24);
+        let depth = vec![1.0f32; w * h];
+        let s1 = vec![0.1f32; w * h]; // w = 10
+        let s2 = vec![0.4f32; w * h]; // w = 2.5
+        let img1 = image::RgbImage::from_pixel(w as u32, h as u32, image::Rgb([10, 20, 30]));
+        let img2 = image::RgbImage::from_pixel(w as u32, h as u32, image::Rgb([110, 220, 130]));
+        for (sig, img) in [(&s1, &img1), (&s2, &img2)] {
+            let frame = DepthFrame {
+                width: w,
+                height: h,
+                depth: &depth,
+                depth_sigma: sig,
+                color: Some(img),
+                intrinsics: [20.0, 20.0, 15.5, 11.5],
+                cam_from_world: Se3::identity(),
+            };
+            vol.integrate(&frame).unwrap();
+        }
+        assert!(vol.has_color());
+        let b = vol.block([0, 0, 2]).unwrap();
+        let c = b.color[Block::index(0, 0, 4)];
+        // (10·10 + 2.5·110) / 12.5 = 30, (10·20 + 2.5·220)/12.5 = 60, (300 + 325)/12.5 = 50
+        for (got, want) in c.iter().zip([30.0f32, 60.0, 50.0]) {
+            assert!((got - want).abs() < 1e-3, "{c:?}");
+        }
+        let mesh = crate::mesh::marching_cubes::extract_mesh(
+            &vol,
+            crate::mesh::marching_cubes::MeshBound::MaxUncertainty(f64::INFINITY),
+        );
+        let cols = mesh.colors.as_ref().unwrap();
+        assert!(!cols.is_empty());
+        assert!(cols.iter().all(|&c| c == [30, 60, 50]));
+    }
+
+    #[test]
+    fn weight_cap_and_weightings() {
+        for (weighting, wexp) in [
+            (Weighting::InvSigma, 5.0),
+            (Weighting::InvVar, 25.0),
+            (Weighting::Uniform, 1.0),
+        ] {
+            let mut params = VolumeParams::new(0.05, 0.2);
+            params.weighting = weighting;
+            params.weight_cap = Some(1.5 * wexp);
+            let mut vol = Volume::new(params).unwrap();
+            let (w, h) = (16, 12);
+            let depth = vec![1.0f32; w * h];
+            let sigma = vec![0.2f32; w * h];
+            let frame = DepthFrame {
+                width: w,
+                height: h,
+                depth: &depth,
+                depth_sigma: &sigma,
+                color: None,
+                intrinsics: [10.0, 10.0, 7.5, 5.5],
+                cam_from_world: Se3::identity(),
+            };
+            vol.integrate(&frame).unwrap();
+            let b = vol.block([0, 0, 2]).unwrap();
+            let i = Block::index(0, 0, 4); // z = 20·0.05 = 1.0, on the surface
+            assert!((b.weight[i] as f64 - wexp).abs() < 1e-3 * wexp);
+            vol.integrate(&frame).unwrap();
+            let b = vol.block([0, 0, 2]).unwrap();
+            // Capped at 1.5 w; std unchanged by the cap: σ/√2.
+            assert!((b.weight[i] as f64 - 1.5 * wexp).abs() < 1e-3 * wexp);
+            let sd = std_voxels(b.q[i], b.weight[i], 1.0);
+            assert!((sd - 0.2 / 2f64.sqrt()).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn auto_params_and_stats() {
+        for x in [-2.5, -2.0, -0.5, 0.0, 0.3, 7.9, 8.0] {
+            assert_eq!(block_coord(x), Some(x.floor() as i32));
+        }
+        assert_eq!(block_coord(f64::NAN), None);
+        let (s, t) = auto_params(&[0.0, f32::NAN, 1.0, 2.0, 3.0]).unwrap();
+        assert!((s - 0.01).abs() < 1e-12 && (t - 0.04).abs() < 1e-12);
+        assert!(matches!(auto_params(&[0.0, -1.0]), Err(TsdfError::NoDepth)));
+        let mut vol = Volume::new(VolumeParams::new(0.5, 1.0)).unwrap();
+        let i = vol.insert_block([0, 0, 0]);
+        let b = vol.block_mut(i).unwrap();
+        for k in 0..10 {
+            b.weight[k] = (k + 1) as f32; // 1/W = 1, 1/2, …, 1/10
+            b.q[k] = 1.0;
+        }
+        let st = vol.stats(&[0.0, 50.0, 100.0]);
+        assert_eq!(st.observed_voxels, 10);
+        assert!((st.inv_weight[0] - 0.1).abs() < 1e-7);
+        assert!((st.inv_weight[2] - 1.0).abs() < 1e-7);
+        // index round(0.5·9) = 5 (rounds half away from zero) → 6th smallest 1/W = 1/5
+        assert!((st.inv_weight[1] - 0.2).abs() < 1e-7);
+        // std = 1/W / 0.5
+        assert!((st.std_voxels[2] - 2.0).abs() < 1e-7);
+        assert!((st.std_voxels[0] - 0.2).abs() < 1e-7);
+        let empty = Volume::new(VolumeParams::new(0.5, 1.0))
+            .unwrap()
+            .stats(&[50.0]);
+        assert_eq!(empty.observed_voxels, 0);
+        assert!(empty.inv_weight[0].is_nan());
+        assert!(Volume::new(VolumeParams::new(0.0, 1.0)).is_err());
+    }
+
+    #[test]
+    fn frame_shape_errors() {
+        let mut vol = Volume::new(VolumeParams::new(0.1, 0.4)).unwrap();
+        let d = vec![1.0f32; 10];
+        let frame = DepthFrame {
+            width: 4,
+            height: 3,
+            depth: &d,
+            depth_sigma: &d,
+            color: None,
+            intrinsics: [1.0, 1.0, 1.0, 1.0],
+            cam_from_world: Se3::identity(),
+        };
+        assert!(matches!(vol.integrate(&frame), Err(TsdfError::Frame(_))));
+    }
+
+    #[test]
+    fn look_at_points_camera_at_target() {
+        let eye = Vector3::new(1.0, 2.0, -3.0);
+        let target = Vector3::new(0.5, 0.0, 1.0);
+        let t = look_at(eye, target);
+        let pc = t.transform_point(&target);
+        assert!(pc.x.abs() < 1e-9 && pc.y.abs() < 1e-9 && pc.z > 0.0);
+        let pe = t.transform_point(&eye);
+        assert!(pe.norm() < 1e-9);
+    }
+}
