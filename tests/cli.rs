@@ -20,13 +20,12 @@ fn unknown_flag_exits_2() {
 
 #[test]
 fn unimplemented_subcommands_exit_2_and_say_so() {
-    for args in [&["remesh", "v.safetensors"][..]] {
-        let o = pvfusion().args(args).output().unwrap();
-        assert_eq!(o.status.code(), Some(2), "{args:?}");
-        assert!(
-            stderr(&o).contains("not implemented yet"),
-            "{args:?}: {}",
-            stderr(&o)
-        );
-    }
+    let args = ["remesh", "v.safetensors"];
+    let o = pvfusion().args(args).output().unwrap();
+    assert_eq!(o.status.code(), Some(2), "{args:?}");
+    assert!(
+        stderr(&o).contains("not implemented yet"),
+        "{args:?}: {}",
+        stderr(&o)
+    );
 }

@@ -583,3 +583,147 @@ fn bad_inputs_exit_2_with_one_line_and_write_nothing() {
     let e = one_line_error(&o);
     assert!(e.contains("--json") && e.contains("no/such/dir"), "{e}");
 }
+
+/// A volume (voxel 5 cm, 4 × 4 × 2 blocks) holding the plane `z = 0.4` over
+/// `[0, 1.55]²`: voxels with `x < 0.8` have `W = 100` (1/W = 0.01) and an SDF std of
+/// 0.1 voxel, the others `W = 2` (1/W = 0.5) and 2 voxels.
+fn half_certain_volume(path: &Path) {
+    use pvfusion::tsdf::{Block, Volume, VolumeParams};
+    let s = 0.05f64;
+    let mut v = Volume::new(VolumeParams::new(s, 0.2)).unwrap();
+    for bx in 0..4 {
+        for by in 0..4 {
+            for bz in 0..2 {
+                let i = v.insert_block([bx, by, bz]);
+                let blk = v.block_mut(i).unwrap();
+                for lz in 0..8 {
+                    for ly in 0..8 {
+                        for lx in 0..8 {
+                            let g = [bx * 8 + lx as i32, by * 8 + ly as i32, bz * 8 + lz as i32];
+                            let (x, z) = (g[0] as f64 * s, g[2] as f64 * s);
+                            let k = Block::index(lx, ly, lz);
+                            let (w, std_vox) = if x < 0.8 { (100.0, 0.1) } else { (2.0, 2.0) };
+                            blk.sdf[k] = (z - 0.4).clamp(-0.2, 0.2) as f32;
+                            blk.weight[k] = w as f32;
+                            // std = √Q / W / s  ⇒  Q = (std · W · s)².
+                            blk.q[k] = ((std_vox * w * s) * (std_vox * w * s)) as f32;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    v.write_safetensors(path).unwrap();
+}
+
+#[test]
+fn sweep_remeshes_evaluates_and_plots() {
+    let dir = tempfile::tempdir().unwrap();
+    let vol = dir.path().join("volume.safetensors");
+    half_certain_volume(&vol);
+    let gt = dir.path().join("gt.ply");
+    let mut g = grid_cloud(0.025);
+    for p in g.positions.iter_mut() {
+        p[0] *= 1.55;
+        p[1] *= 1.55;
+        p[2] = 0.4;
+    }
+    write_mesh(&gt, &g);
+    let baseline = dir.path().join("baseline.ply");
+    let mut b = plane(0.41);
+    for p in b.positions.iter_mut() {
+        p[0] *= 1.55;
+        p[1] *= 1.55;
+    }
+    write_mesh(&baseline, &b);
+    let out = dir.path().join("sweep");
+    let run = |kind: &str, bounds: &str| {
+        let o = pvfusion()
+            .arg("evaluate")
+            .arg("--sweep")
+            .arg(&vol)
+            .arg("--gt")
+            .arg(&gt)
+            .args(["--bounds", bounds, "--bound-kind", kind])
+            .args(["--align", "none", "--density", "2000"])
+            .arg("--baseline")
+            .arg(&baseline)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        (stdout(&o), json(&out.join("sweep.json")))
+    };
+    let (text, r) = run("uncertainty", "inf,0.1,0.001");
+    assert!(text.contains("baseline"), "{text}");
+    assert_eq!(r["schema"], "pvfusion-sweep/1");
+    assert_eq!(r["bound_kind"], "uncertainty");
+    let rows = r["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 3);
+    assert_eq!(rows[0]["bound"], "inf");
+    let (full, half) = (&rows[0]["report"], &rows[1]["report"]);
+    // The whole plane at inf, the certain half (x ≤ 0.75 of 1.55) at 0.1, nothing at 0.001.
+    assert!(f(full, &["accuracy", "rmse"]) < 0.02);
+    assert!(f(full, &["recall"]) > 0.95, "{full}");
+    let ratio = f(half, &["est_points"]) / f(full, &["est_points"]);
+    assert!((ratio - 0.75 / 1.55).abs() < 0.03, "{ratio}");
+    assert!((f(half, &["recall"]) - 0.5).abs() < 0.05, "{half}");
+    assert!(rows[2]["report"].is_null());
+    assert_eq!(rows[2]["mesh_faces"], 0);
+    // Baseline marker: the plane 1 cm above the GT.
+    let m = &r["markers"][0];
+    assert_eq!(m["label"], "baseline");
+    let acc = f(&m["report"], &["accuracy", "rmse"]);
+    assert!((0.0099..0.02).contains(&acc), "{acc}");
+    let csv = std::fs::read_to_string(out.join("sweep.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines[0], "bound,acc_rmse,comp_rmse,fscore,points");
+    assert_eq!(lines.len(), 4);
+    assert!(lines[1].starts_with("inf,"));
+    assert_eq!(lines[3], "0.001,nan,nan,0,0");
+    for svg in ["sweep_vs_bound.svg", "sweep_tradeoff.svg"] {
+        let t = std::fs::read_to_string(out.join(svg)).unwrap();
+        assert!(t.starts_with("<svg") || t.starts_with("<?xml"), "{svg}");
+        assert!(t.contains("baseline"), "{svg} has no marker");
+    }
+    // The scale-free bound: std ≤ 1 voxel keeps the same half.
+    let (_, r) = run("std", "1");
+    let n = f(&r["rows"][0]["report"], &["est_points"]);
+    assert!(
+        (n / f(full, &["est_points"]) - 0.75 / 1.55).abs() < 0.03,
+        "{n}"
+    );
+    assert_eq!(r["bound_kind"], "std");
+
+    // Bad bounds and a bad volume: one line, exit 2.
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg("--sweep")
+        .arg(&vol)
+        .arg("--gt")
+        .arg(&gt)
+        .args(["--bounds", "inf,-1", "--align", "none"])
+        .arg("--out")
+        .arg(dir.path().join("o2"))
+        .output()
+        .unwrap();
+    let e = one_line_error(&o);
+    assert!(e.contains("--bounds") && e.contains("-1"), "{e}");
+    let garbage = dir.path().join("garbage.safetensors");
+    std::fs::write(&garbage, b"not a volume").unwrap();
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg("--sweep")
+        .arg(&garbage)
+        .arg("--gt")
+        .arg(&gt)
+        .args(["--bounds", "inf", "--align", "none"])
+        .arg("--out")
+        .arg(dir.path().join("o3"))
+        .output()
+        .unwrap();
+    let e = one_line_error(&o);
+    assert!(e.contains("garbage.safetensors"), "{e}");
+    assert!(!dir.path().join("o3").exists());
+}

@@ -2,7 +2,8 @@
 //! and the ground truth (PLY), computes the alignment of the estimate into the
 //! ground-truth frame (identity, or Sim(3) Umeyama on keyframe camera centres matched to a
 //! EuRoC dataset's ground truth), runs [`crate::eval::evaluate_detailed`] and writes the
-//! outputs (JSON report, error cloud, transform) atomically.
+//! outputs (JSON report, error cloud, transform) atomically. The sweep remeshes a saved
+//! volume at several uncertainty bounds and evaluates each mesh.
 //!
 //! Frames: the estimate is in its own world frame `est` (arbitrary scale for a monocular
 //! reconstruction); the ground truth in `gt` (metres; for EuRoC the Vicon/Leica world of
@@ -15,15 +16,18 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use crate::eval::{
-    align_trajectories, error_cloud, evaluate_detailed, Alignment, ErrorCloudOptions, EvalError,
-    EvalOptions, EvalReport, Evaluation, IcpOptions, MetricOptions, TrajectoryReport,
-    TransformReport,
+    align_trajectories, error_cloud, evaluate_detailed, sweep_plots, write_sweep_csv, Alignment,
+    ErrorCloudOptions, EvalError, EvalOptions, EvalReport, Evaluation, IcpOptions, MetricOptions,
+    SweepRow, TrajectoryReport, TransformReport,
 };
 use crate::geom::{Se3, Sim3};
 use crate::io::euroc::{EurocDataset, EurocError, StampMatch};
 use crate::io::ply::{PlyError, PlyFormat};
 use crate::io::trajectory::TrajectoryError;
+use crate::mesh::marching_cubes::{extract_mesh, MeshBound};
 use crate::mesh::TriMesh;
+use crate::tsdf::io::VolumeIoError;
+use crate::tsdf::Volume;
 
 /// Largest accepted `|t_keyframe − t_gt|` when looking up the ground-truth pose of a
 /// keyframe: 2.5 ms, half the period of EuRoC's 200 Hz ground truth.
@@ -70,6 +74,9 @@ pub enum EvaluateError {
     /// The dataset folder is malformed.
     #[error(transparent)]
     Euroc(#[from] EurocError),
+    /// The sweep's volume file is malformed.
+    #[error(transparent)]
+    Volume(#[from] VolumeIoError),
     /// The dataset has no ground-truth trajectory.
     #[error("{}: missing ground-truth trajectory (needed to align the estimate)", path.display())]
     NoGroundTruth {
@@ -711,6 +718,284 @@ pub fn report_text(r: &EvalReport, est: &Path, gt: &Path) -> String {
         "precision {:.4}, recall {:.4}, F-score {:.4} at τ = {} m",
         r.precision, r.recall, r.fscore, m.tau
     );
+    s
+}
+
+// ---------------------------------------------------------------------------------------
+// Sweep
+// ---------------------------------------------------------------------------------------
+
+/// Schema identifier of `sweep.json`.
+pub const SWEEP_SCHEMA: &str = "pvfusion-sweep/1";
+
+/// The quantity a sweep bounds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BoundKind {
+    /// The paper's `1/W` ([`MeshBound::MaxUncertainty`]).
+    Uncertainty,
+    /// The fused SDF's standard deviation in voxels ([`MeshBound::MaxStd`], scale-free).
+    Std,
+}
+
+impl BoundKind {
+    /// The mesh bound at `b`.
+    pub fn mesh_bound(self, b: f64) -> MeshBound {
+        match self {
+            BoundKind::Uncertainty => MeshBound::MaxUncertainty(b),
+            BoundKind::Std => MeshBound::MaxStd(b),
+        }
+    }
+}
+
+/// Parses the `--bounds` list: numbers `> 0` or `inf` (no filtering), in the given order.
+pub fn parse_bounds(list: &[String]) -> Result<Vec<f64>, EvaluateError> {
+    if list.is_empty() {
+        return Err(EvaluateError::Invalid(
+            "--bounds: give at least one bound (e.g. inf,1,0.3,0.1)".into(),
+        ));
+    }
+    list.iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let t = s.trim();
+            match t.parse::<f64>() {
+                Ok(b) if b > 0.0 => Ok(b),
+                _ => Err(EvaluateError::Invalid(format!(
+                    "--bounds: item {} `{t}`: expected a number > 0 or `inf`",
+                    i + 1
+                ))),
+            }
+        })
+        .collect()
+}
+
+/// Parameters of a sweep.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SweepParams {
+    /// `volume.safetensors` written by `reconstruct`.
+    pub volume: PathBuf,
+    /// Ground truth (PLY).
+    pub gt: PathBuf,
+    /// Bounds, in output order (`f64::INFINITY` = unfiltered).
+    pub bounds: Vec<f64>,
+    /// Bounded quantity.
+    pub kind: BoundKind,
+    /// Optional baseline mesh, evaluated and marked.
+    pub baseline: Option<PathBuf>,
+    /// Optional DROID-filter mesh, evaluated and marked.
+    pub droid_filter: Option<PathBuf>,
+    /// Evaluation parameters (the alignment is computed once for all meshes).
+    pub eval: EvaluateParams,
+}
+
+/// One evaluated bound.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct SweepEntry {
+    /// The bound (serialised as `"inf"` when infinite).
+    #[serde(serialize_with = "bound_ser")]
+    pub bound: f64,
+    /// Vertices of the mesh at this bound.
+    pub mesh_vertices: usize,
+    /// Triangles of the mesh at this bound.
+    pub mesh_faces: usize,
+    /// The report; `None` when nothing passes the bound (empty mesh).
+    pub report: Option<EvalReport>,
+}
+
+fn bound_ser<S: serde::Serializer>(b: &f64, s: S) -> Result<S::Ok, S::Error> {
+    if b.is_finite() {
+        s.serialize_f64(*b)
+    } else {
+        s.serialize_str("inf")
+    }
+}
+
+/// A reference mesh evaluated alongside the sweep.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct SweepMarker {
+    /// Label on the plots (`"baseline"`, `"DROID filter"`).
+    pub label: String,
+    /// The mesh file.
+    pub path: PathBuf,
+    /// Its report.
+    pub report: EvalReport,
+}
+
+/// The whole sweep (serialised as `sweep.json`).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct SweepResult {
+    /// `"pvfusion-sweep/1"`.
+    pub schema: String,
+    /// The bounded quantity.
+    pub bound_kind: BoundKind,
+    /// The volume file.
+    pub volume: PathBuf,
+    /// One entry per bound, in the order given.
+    pub rows: Vec<SweepEntry>,
+    /// Baseline and DROID-filter reports.
+    pub markers: Vec<SweepMarker>,
+}
+
+impl SweepResult {
+    /// The CSV / plot rows (`NaN` statistics and 0 points for an empty mesh).
+    pub fn sweep_rows(&self) -> Vec<SweepRow> {
+        self.rows
+            .iter()
+            .map(|e| match &e.report {
+                Some(r) => SweepRow::from_report(e.bound, r),
+                None => SweepRow {
+                    bound: e.bound,
+                    acc_rmse: f64::NAN,
+                    comp_rmse: f64::NAN,
+                    fscore: 0.0,
+                    points: 0,
+                },
+            })
+            .collect()
+    }
+
+    /// Plot markers `(label, accuracy RMSE, completeness RMSE)`.
+    pub fn plot_markers(&self) -> Vec<(String, f64, f64)> {
+        self.markers
+            .iter()
+            .map(|m| {
+                (
+                    m.label.clone(),
+                    m.report.accuracy.rmse.unwrap_or(f64::NAN),
+                    m.report.completeness.rmse.unwrap_or(f64::NAN),
+                )
+            })
+            .collect()
+    }
+}
+
+/// Runs a sweep: reads the volume and the ground truth, aligns once, then for each bound
+/// extracts the mesh (`extract_mesh(volume, kind.mesh_bound(b))`) and evaluates it; then
+/// the marker meshes. `progress("sweep", done, total)` is called after each evaluation.
+pub fn run_sweep(
+    p: &SweepParams,
+    progress: &dyn Fn(&str, u64, u64),
+) -> Result<SweepResult, EvaluateError> {
+    let gt = read_input(&p.gt, "ground truth")?;
+    // Marker meshes are read up front so that a bad path fails before the long part.
+    let mut marker_meshes = Vec::new();
+    for (label, path) in [("baseline", &p.baseline), ("DROID filter", &p.droid_filter)] {
+        if let Some(path) = path {
+            marker_meshes.push((label, path.clone(), read_input(path, "marker mesh")?));
+        }
+    }
+    let volume = Volume::read_safetensors(&p.volume)?;
+    let (g, traj) = initial_alignment(&p.eval.align)?;
+    let opts = eval_options(&p.eval, g);
+    let total = (p.bounds.len() + marker_meshes.len()) as u64;
+    progress("sweep", 0, total);
+    let mut rows = Vec::with_capacity(p.bounds.len());
+    for (i, &b) in p.bounds.iter().enumerate() {
+        let mesh = extract_mesh(&volume, p.kind.mesh_bound(b));
+        let report = if mesh.faces.is_empty() {
+            None
+        } else {
+            let label = PathBuf::from(format!("{} (bound {b})", p.volume.display()));
+            Some(evaluate_mesh(&mesh, &label, &gt, &p.gt, &opts, traj.clone())?.report)
+        };
+        rows.push(SweepEntry {
+            bound: b,
+            mesh_vertices: mesh.positions.len(),
+            mesh_faces: mesh.faces.len(),
+            report,
+        });
+        progress("sweep", i as u64 + 1, total);
+    }
+    drop(volume);
+    let mut markers = Vec::new();
+    for (k, (label, path, mesh)) in marker_meshes.into_iter().enumerate() {
+        let e = evaluate_mesh(&mesh, &path, &gt, &p.gt, &opts, traj.clone())?;
+        markers.push(SweepMarker {
+            label: label.into(),
+            path,
+            report: e.report,
+        });
+        progress("sweep", (p.bounds.len() + k + 1) as u64, total);
+    }
+    Ok(SweepResult {
+        schema: SWEEP_SCHEMA.into(),
+        bound_kind: p.kind,
+        volume: p.volume.clone(),
+        rows,
+        markers,
+    })
+}
+
+/// Names of the sweep outputs inside the output folder.
+pub const SWEEP_FILES: [&str; 4] = [
+    "sweep.csv",
+    "sweep.json",
+    "sweep_vs_bound.svg",
+    "sweep_tradeoff.svg",
+];
+
+/// Writes `sweep.csv`, `sweep.json` and the two SVG plots into `out` (created if missing),
+/// each atomically; all four are built in memory first.
+pub fn write_sweep(r: &SweepResult, out: &Path) -> Result<(), EvaluateError> {
+    let rows = r.sweep_rows();
+    let mut csv = Vec::new();
+    write_sweep_csv(&mut csv, &rows)
+        .map_err(|e| EvaluateError::Invalid(format!("cannot format sweep.csv: {e}")))?;
+    let json = json_text(r)?;
+    let (vs_bound, tradeoff) = sweep_plots(&rows, &r.plot_markers());
+    std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, e))?;
+    let [c, j, v, t] = SWEEP_FILES.map(|n| out.join(n));
+    crate::io::atomic::write_bytes_atomic(&c, &csv)?;
+    crate::io::atomic::write_bytes_atomic(&v, vs_bound.as_bytes())?;
+    crate::io::atomic::write_bytes_atomic(&t, tradeoff.as_bytes())?;
+    crate::io::atomic::write_bytes_atomic(&j, json.as_bytes())?;
+    Ok(())
+}
+
+/// The sweep table `pvfusion evaluate --sweep` prints.
+pub fn sweep_text(r: &SweepResult) -> String {
+    let mut s = String::new();
+    let kind = match r.bound_kind {
+        BoundKind::Uncertainty => "1/W",
+        BoundKind::Std => "SDF std (voxels)",
+    };
+    let _ = writeln!(s, "volume: {} (bound on {kind})", r.volume.display());
+    let _ = writeln!(
+        s,
+        "{:>12} {:>12} {:>12} {:>12} {:>8} {:>10}",
+        "bound", "acc RMSE m", "comp RMSE m", "F-score", "points", "faces"
+    );
+    let rows = r.sweep_rows();
+    for (e, row) in r.rows.iter().zip(&rows) {
+        let b = if e.bound.is_finite() {
+            format!("{}", e.bound)
+        } else {
+            "inf".into()
+        };
+        let m = |x: f64| opt_m(x.is_finite().then_some(x));
+        let _ = writeln!(
+            s,
+            "{b:>12} {:>12} {:>12} {:>12.4} {:>8} {:>10}",
+            m(row.acc_rmse),
+            m(row.comp_rmse),
+            row.fscore,
+            row.points,
+            e.mesh_faces
+        );
+    }
+    for m in &r.markers {
+        let _ = writeln!(
+            s,
+            "{:>12} {:>12} {:>12} {:>12.4} {:>8}  ({})",
+            m.label,
+            opt_m(m.report.accuracy.rmse),
+            opt_m(m.report.completeness.rmse),
+            m.report.fscore,
+            m.report.est_points,
+            m.path.display()
+        );
+    }
     s
 }
 

@@ -7,11 +7,13 @@ use anyhow::{bail, Result};
 
 use pvfusion::eval::{Cap, IcpOptions, MetricOptions};
 use pvfusion::pipeline::evaluate::{
-    check_output_paths, evaluate_files, report_text, write_outputs, AlignSpec, EvaluateError,
-    EvaluateOutputs, EvaluateParams,
+    check_output_paths, evaluate_files, parse_bounds, report_text, run_sweep, sweep_text,
+    write_outputs, write_sweep, AlignSpec, BoundKind, EvaluateError, EvaluateOutputs,
+    EvaluateParams, SweepParams,
 };
 
-use crate::cli::args::{AlignArg, CapArg, EvaluateArgs};
+use crate::cli::args::{AlignArg, BoundKindArg, CapArg, EvaluateArgs};
+use crate::cli::progress::StageBars;
 
 fn positive(option: &str, v: f64) -> Result<f64> {
     if v.is_finite() && v > 0.0 {
@@ -92,8 +94,8 @@ fn one_line(e: EvaluateError) -> anyhow::Error {
 /// Evaluates, writes the requested files, prints the table (unless quiet).
 pub fn run(a: &EvaluateArgs, quiet: bool) -> Result<ExitCode> {
     let params = params(a)?;
-    if a.sweep_args.sweep.is_some() {
-        bail!("--sweep: not implemented yet (it needs the volume reader and remeshing)");
+    if let Some(volume) = a.sweep_args.sweep.as_deref() {
+        return run_sweep_cmd(a, volume, params, quiet);
     }
     let Some(input) = a.input.as_deref() else {
         bail!("MESH_OR_CLOUD: missing (give a mesh or cloud to score, or --sweep VOLUME)");
@@ -116,6 +118,45 @@ pub fn run(a: &EvaluateArgs, quiet: bool) -> Result<ExitCode> {
     write_outputs(&e, &outputs).map_err(one_line)?;
     if !quiet {
         print!("{}", report_text(&e.report, input, &a.gt));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `--sweep`: remesh at each bound, evaluate, write DIR/sweep.{csv,json} and the plots.
+fn run_sweep_cmd(
+    a: &EvaluateArgs,
+    volume: &Path,
+    params: EvaluateParams,
+    quiet: bool,
+) -> Result<ExitCode> {
+    let s = &a.sweep_args;
+    let Some(out) = s.out.as_deref() else {
+        bail!("--sweep: needs --out DIR");
+    };
+    if out.exists() && !out.is_dir() {
+        bail!("{}: --out: exists and is not a folder", out.display());
+    }
+    let bounds = parse_bounds(&s.bounds).map_err(one_line)?;
+    let p = SweepParams {
+        volume: volume.to_path_buf(),
+        gt: a.gt.clone(),
+        bounds,
+        kind: match s.bound_kind {
+            BoundKindArg::Uncertainty => BoundKind::Uncertainty,
+            BoundKindArg::Std => BoundKind::Std,
+        },
+        baseline: s.baseline.clone(),
+        droid_filter: s.droid_filter.clone(),
+        eval: params,
+    };
+    let bars = StageBars::new(quiet);
+    let r =
+        run_sweep(&p, &|stage, done, total| bars.report(stage, done, total)).map_err(one_line)?;
+    drop(bars);
+    write_sweep(&r, out).map_err(one_line)?;
+    if !quiet {
+        print!("{}", sweep_text(&r));
+        println!("wrote {}", out.display());
     }
     Ok(ExitCode::SUCCESS)
 }
