@@ -1133,6 +1133,21 @@ mod tests {
     }
 
     #[test]
+    fn bounds_parse_in_order_and_reject_non_positive() {
+        let l = |v: &[&str]| v.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        assert_eq!(
+            parse_bounds(&l(&["inf", "1", " 0.3", "1e-2"])).unwrap(),
+            vec![f64::INFINITY, 1.0, 0.3, 0.01]
+        );
+        for bad in [&["0"][..], &["1", "-1"], &["nan"], &["x"], &[]] {
+            let e = parse_bounds(&l(bad)).unwrap_err().to_string();
+            assert!(e.contains("--bounds"), "{e}");
+        }
+        let e = parse_bounds(&l(&["1", "-1"])).unwrap_err().to_string();
+        assert!(e.contains("item 2") && e.contains("-1"), "{e}");
+    }
+
+    #[test]
     fn report_text_and_outputs() {
         let plane = |z: f32| TriMesh {
             positions: vec![[0.0, 0.0, z], [1.0, 0.0, z], [1.0, 1.0, z], [0.0, 1.0, z]],
