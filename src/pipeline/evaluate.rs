@@ -482,9 +482,10 @@ pub fn evaluate_files(
     gt: &Path,
     params: &EvaluateParams,
 ) -> Result<Evaluation, EvaluateError> {
+    // The alignment first: it is cheap and its inputs are the likeliest to be wrong.
+    let (g, traj) = initial_alignment(&params.align)?;
     let gt_mesh = read_input(gt, "ground truth")?;
     let est = read_input(input, "estimate")?;
-    let (g, traj) = initial_alignment(&params.align)?;
     evaluate_mesh(&est, input, &gt_mesh, gt, &eval_options(params, g), traj)
 }
 
@@ -870,13 +871,14 @@ impl SweepResult {
     }
 }
 
-/// Runs a sweep: reads the volume and the ground truth, aligns once, then for each bound
-/// extracts the mesh (`extract_mesh(volume, kind.mesh_bound(b))`) and evaluates it; then
-/// the marker meshes. `progress("sweep", done, total)` is called after each evaluation.
+/// Runs a sweep: aligns once, reads the ground truth, the marker meshes and the volume, then
+/// for each bound extracts the mesh (`extract_mesh(volume, kind.mesh_bound(b))`) and
+/// evaluates it; then the marker meshes. `progress("sweep", done, total)` is called after each evaluation.
 pub fn run_sweep(
     p: &SweepParams,
     progress: &dyn Fn(&str, u64, u64),
 ) -> Result<SweepResult, EvaluateError> {
+    let (g, traj) = initial_alignment(&p.eval.align)?;
     let gt = read_input(&p.gt, "ground truth")?;
     // Marker meshes are read up front so that a bad path fails before the long part.
     let mut marker_meshes = Vec::new();
@@ -886,7 +888,6 @@ pub fn run_sweep(
         }
     }
     let volume = Volume::read_safetensors(&p.volume)?;
-    let (g, traj) = initial_alignment(&p.eval.align)?;
     let opts = eval_options(&p.eval, g);
     let total = (p.bounds.len() + marker_meshes.len()) as u64;
     progress("sweep", 0, total);
