@@ -128,6 +128,22 @@ fn euroc_sized(n: usize, r: usize, h: usize, w: usize, seed: u64) -> FrontendExp
     }
 }
 
+/// User + system CPU seconds of this process (all threads), from /proc/self/stat.
+fn cpu_seconds() -> f64 {
+    let tick = 100.0; // USER_HZ on Linux
+    std::fs::read_to_string("/proc/self/stat")
+        .ok()
+        .and_then(|s| {
+            let rest = s.rsplit_once(')')?.1;
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            // Fields after the command: state is f[0]; utime = field 14 → f[11], stime f[12].
+            let u: f64 = f.get(11)?.parse().ok()?;
+            let st: f64 = f.get(12)?.parse().ok()?;
+            Some((u + st) / tick)
+        })
+        .unwrap_or(f64::NAN)
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let iters = args
@@ -171,6 +187,7 @@ fn main() {
         ..Default::default()
     };
     let t = Instant::now();
+    let cpu0 = cpu_seconds();
     let (state, report, cov_reuse) = ba::solve_with_covariance(&export, &params, &mut |k, it| {
         println!(
             "  iter {k}: {:.3} s (schur {:.3}, solve {:.3}, linearize {:.3}), cost {:.6e} -> {:.6e}, \
@@ -187,6 +204,7 @@ fn main() {
     })
     .expect("BA");
     let ba_total = t.elapsed().as_secs_f64() - cov_reuse.seconds;
+    let cpu_ba = cpu_seconds() - cpu0;
     let per_iter: f64 =
         report.iterations.iter().map(|i| i.seconds).sum::<f64>() / report.iterations.len() as f64;
     let hwm_ba = vm_hwm_mb();
@@ -216,6 +234,10 @@ fn main() {
         report.iterations.len()
     );
     println!("| BA total (incl. setup) | {ba_total:.3} s |");
+    println!(
+        "| CPU time of BA + covariance, all threads (per iteration ≈ /{}) | {cpu_ba:.2} s |",
+        report.iterations.len() + 1
+    );
     println!(
         "| covariance reusing the BA's last linearisation ({}; Σ_T blocks {:.3} s) | {:.3} s |",
         cov_reuse.method, cov_reuse.seconds_inverse, cov_reuse.seconds

@@ -18,8 +18,8 @@
 //!
 //! `Σ_T` blocks: for `6P ≤ 1200` (or [`SolverChoice::Dense`]) the full dense inverse via
 //! faer's Cholesky; otherwise a block selected inversion (Takahashi recurrences on a 6×6-block
-//! sparse Cholesky factor), which gives exactly the blocks inside the factor's pattern — a
-//! superset of every `N(k) × N(k)`.
+//! sparse Cholesky factor in AMD order), which gives exactly the blocks inside the factor's
+//! pattern — a superset of every `N(k) × N(k)`.
 //!
 //! Units: pose covariances are in the tangent `[τ (export length units), φ (radians)]` of the
 //! left perturbation `T_cw ← Exp(ξ)·T_cw`; inverse-depth variances in (export units⁻¹)².
