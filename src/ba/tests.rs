@@ -448,3 +448,26 @@ fn solve_with_covariance_equals_separate_calls() {
         .all(|(a, b)| a.to_bits() == b.to_bits()));
     assert_eq!(c2.seconds_linearize, 0.0);
 }
+
+#[test]
+fn gauge_is_the_first_active_keyframes() {
+    let (mut export, _) = random_problem(17, 5, 3, 4, 0.1, 0.02);
+    // Keyframe 0 touches no edge: the gauge moves to keyframes 1 and 2.
+    filter_edges(&mut export, |i, j| i != 0 && j != 0);
+    let params = BaParams {
+        fix_poses: 2,
+        ..Default::default()
+    };
+    let (state, report) = solve(&export, &params, &mut |_, _| {}).unwrap();
+    assert_eq!(report.excluded_frames, vec![0]);
+    assert_eq!(report.fixed_frames, vec![1, 2]);
+    assert_eq!(report.free_poses, 2);
+    assert_eq!(state.poses[1], export.poses[1]);
+    assert_eq!(state.poses[2], export.poses[2]);
+    assert_ne!(state.poses[3], export.poses[3]);
+    let cov = crate::covariance::compute(&export, &state, &params).unwrap();
+    assert!(cov.pose_cov[0].iter().all(|x| x.is_nan()));
+    assert_eq!(cov.pose_cov[1], nalgebra::Matrix6::zeros());
+    assert!(cov.pose_cov[3].trace() > 0.0);
+    assert!(cov.disps_var[..export.pixels()].iter().all(|v| v.is_nan()));
+}
