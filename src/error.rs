@@ -38,6 +38,23 @@ pub enum Error {
         /// What failed.
         source: crate::ba::BaError,
     },
+    /// TSDF fusion failed (bad parameters or frame).
+    #[error(transparent)]
+    Tsdf(#[from] crate::tsdf::TsdfError),
+    /// `volume.safetensors` is malformed or could not be written.
+    #[error("{}: {source}", path.display())]
+    Volume {
+        /// The volume file.
+        path: PathBuf,
+        /// What is wrong.
+        source: crate::tsdf::io::VolumeIoError,
+    },
+    /// Upsampling failed.
+    #[error(transparent)]
+    Upsample(#[from] crate::upsample::UpsampleError),
+    /// A depth filter failed.
+    #[error(transparent)]
+    Filter(#[from] crate::filter::FilterError),
     /// A plain I/O failure on a named file.
     #[error("{}: {source}", path.display())]
     Io {

@@ -1,6 +1,6 @@
 //! Command-line behaviour: help, exit codes, unimplemented subcommands.
 
-use crate::util::{pvfusion, stderr, stdout};
+use crate::util::{pvfusion, stdout};
 
 #[test]
 fn help_lists_every_subcommand() {
@@ -16,20 +16,4 @@ fn help_lists_every_subcommand() {
 fn unknown_flag_exits_2() {
     let o = pvfusion().arg("--no-such-flag").output().unwrap();
     assert_eq!(o.status.code(), Some(2));
-}
-
-#[test]
-fn unimplemented_subcommands_exit_2_and_say_so() {
-    for args in [
-        &["remesh", "v.safetensors"][..],
-        &["evaluate", "m.ply", "--gt", "g.ply"][..],
-    ] {
-        let o = pvfusion().args(args).output().unwrap();
-        assert_eq!(o.status.code(), Some(2), "{args:?}");
-        assert!(
-            stderr(&o).contains("not implemented yet"),
-            "{args:?}: {}",
-            stderr(&o)
-        );
-    }
 }

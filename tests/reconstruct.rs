@@ -121,3 +121,92 @@ fn bad_options_and_inputs_exit_2_without_outputs() {
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--fix-poses"), "{}", stderr(&o));
 }
+
+#[test]
+fn outputs_are_byte_identical_across_threads_and_remesh_reproduces_the_mesh() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let mut outs = Vec::new();
+    for threads in ["1", "2"] {
+        let out = dir.path().join(format!("rec{threads}"));
+        let o = pvfusion()
+            .args(["-q", "--threads", threads, "reconstruct"])
+            .arg(&seq)
+            .arg("--out")
+            .arg(&out)
+            .args(["--save-depths", "--format", "both", "--voxel-size", "0.02"])
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        outs.push(out);
+    }
+    for f in [
+        "mesh.ply",
+        "mesh.obj",
+        "volume.safetensors",
+        "depths.safetensors",
+        "trajectory.txt",
+    ] {
+        let a = std::fs::read(outs[0].join(f)).unwrap();
+        let b = std::fs::read(outs[1].join(f)).unwrap();
+        assert!(a == b, "{f} differs between 1 and 2 threads");
+    }
+    // The mesh is not empty, reads back with our PLY reader, and as OBJ through tobj.
+    let mesh = pvfusion::io::ply::read_ply(&outs[0].join("mesh.ply")).unwrap();
+    assert!(!mesh.faces.is_empty());
+    assert!(mesh.uncertainty.is_some() && mesh.normals.is_some() && mesh.colors.is_some());
+    let (models, _) =
+        tobj::load_obj(outs[0].join("mesh.obj"), &tobj::LoadOptions::default()).unwrap();
+    assert_eq!(models[0].mesh.positions.len(), 3 * mesh.positions.len());
+    assert_eq!(models[0].mesh.indices.len(), 3 * mesh.faces.len());
+    // remesh with the default bound (the one reconstruct used) is byte-identical.
+    let again = dir.path().join("again.ply");
+    let o = pvfusion()
+        .args(["-q", "remesh"])
+        .arg(outs[0].join("volume.safetensors"))
+        .arg("-o")
+        .arg(&again)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(std::fs::read(&again).unwrap() == std::fs::read(outs[0].join("mesh.ply")).unwrap());
+    // Raising the bound never removes a triangle.
+    let sweep = dir.path().join("sweep");
+    let o = pvfusion()
+        .args(["-q", "remesh"])
+        .arg(outs[0].join("volume.safetensors"))
+        .args(["--max-uncertainty", "1,10,100,inf", "-o"])
+        .arg(&sweep)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let counts: Vec<usize> = ["1", "10", "100", "inf"]
+        .iter()
+        .map(|b| {
+            pvfusion::io::ply::read_ply(&sweep.join(format!("mesh_unc_{b}.ply")))
+                .unwrap()
+                .faces
+                .len()
+        })
+        .collect();
+    assert!(counts.windows(2).all(|w| w[0] <= w[1]), "{counts:?}");
+    assert!(counts[3] > 0);
+    // Previews exist for every keyframe.
+    let previews = std::fs::read_dir(outs[0].join("previews")).unwrap().count();
+    assert_eq!(previews, 16);
+}
+
+#[test]
+fn remesh_refuses_a_broken_volume() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = dir.path().join("volume.safetensors");
+    std::fs::write(&v, b"\x10\x00\x00\x00\x00\x00\x00\x00{}").unwrap();
+    let o = pvfusion().args(["remesh"]).arg(&v).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(
+        err.contains("volume.safetensors") && !err.contains("panicked"),
+        "{err}"
+    );
+    assert!(!dir.path().join("mesh.ply").exists());
+}

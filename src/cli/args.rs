@@ -40,7 +40,7 @@ pub struct GlobalArgs {
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the pipeline on a EuRoC-style dataset folder and its front-end export.
-    Reconstruct(ReconstructArgs),
+    Reconstruct(Box<ReconstructArgs>),
     /// Re-extract a mesh from a saved volume at another uncertainty bound.
     Remesh(RemeshArgs),
     /// Score a mesh or point cloud against a ground-truth cloud.
@@ -84,9 +84,77 @@ pub struct ReconstructArgs {
     /// Scale of the learned damping added to the depth diagonal (DROID: 0.2).
     #[arg(long, default_value_t = 0.2, value_name = "S")]
     pub eta_scale: f64,
-    /// Also write depths.safetensors: the final state and its covariance.
+    /// Also write depths.safetensors (the final state, its covariance and the
+    /// full-resolution depth and σ maps) and colour-mapped previews/.
     #[arg(long)]
     pub save_depths: bool,
+    /// Mesh options.
+    #[command(flatten)]
+    pub mesh: MeshArgs,
+    /// Per-pixel fusion weight: 1/σ_z (the paper), 1/σ_z², or 1 (the raw baseline).
+    #[arg(long, default_value = "inv-sigma", value_parser = ["inv-sigma", "inv-var", "uniform"])]
+    pub weighting: String,
+    /// Voxel size in export units, or `auto` (median depth / 200).
+    #[arg(long, default_value = "auto", value_name = "S|auto")]
+    pub voxel_size: String,
+    /// TSDF truncation in export units, or `auto` (4 voxels).
+    #[arg(long, default_value = "auto", value_name = "T|auto")]
+    pub truncation: String,
+    /// Depths below this are dropped (export units).
+    #[arg(long, default_value_t = 0.0, value_name = "Z")]
+    pub min_depth: f64,
+    /// Depths above this are dropped (export units), or `auto` (4 × the median depth).
+    #[arg(long, default_value = "auto", value_name = "Z|auto")]
+    pub max_depth: String,
+    /// Pre-fusion filter: none, or DROID-SLAM's multi-view consistency filter (a baseline).
+    #[arg(long, default_value = "none", value_parser = ["none", "droid"])]
+    pub filter: String,
+    /// DROID filter: agreement threshold on the depth difference (export units).
+    #[arg(long, default_value_t = 0.005, value_name = "D")]
+    pub filter_thresh: f64,
+    /// DROID filter: neighbours (of keyframes i−3..i+3) that must agree.
+    #[arg(long, default_value_t = 2, value_name = "N")]
+    pub filter_count: usize,
+    /// DROID filter: keep inverse depths above this factor × the keyframe's mean.
+    #[arg(long, default_value_t = 0.5, value_name = "F")]
+    pub filter_mean_factor: f64,
+    /// Cap on a voxel's accumulated weight (off by default).
+    #[arg(long, value_name = "W")]
+    pub weight_cap: Option<f64>,
+    /// Convex upsampling at the image border: renormalise over in-image neighbours, or
+    /// DROID's zero padding.
+    #[arg(long, default_value = "renormalize", value_parser = ["renormalize", "zero"])]
+    pub padding: String,
+    /// Variance of the upsampled inverse depth: Σ w²σ² (independent neighbours, the paper)
+    /// or Σ w σ² (NeRF-SLAM's code).
+    #[arg(long, default_value = "independent", value_parser = ["independent", "convex"])]
+    pub variance_propagation: String,
+    /// Do not colour the mesh from the cam0 images.
+    #[arg(long)]
+    pub no_color: bool,
+}
+
+/// Mesh output and bound options shared by `reconstruct` and `remesh`.
+#[derive(Debug, Args)]
+pub struct MeshArgs {
+    /// The paper's bound: every corner's 1/W must be at most B (`inf` meshes everything
+    /// observed). Not scale-free; see docs/fusion.md.
+    #[arg(long, value_name = "B", conflicts_with = "max_std")]
+    pub max_uncertainty: Option<String>,
+    /// Every corner's fused-SDF standard deviation √(Σwᵢ²σᵢ²)/Σwᵢ, in voxels, must be at
+    /// most K (`inf` meshes everything observed).
+    #[arg(long, value_name = "K", conflicts_with = "max_std_rel")]
+    pub max_std: Option<String>,
+    /// The default bound (K = 1): every corner's fused-SDF std must be at most K × the
+    /// volume's reference std (the median over voxels at the surface). Scale-free.
+    #[arg(long, value_name = "K", conflicts_with = "max_uncertainty")]
+    pub max_std_rel: Option<String>,
+    /// Mesh file format(s).
+    #[arg(long, default_value = "ply", value_parser = ["ply", "obj", "both"])]
+    pub format: String,
+    /// Write the PLY as ASCII instead of binary little-endian.
+    #[arg(long)]
+    pub ascii: bool,
 }
 
 /// `pvfusion remesh`.
@@ -94,12 +162,27 @@ pub struct ReconstructArgs {
 pub struct RemeshArgs {
     /// A volume written by `reconstruct` (volume.safetensors).
     pub volume: PathBuf,
-    /// The paper's bound: every corner's 1/W must be at most B (`inf` keeps everything).
-    #[arg(long, value_name = "B")]
-    pub max_uncertainty: Vec<String>,
-    /// Output mesh file.
-    #[arg(short = 'o', long, value_name = "FILE")]
+    /// The paper's bound(s): every corner's 1/W at most B; several as a comma list
+    /// (`inf,1,0.1`) write one mesh per bound.
+    #[arg(long, value_name = "B[,B...]", conflicts_with = "max_std")]
+    pub max_uncertainty: Option<String>,
+    /// Bound(s) on the fused SDF's std in voxels; several as a comma list.
+    #[arg(long, value_name = "K[,K...]", conflicts_with = "max_std_rel")]
+    pub max_std: Option<String>,
+    /// The default rule (K = 1): std at most K × the volume's reference std; several as a
+    /// comma list.
+    #[arg(long, value_name = "K[,K...]", conflicts_with = "max_uncertainty")]
+    pub max_std_rel: Option<String>,
+    /// Output mesh file (one bound), or output folder (several bounds; files are named
+    /// mesh_<kind>_<bound>.<ext>). Default: mesh.<ext> beside the volume.
+    #[arg(short = 'o', long, value_name = "FILE|DIR")]
     pub output: Option<PathBuf>,
+    /// Mesh file format (for several bounds or when -o has no extension).
+    #[arg(long, default_value = "ply", value_parser = ["ply", "obj"])]
+    pub format: String,
+    /// Write the PLY as ASCII instead of binary little-endian.
+    #[arg(long)]
+    pub ascii: bool,
 }
 
 /// `pvfusion evaluate`.

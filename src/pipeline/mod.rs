@@ -2,6 +2,7 @@
 //! validated parameters and an optional progress callback, so the library needs no terminal.
 
 pub mod check;
+pub mod fusion;
 pub mod memory;
 pub mod reconstruct;
 

@@ -23,8 +23,9 @@ use crate::ba::{self, BaParams, BaReport, BaState};
 use crate::covariance::Covariance;
 use crate::error::{Error, Result};
 use crate::io::frontend::{read_export, FrontendExport};
-use crate::io::safetensors::{ContainerError, Dtype, SafeTensorsWriter, TensorSpec};
+use crate::io::safetensors::{Dtype, SafeTensorsWriter, TensorSpec};
 use crate::io::{atomic, trajectory};
+use crate::pipeline::fusion::{self, FusionParams, FusionReport, MeshFormat};
 
 /// A progress callback: `(stage, done, total)`. Called from the calling thread only.
 pub type ProgressFn<'a> = &'a (dyn Fn(&str, u64, u64) + Sync);
@@ -34,8 +35,15 @@ pub type ProgressFn<'a> = &'a (dyn Fn(&str, u64, u64) + Sync);
 pub struct ReconstructParams {
     /// Bundle-adjustment constants and schedule.
     pub ba: BaParams,
-    /// Also write `depths.safetensors`.
+    /// Also write `depths.safetensors` (coarse state, covariance, full-resolution maps)
+    /// and the per-keyframe previews.
     pub save_depths: bool,
+    /// Upsampling, filtering, fusion and meshing.
+    pub fusion: FusionParams,
+    /// Mesh file format(s).
+    pub format: MeshFormat,
+    /// Write the PLY as ASCII instead of binary little-endian.
+    pub ascii: bool,
 }
 
 /// Time spent in one stage.
@@ -88,6 +96,8 @@ pub struct ReconstructReport {
     pub ba: BaReport,
     /// The covariance stage.
     pub covariance: CovarianceSummary,
+    /// The fusion and meshing stages.
+    pub fusion: FusionReport,
     /// Per-stage wall times.
     pub stages: Vec<StageTime>,
     /// Files written (names relative to the output folder).
@@ -122,7 +132,7 @@ pub fn reconstruct(
     progress("read", 0, 1);
     let export = read_export(frontend)?;
     // The dataset must at least be a readable EuRoC folder (images give colours later).
-    crate::io::euroc::EurocDataset::open(dataset)?;
+    let ds = crate::io::euroc::EurocDataset::open(dataset)?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     progress("read", 1, 1);
     stages.push(StageTime {
@@ -151,14 +161,50 @@ pub fn reconstruct(
         seconds: cov.seconds,
     });
 
-    let t = Instant::now();
-    let mut outputs = Vec::new();
     let isolated = export.isolated_keyframes();
+    let t = Instant::now();
+    let (volume, mesh, fusion_report) = fusion::fuse(
+        Some(&ds),
+        &export,
+        &state,
+        &cov,
+        &isolated,
+        &params.fusion,
+        progress,
+    )?;
+    stages.push(StageTime {
+        stage: "fusion+mesh".into(),
+        seconds: t.elapsed().as_secs_f64(),
+    });
+
+    let t = Instant::now();
+    let mut outputs = fusion::write_mesh(out, &mesh, params.format, params.ascii)?;
+    fusion::write_volume(&out.join("volume.safetensors"), &volume)?;
+    outputs.push("volume.safetensors".to_string());
     write_trajectory(&out.join("trajectory.txt"), &export, &state, &isolated)?;
     outputs.push("trajectory.txt".to_string());
     if params.save_depths {
-        write_depths(&out.join("depths.safetensors"), &export, &state, &cov)?;
+        let range = fusion_report.depth_range;
+        let full = |k: usize| -> Result<Option<crate::upsample::UpsampledDepth>> {
+            if isolated.contains(&k) {
+                return Ok(None);
+            }
+            Ok(
+                fusion::keyframe_maps(&export, &state, &cov, k, &params.fusion, range, None)?
+                    .map(|(u, _)| u),
+            )
+        };
+        write_depths(
+            &out.join("depths.safetensors"),
+            &export,
+            &state,
+            &cov,
+            &full,
+        )?;
         outputs.push("depths.safetensors".to_string());
+        if write_previews(&out.join("previews"), &export, &full)? > 0 {
+            outputs.push("previews/".to_string());
+        }
     }
     stages.push(StageTime {
         stage: "write".into(),
@@ -180,6 +226,7 @@ pub fn reconstruct(
         },
         params: params.clone(),
         ba: ba_report,
+        fusion: fusion_report,
         covariance: CovarianceSummary {
             method: cov.method.clone(),
             seconds: cov.seconds,
@@ -219,11 +266,14 @@ pub fn write_trajectory(
 /// | `disps_var` | [N, h, w] | marginal variance of each inverse depth; NaN where not optimised |
 /// | `pose_cov` | [N, 6, 6] | marginal pose covariance, tangent `[translation, rotation]`, left perturbation; zeros for fixed poses |
 /// | `timestamps` | [N] | I64, the export's keyframe timestamps |
+/// | `depth` | [N, H, W] | F32: full-resolution depth after upsampling and the depth range (0 = invalid) |
+/// | `depth_sigma` | [N, H, W] | F32: its standard deviation σ_z = σ_d / d² (+∞ = invalid) |
 pub fn write_depths(
     path: &Path,
     export: &FrontendExport,
     state: &BaState,
     cov: &Covariance,
+    full: &dyn Fn(usize) -> Result<Option<crate::upsample::UpsampledDepth>>,
 ) -> Result<()> {
     let (n, h, w) = (export.n, export.h, export.w);
     let mut meta = BTreeMap::new();
@@ -235,26 +285,40 @@ pub fn write_depths(
         TensorSpec::new("disps_var", Dtype::F64, &[n, h, w]),
         TensorSpec::new("pose_cov", Dtype::F64, &[n, 6, 6]),
         TensorSpec::new("timestamps", Dtype::I64, &[n]),
+        TensorSpec::new("depth", Dtype::F32, &[n, 8 * h, 8 * w]),
+        TensorSpec::new("depth_sigma", Dtype::F32, &[n, 8 * h, 8 * w]),
     ];
+    let npx = 64 * h * w;
     let poses: Vec<f64> = state.poses.iter().flat_map(|p| p.to_txyz_qxyzw()).collect();
     let pose_cov: Vec<f64> = cov
         .pose_cov
         .iter()
         .flat_map(|m| (0..6).flat_map(move |r| (0..6).map(move |c| m[(r, c)])))
         .collect();
-    SafeTensorsWriter::new(meta, specs).write(
-        path,
-        |i, sink| -> std::result::Result<(), ContainerError> {
-            match i {
-                0 => sink.write_f64s(&poses),
-                1 => sink.write_f64s(&state.disps),
-                2 => sink.write_f64s(&cov.disps_var),
-                3 => sink.write_f64s(&pose_cov),
-                _ => sink.write_i64s(&export.timestamps),
+    SafeTensorsWriter::new(meta, specs).write(path, |i, sink| -> Result<()> {
+        match i {
+            0 => sink.write_f64s(&poses)?,
+            1 => sink.write_f64s(&state.disps)?,
+            2 => sink.write_f64s(&cov.disps_var)?,
+            3 => sink.write_f64s(&pose_cov)?,
+            4 => sink.write_i64s(&export.timestamps)?,
+            _ => {
+                // Full-resolution maps, one keyframe at a time (recomputed, never all held).
+                for k in 0..n {
+                    match full(k)? {
+                        Some(u) => {
+                            sink.write_f32s(if i == 5 { &u.depth } else { &u.depth_sigma })?
+                        }
+                        None => {
+                            let fill = if i == 5 { 0.0 } else { f32::INFINITY };
+                            sink.write_f32s(&vec![fill; npx])?
+                        }
+                    }
+                }
             }
-        },
-    )?;
-    Ok(())
+        }
+        Ok(())
+    })
 }
 
 /// Percentiles `p` (0..100) of `v` by nearest rank; `v` is sorted in place.
@@ -291,6 +355,74 @@ fn sigma_stats(state: &BaState, cov: &Covariance) -> SigmaStats {
         sigma_d_percentiles: [a[0], a[1], a[2], a[3], a[4]],
         relative_percentiles: [b[0], b[1], b[2], b[3], b[4]],
     }
+}
+
+/// Writes colour-mapped previews of every reconstructed keyframe's depth and uncertainty
+/// (like the paper's Fig. 2): `previews/<timestamp>_depth.png` (near = warm, far = blue)
+/// and `previews/<timestamp>_sigma.png` (relative σ_z/z on a log scale, 0.1 % black …
+/// 100 % white; invalid pixels red). Returns the number of keyframes written.
+pub fn write_previews(
+    dir: &Path,
+    export: &FrontendExport,
+    full: &dyn Fn(usize) -> Result<Option<crate::upsample::UpsampledDepth>>,
+) -> Result<usize> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let mut written = 0;
+    for k in 0..export.n {
+        let Some(u) = full(k)? else { continue };
+        let mut sorted: Vec<f32> = u.depth.iter().copied().filter(|z| *z > 0.0).collect();
+        sorted.sort_by(|a, b| a.total_cmp(b));
+        let (lo, hi) = if sorted.is_empty() {
+            (1.0, 2.0)
+        } else {
+            (sorted[sorted.len() / 50], sorted[(sorted.len() * 49) / 50])
+        };
+        let span = (hi - lo).max(1e-12);
+        let mut depth_img = image::RgbImage::new(u.width as u32, u.height as u32);
+        let mut sigma_img = image::RgbImage::new(u.width as u32, u.height as u32);
+        for (idx, (z, s)) in u.depth.iter().zip(&u.depth_sigma).enumerate() {
+            let (x, y) = ((idx % u.width) as u32, (idx / u.width) as u32);
+            if *z > 0.0 {
+                let t = 1.0 - ((z - lo) / span).clamp(0.0, 1.0);
+                depth_img.put_pixel(x, y, image::Rgb(ramp(t)));
+                let rel = (s / z).max(1e-12);
+                let g = (255.0 * ((rel.log10() + 3.0) / 3.0).clamp(0.0, 1.0)) as u8;
+                sigma_img.put_pixel(x, y, image::Rgb([g, g, g]));
+            } else {
+                sigma_img.put_pixel(x, y, image::Rgb([200, 0, 0]));
+            }
+        }
+        let ts = export.timestamps[k];
+        for (name, img) in [("depth", depth_img), ("sigma", sigma_img)] {
+            let path = dir.join(format!("{ts}_{name}.png"));
+            let mut bytes = Vec::new();
+            image::DynamicImage::ImageRgb8(img)
+                .write_to(
+                    &mut std::io::Cursor::new(&mut bytes),
+                    image::ImageFormat::Png,
+                )
+                .map_err(|e| {
+                    Error::Invalid(format!("{}: cannot encode PNG: {e}", path.display()))
+                })?;
+            atomic::write_bytes_atomic(&path, &bytes)?;
+        }
+        written += 1;
+    }
+    Ok(written)
+}
+
+/// A blue → cyan → yellow → red colour ramp, `t ∈ [0, 1]`.
+fn ramp(t: f32) -> [u8; 3] {
+    let t = t.clamp(0.0, 1.0);
+    let (r, g, b) = if t < 0.33 {
+        (0.0, t / 0.33, 1.0)
+    } else if t < 0.66 {
+        let u = (t - 0.33) / 0.33;
+        (u, 1.0, 1.0 - u)
+    } else {
+        (1.0, 1.0 - (t - 0.66) / 0.34, 0.0)
+    };
+    [(255.0 * r) as u8, (255.0 * g) as u8, (255.0 * b) as u8]
 }
 
 #[cfg(test)]

@@ -3,6 +3,7 @@
 
 mod check;
 mod reconstruct;
+mod remesh;
 mod synth;
 
 use std::process::ExitCode;
@@ -17,7 +18,7 @@ pub fn run(cli: &Cli) -> Result<ExitCode> {
     let quiet = cli.global.quiet;
     match &cli.command {
         Command::Reconstruct(a) => reconstruct::run(a, quiet, cli.global.verbose),
-        Command::Remesh(_) => not_implemented("remesh"),
+        Command::Remesh(a) => remesh::run(a, quiet),
         Command::Evaluate(_) => not_implemented("evaluate"),
         Command::Synth(a) => synth::run(a, quiet),
         Command::Check(a) => check::run(a, quiet),

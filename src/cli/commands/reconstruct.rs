@@ -4,10 +4,14 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Result};
 use pvfusion::ba::{BaParams, SolverChoice};
+use pvfusion::filter::DroidFilterOptions;
 use pvfusion::pipeline::check::default_frontend;
+use pvfusion::pipeline::fusion::{BoundRule, DepthFilter, FusionParams, MeshFormat};
 use pvfusion::pipeline::reconstruct::{reconstruct, ReconstructParams};
+use pvfusion::tsdf::Weighting;
+use pvfusion::upsample::{Padding, UpsampleOptions, VariancePropagation};
 
-use crate::cli::args::ReconstructArgs;
+use crate::cli::args::{MeshArgs, ReconstructArgs};
 use crate::cli::progress::StageBars;
 
 /// Validates the arguments into library parameters.
@@ -45,9 +49,94 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
         eta_scale: a.eta_scale,
         ..BaParams::default()
     };
+    let upsample = UpsampleOptions {
+        padding: if a.padding == "zero" {
+            Padding::Zero
+        } else {
+            Padding::Renormalize
+        },
+        variance: if a.variance_propagation == "convex" {
+            VariancePropagation::Convex
+        } else {
+            VariancePropagation::Independent
+        },
+    };
+    let filter = if a.filter == "droid" {
+        if !(a.filter_thresh > 0.0 && a.filter_thresh.is_finite()) {
+            bail!("--filter-thresh must be positive");
+        }
+        DepthFilter::Droid(DroidFilterOptions {
+            thresh: a.filter_thresh,
+            min_count: a.filter_count,
+            mean_factor: a.filter_mean_factor,
+            ..DroidFilterOptions::default()
+        })
+    } else {
+        DepthFilter::None
+    };
+    if let Some(c) = a.weight_cap {
+        if !(c > 0.0 && c.is_finite()) {
+            bail!("--weight-cap must be positive, got {c}");
+        }
+    }
+    let fusion = FusionParams {
+        upsample,
+        upsample_desc: format!("{}, {}", a.padding, a.variance_propagation),
+        weighting: Weighting::from_name(&a.weighting).unwrap_or(Weighting::InvSigma),
+        voxel_size: auto_or_positive("--voxel-size", &a.voxel_size)?,
+        truncation: auto_or_positive("--truncation", &a.truncation)?,
+        min_depth: a.min_depth,
+        max_depth: auto_or_positive("--max-depth", &a.max_depth)?,
+        filter,
+        weight_cap: a.weight_cap,
+        bound: mesh_bound(&a.mesh)?,
+        colors: !a.no_color,
+    };
+    let format = match a.mesh.format.as_str() {
+        "obj" => MeshFormat::Obj,
+        "both" => MeshFormat::Both,
+        _ => MeshFormat::Ply,
+    };
     Ok(ReconstructParams {
         ba,
         save_depths: a.save_depths,
+        fusion,
+        format,
+        ascii: a.mesh.ascii,
+    })
+}
+
+/// `auto` → None, otherwise a positive finite number.
+fn auto_or_positive(name: &str, s: &str) -> Result<Option<f64>> {
+    if s == "auto" {
+        return Ok(None);
+    }
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok(Some(v)),
+        _ => bail!("{name} `{s}`: expected `auto` or a positive number"),
+    }
+}
+
+/// Parses one bound value: a non-negative number or `inf`.
+pub fn parse_bound_value(name: &str, s: &str) -> Result<f64> {
+    let t = s.trim();
+    if t.eq_ignore_ascii_case("inf") {
+        return Ok(f64::INFINITY);
+    }
+    match t.parse::<f64>() {
+        Ok(v) if v >= 0.0 && !v.is_nan() => Ok(v),
+        _ => bail!("{name} `{s}`: expected a non-negative number or `inf`"),
+    }
+}
+
+/// The bound rule from `--max-uncertainty` / `--max-std` / `--max-std-rel` (default:
+/// `--max-std-rel 1`).
+pub fn mesh_bound(m: &MeshArgs) -> Result<BoundRule> {
+    Ok(match (&m.max_uncertainty, &m.max_std, &m.max_std_rel) {
+        (Some(b), _, _) => BoundRule::MaxUncertainty(parse_bound_value("--max-uncertainty", b)?),
+        (None, Some(k), _) => BoundRule::MaxStd(parse_bound_value("--max-std", k)?),
+        (None, None, Some(k)) => BoundRule::MaxStdRel(parse_bound_value("--max-std-rel", k)?),
+        (None, None, None) => BoundRule::default(),
     })
 }
 
@@ -92,6 +181,25 @@ pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
             100.0 * s.relative_percentiles[2],
             s.pixels
         );
+        let f = &r.fusion;
+        println!(
+            "fusion: {} keyframes, voxel {:.4}, truncation {:.4}, {} blocks, {:.1} ms per keyframe; mesh at {} ({}): {} vertices, {} triangles",
+            f.keyframes,
+            f.voxel_size,
+            f.truncation,
+            f.blocks,
+            1e3 * f.seconds_per_keyframe,
+            f.bound_rule,
+            f.bound,
+            f.vertices,
+            f.triangles
+        );
+        if verbose > 0 {
+            println!(
+                "  fused std (voxels) p5/p25/p50/p75/p95: {:?}; 1/W: {:?}",
+                f.std_voxels_percentiles, f.inv_weight_percentiles
+            );
+        }
         for w in &ba.warnings {
             println!("warning: {w}");
         }

@@ -1,0 +1,477 @@
+//! The fusion stage of `reconstruct`: per keyframe, upsample the BA's inverse depth and its
+//! variance ×8, convert to depth and σ_z, filter, and integrate into the TSDF; then mesh at
+//! the bound. Keyframes are processed one at a time, so full-resolution maps are never all
+//! in memory at once.
+//!
+//! Per pixel (see docs/fusion.md): `z = 1/d`, `σ_z = σ_d / d²`, weight `w = 1/σ_z`
+//! (`inv-sigma`, the paper), `1/σ_z²` (`inv-var`) or 1 (`uniform`, the raw baseline).
+
+use std::path::Path;
+
+use serde::Serialize;
+
+use crate::ba::BaState;
+use crate::covariance::Covariance;
+use crate::error::{Error, Result};
+use crate::filter::{self, DroidFilterOptions};
+use crate::geom::camera::{Intrinsics, UndistortMap};
+use crate::io::euroc::EurocDataset;
+use crate::io::frontend::FrontendExport;
+use crate::mesh::marching_cubes::{extract_mesh, MeshBound};
+use crate::mesh::TriMesh;
+use crate::tsdf::{auto_params, DepthFrame, Volume, VolumeParams, Weighting};
+use crate::upsample::{upsample, UpsampleOptions, UpsampledDepth};
+
+/// The default bound: every corner of a meshed cube has a fused-SDF standard deviation
+/// `√(Σwᵢ²σᵢ²)/Σwᵢ` at most `DEFAULT_MAX_STD_REL` × the volume's reference std (the median
+/// over observed voxels within one voxel of the surface). See docs/fusion.md.
+pub const DEFAULT_MAX_STD_REL: f64 = 1.0;
+
+/// Which voxels may be meshed: the rule as the user gives it. [`resolve_bound`] turns it
+/// into the [`MeshBound`] of a given volume.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum BoundRule {
+    /// The paper's bound: every corner's `1/W ≤ B` (export units; not scale-free).
+    MaxUncertainty(f64),
+    /// Every corner's fused std `≤ K` voxels (scale-free in the scene's scale, but the
+    /// absolute σ of a DROID export carries its 0.001 information convention).
+    MaxStd(f64),
+    /// Every corner's fused std `≤ K ×` the volume's reference std: scale-free in the scene
+    /// scale and in the calibration of σ (the default, K = 1).
+    MaxStdRel(f64),
+}
+
+impl Default for BoundRule {
+    fn default() -> Self {
+        BoundRule::MaxStdRel(DEFAULT_MAX_STD_REL)
+    }
+}
+
+/// Human-readable form: `max-std-rel 1`, `max-std 2`, `max-uncertainty inf`.
+pub fn rule_desc(b: &BoundRule) -> String {
+    match b {
+        BoundRule::MaxStdRel(k) => format!("max-std-rel {k}"),
+        BoundRule::MaxStd(k) => format!("max-std {k}"),
+        BoundRule::MaxUncertainty(u) => format!("max-uncertainty {u}"),
+    }
+}
+
+/// The reference std of a volume, in voxels: the median fused std over observed voxels
+/// whose fused SDF lies within one voxel of zero (the voxels that carry the surface).
+/// `+∞` when there are none. Derived from the volume alone, so `remesh` reproduces it.
+pub fn reference_std_voxels(volume: &Volume) -> f64 {
+    let s = volume.params().voxel_size;
+    let mut v: Vec<f64> = Vec::new();
+    for b in volume.blocks() {
+        for i in 0..b.weight.len() {
+            if b.weight[i] > 0.0 && (b.sdf[i] as f64).abs() <= s {
+                v.push(crate::tsdf::std_voxels(b.q[i], b.weight[i], s));
+            }
+        }
+    }
+    if v.is_empty() {
+        return f64::INFINITY;
+    }
+    let mid = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    *m
+}
+
+/// The [`MeshBound`] that `rule` means for `volume`.
+pub fn resolve_bound(volume: &Volume, rule: BoundRule) -> MeshBound {
+    match rule {
+        BoundRule::MaxUncertainty(b) => MeshBound::MaxUncertainty(b),
+        BoundRule::MaxStd(k) => MeshBound::MaxStd(k),
+        BoundRule::MaxStdRel(k) => {
+            if k.is_infinite() {
+                MeshBound::MaxStd(f64::INFINITY)
+            } else {
+                MeshBound::MaxStd(k * reference_std_voxels(volume))
+            }
+        }
+    }
+}
+
+/// Pre-fusion depth filter.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum DepthFilter {
+    /// Depth range only.
+    None,
+    /// DROID-SLAM's multi-view consistency filter (a baseline of the paper).
+    Droid(DroidFilterOptions),
+}
+
+fn ser_filter<S: serde::Serializer>(f: &DepthFilter, s: S) -> std::result::Result<S::Ok, S::Error> {
+    match f {
+        DepthFilter::None => s.serialize_str("none"),
+        DepthFilter::Droid(o) => s.serialize_str(&format!(
+            "droid (thresh {}, min count {}, mean factor {}, radius {})",
+            o.thresh, o.min_count, o.mean_factor, o.radius
+        )),
+    }
+}
+
+/// Parameters of the fusion stage. Lengths are in export units.
+#[derive(Clone, Debug, Serialize)]
+pub struct FusionParams {
+    /// Upsampling padding and variance propagation.
+    #[serde(skip)]
+    pub upsample: UpsampleOptions,
+    /// `"renormalize"`/`"zero"` and `"independent"`/`"convex"`, for the report.
+    pub upsample_desc: String,
+    /// Per-pixel weight.
+    #[serde(serialize_with = "ser_weighting")]
+    pub weighting: Weighting,
+    /// Voxel size; `None` = auto (median depth / 200).
+    pub voxel_size: Option<f64>,
+    /// Truncation τ; `None` = auto (4 voxels).
+    pub truncation: Option<f64>,
+    /// Depths below are dropped.
+    pub min_depth: f64,
+    /// Depths above are dropped; `None` = auto (4 × the median depth).
+    pub max_depth: Option<f64>,
+    /// Pre-fusion filter.
+    #[serde(serialize_with = "ser_filter")]
+    pub filter: DepthFilter,
+    /// Optional cap on the accumulated weight.
+    pub weight_cap: Option<f64>,
+    /// The meshing bound.
+    #[serde(serialize_with = "ser_bound")]
+    pub bound: BoundRule,
+    /// Colour the mesh from the cam0 images.
+    pub colors: bool,
+}
+
+fn ser_weighting<S: serde::Serializer>(
+    w: &Weighting,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(w.name())
+}
+
+fn ser_bound<S: serde::Serializer>(b: &BoundRule, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(&rule_desc(b))
+}
+
+/// `max-std 1` / `max-uncertainty 0.1` / `max-uncertainty inf`.
+pub fn bound_desc(b: &MeshBound) -> String {
+    match b {
+        MeshBound::MaxStd(k) => format!("max-std {k}"),
+        MeshBound::MaxUncertainty(u) => format!("max-uncertainty {u}"),
+    }
+}
+
+impl Default for FusionParams {
+    fn default() -> Self {
+        FusionParams {
+            upsample: UpsampleOptions::default(),
+            upsample_desc: "renormalize, independent".into(),
+            weighting: Weighting::InvSigma,
+            voxel_size: None,
+            truncation: None,
+            min_depth: 0.0,
+            max_depth: None,
+            filter: DepthFilter::None,
+            weight_cap: None,
+            bound: BoundRule::default(),
+            colors: true,
+        }
+    }
+}
+
+/// What the fusion stage did, for `report.json`.
+#[derive(Clone, Debug, Serialize)]
+pub struct FusionReport {
+    /// Voxel size used.
+    pub voxel_size: f64,
+    /// Truncation used.
+    pub truncation: f64,
+    /// Depth range used.
+    pub depth_range: [f64; 2],
+    /// Keyframes integrated.
+    pub keyframes: usize,
+    /// Keyframes skipped (isolated, no optimised depth, nothing valid after filtering).
+    pub skipped_keyframes: Vec<usize>,
+    /// Keyframes coloured from a cam0 image.
+    pub colored_keyframes: usize,
+    /// Valid pixels integrated over all keyframes.
+    pub pixels: u64,
+    /// Pixels removed by the filters.
+    pub filtered_pixels: u64,
+    /// Allocated blocks.
+    pub blocks: usize,
+    /// Observed voxels.
+    pub observed_voxels: usize,
+    /// Percentiles (5, 25, 50, 75, 95) of `1/W` over observed voxels.
+    pub inv_weight_percentiles: Vec<f64>,
+    /// Percentiles (5, 25, 50, 75, 95) of the fused SDF std in voxel units.
+    pub std_voxels_percentiles: Vec<f64>,
+    /// Integration wall time per keyframe, seconds (mean).
+    pub seconds_per_keyframe: f64,
+    /// The bound rule asked for.
+    pub bound_rule: String,
+    /// The bound it resolved to on this volume.
+    pub bound: String,
+    /// The volume's reference std (voxels), see [`reference_std_voxels`].
+    pub reference_std_voxels: f64,
+    /// Mesh vertices.
+    pub vertices: usize,
+    /// Mesh triangles.
+    pub triangles: usize,
+}
+
+/// Full-resolution maps of keyframe `k`: upsampled, converted and filtered. `None` when the
+/// keyframe is not reconstructed (isolated or without optimised depth).
+pub fn keyframe_maps(
+    export: &FrontendExport,
+    state: &BaState,
+    cov: &Covariance,
+    k: usize,
+    params: &FusionParams,
+    depth_range: [f64; 2],
+    droid_keep: Option<&[bool]>,
+) -> Result<Option<(UpsampledDepth, u64)>> {
+    let hw = export.pixels();
+    let d = &state.disps[k * hw..(k + 1) * hw];
+    let var = &cov.disps_var[k * hw..(k + 1) * hw];
+    if var.iter().all(|v| !v.is_finite()) {
+        return Ok(None);
+    }
+    let mask = export.upmask_frame(k)?;
+    let mut up = upsample(
+        d,
+        var,
+        export.h,
+        export.w,
+        mask.as_deref(),
+        &params.upsample,
+    )?;
+    let mut keep = filter::range_mask(&up.depth, depth_range[0], depth_range[1]);
+    for (kp, s) in keep.iter_mut().zip(&up.depth_sigma) {
+        *kp &= s.is_finite() && *s > 0.0;
+    }
+    if let Some(coarse) = droid_keep {
+        let full = filter::coarse_mask_to_full(coarse, export.h, export.w)?;
+        for (a, b) in keep.iter_mut().zip(full) {
+            *a &= b;
+        }
+    }
+    let dropped = keep.iter().filter(|k| !**k).count() as u64;
+    filter::apply_mask(&mut up.depth, &mut up.depth_sigma, &keep)?;
+    Ok(Some((up, dropped)))
+}
+
+/// Chooses the voxel size, truncation and depth range from the BA's coarse depths.
+pub fn resolve_geometry(
+    state: &BaState,
+    cov: &Covariance,
+    params: &FusionParams,
+) -> Result<(f64, f64, [f64; 2])> {
+    let depths: Vec<f32> = state
+        .disps
+        .iter()
+        .zip(&cov.disps_var)
+        .filter(|(d, v)| v.is_finite() && **d > 0.0)
+        .map(|(d, _)| (1.0 / d) as f32)
+        .collect();
+    let (auto_voxel, _) = auto_params(&depths)?;
+    let voxel = params.voxel_size.unwrap_or(auto_voxel);
+    let trunc = params.truncation.unwrap_or(4.0 * voxel);
+    let median = auto_voxel * 200.0;
+    let max_depth = params.max_depth.unwrap_or(4.0 * median);
+    Ok((voxel, trunc, [params.min_depth, max_depth]))
+}
+
+/// Integrates every reconstructed keyframe into a new volume and meshes it at the bound.
+#[allow(clippy::too_many_arguments)]
+pub fn fuse(
+    dataset: Option<&EurocDataset>,
+    export: &FrontendExport,
+    state: &BaState,
+    cov: &Covariance,
+    skip: &[usize],
+    params: &FusionParams,
+    progress: &(dyn Fn(&str, u64, u64) + Sync),
+) -> Result<(Volume, TriMesh, FusionReport)> {
+    let (voxel, trunc, range) = resolve_geometry(state, cov, params)?;
+    let mut vp = VolumeParams::new(voxel, trunc);
+    vp.max_depth = range[1];
+    vp.weighting = params.weighting;
+    vp.weight_cap = params.weight_cap;
+    let mut volume = Volume::new(vp)?;
+    let k_full = Intrinsics::from_array(export.intrinsics).scaled(8.0);
+    let remap = match (params.colors, dataset) {
+        (true, Some(ds)) => UndistortMap::try_new(&ds.cam0().camera, export.image_size, k_full),
+        _ => None,
+    };
+    let stamps: Vec<u64> = dataset
+        .map(|ds| ds.images().iter().map(|(t, _)| *t).collect())
+        .unwrap_or_default();
+
+    let mut report = FusionReport {
+        voxel_size: voxel,
+        truncation: trunc,
+        depth_range: range,
+        keyframes: 0,
+        skipped_keyframes: Vec::new(),
+        colored_keyframes: 0,
+        pixels: 0,
+        filtered_pixels: 0,
+        blocks: 0,
+        observed_voxels: 0,
+        inv_weight_percentiles: Vec::new(),
+        std_voxels_percentiles: Vec::new(),
+        seconds_per_keyframe: 0.0,
+        bound_rule: rule_desc(&params.bound),
+        bound: String::new(),
+        reference_std_voxels: f64::NAN,
+        vertices: 0,
+        triangles: 0,
+    };
+    let t0 = std::time::Instant::now();
+    progress("fusion", 0, export.n as u64);
+    for k in 0..export.n {
+        progress("fusion", k as u64, export.n as u64);
+        if skip.contains(&k) {
+            report.skipped_keyframes.push(k);
+            continue;
+        }
+        let droid_keep = match &params.filter {
+            DepthFilter::Droid(o) => Some(filter::droid_filter(
+                &state.disps,
+                &state.poses,
+                export.intrinsics,
+                export.h,
+                export.w,
+                k,
+                o,
+            )?),
+            DepthFilter::None => None,
+        };
+        let Some((up, dropped)) =
+            keyframe_maps(export, state, cov, k, params, range, droid_keep.as_deref())?
+        else {
+            report.skipped_keyframes.push(k);
+            continue;
+        };
+        let valid = up.depth.iter().filter(|z| **z > 0.0).count() as u64;
+        report.filtered_pixels += dropped;
+        if valid == 0 {
+            report.skipped_keyframes.push(k);
+            continue;
+        }
+        let color = match (&remap, dataset) {
+            (Some(map), Some(ds)) => keyframe_color(ds, &stamps, export.timestamps[k], map),
+            _ => None,
+        };
+        if color.is_some() {
+            report.colored_keyframes += 1;
+        }
+        volume.integrate(&DepthFrame {
+            width: up.width,
+            height: up.height,
+            depth: &up.depth,
+            depth_sigma: &up.depth_sigma,
+            color: color.as_ref(),
+            intrinsics: k_full.to_array(),
+            cam_from_world: state.poses[k],
+        })?;
+        report.keyframes += 1;
+        report.pixels += valid;
+    }
+    progress("fusion", export.n as u64, export.n as u64);
+    report.seconds_per_keyframe = t0.elapsed().as_secs_f64() / report.keyframes.max(1) as f64;
+    let stats = volume.stats(&[5.0, 25.0, 50.0, 75.0, 95.0]);
+    report.blocks = stats.blocks;
+    report.observed_voxels = stats.observed_voxels;
+    report.inv_weight_percentiles = stats.inv_weight;
+    report.std_voxels_percentiles = stats.std_voxels;
+
+    progress("mesh", 0, 1);
+    let bound = resolve_bound(&volume, params.bound);
+    report.bound = bound_desc(&bound);
+    report.reference_std_voxels = reference_std_voxels(&volume);
+    let mesh = extract_mesh(&volume, bound);
+    progress("mesh", 1, 1);
+    report.vertices = mesh.positions.len();
+    report.triangles = mesh.faces.len();
+    Ok((volume, mesh, report))
+}
+
+/// The keyframe's colour image as the front end saw it: the cam0 image with the keyframe's
+/// stamp (within 1 ms), remapped (undistorted and resized), grey to RGB. `None` when the
+/// image is missing or unreadable (the keyframe is then fused without colour).
+fn keyframe_color(
+    ds: &EurocDataset,
+    stamps: &[u64],
+    t: i64,
+    map: &UndistortMap,
+) -> Option<image::RgbImage> {
+    let t = u64::try_from(t).ok()?;
+    let i = stamps.partition_point(|&s| s < t);
+    let best = [i.checked_sub(1), Some(i)]
+        .into_iter()
+        .flatten()
+        .filter(|&j| j < stamps.len())
+        .min_by_key(|&j| stamps[j].abs_diff(t))?;
+    if stamps[best].abs_diff(t) > crate::pipeline::check::IMAGE_MATCH_TOLERANCE_NS {
+        return None;
+    }
+    let gray = crate::io::euroc::load_gray(&ds.images()[best].1).ok()?;
+    let out = map.remap_gray(&gray);
+    Some(image::DynamicImage::ImageLuma8(out).to_rgb8())
+}
+
+/// Writes the mesh in the requested formats (atomically); returns the file names.
+pub fn write_mesh(
+    out: &Path,
+    mesh: &TriMesh,
+    format: MeshFormat,
+    ascii: bool,
+) -> Result<Vec<String>> {
+    let mut names = Vec::new();
+    if matches!(format, MeshFormat::Ply | MeshFormat::Both) {
+        let f = if ascii {
+            crate::io::ply::PlyFormat::Ascii
+        } else {
+            crate::io::ply::PlyFormat::BinaryLittleEndian
+        };
+        crate::io::ply::write_ply_file(&out.join("mesh.ply"), mesh, f)?;
+        names.push("mesh.ply".to_string());
+    }
+    if matches!(format, MeshFormat::Obj | MeshFormat::Both) {
+        crate::io::obj::write_obj_file(&out.join("mesh.obj"), mesh)?;
+        names.push("mesh.obj".to_string());
+    }
+    Ok(names)
+}
+
+/// Mesh output formats.
+#[derive(Clone, Copy, Debug, Serialize, PartialEq, Eq, Default)]
+pub enum MeshFormat {
+    /// `mesh.ply` (binary little-endian unless ascii is asked for).
+    #[default]
+    Ply,
+    /// `mesh.obj`.
+    Obj,
+    /// Both.
+    Both,
+}
+
+/// Writes a volume, mapping its error to the crate error with the path.
+pub fn write_volume(path: &Path, volume: &Volume) -> Result<()> {
+    volume
+        .write_safetensors(path)
+        .map_err(|source| Error::Volume {
+            path: path.to_path_buf(),
+            source,
+        })
+}
+
+/// Reads a volume written by `reconstruct`.
+pub fn read_volume(path: &Path) -> Result<Volume> {
+    Volume::read_safetensors(path).map_err(|source| Error::Volume {
+        path: path.to_path_buf(),
+        source,
+    })
+}
