@@ -695,6 +695,19 @@ fn sweep_remeshes_evaluates_and_plots() {
         "{n}"
     );
     assert_eq!(r["bound_kind"], "std");
+    // Relative: the reference std is the median over the surface voxels, 2 voxels (half
+    // are at 0.1, half at 2; the upper median); 0.5 × 2 = 1 voxel keeps the same half.
+    let (_, r) = run("std-rel", "0.5,inf");
+    assert_eq!(r["bound_kind"], "std-rel");
+    let n = f(&r["rows"][0]["report"], &["est_points"]);
+    assert!(
+        (n / f(full, &["est_points"]) - 0.75 / 1.55).abs() < 0.03,
+        "{n}"
+    );
+    assert_eq!(
+        r["rows"][1]["report"]["est_points"], full["est_points"],
+        "inf keeps everything"
+    );
 
     // Bad bounds and a bad volume: one line, exit 2.
     let o = pvfusion()

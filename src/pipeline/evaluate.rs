@@ -26,6 +26,7 @@ use crate::io::ply::{PlyError, PlyFormat};
 use crate::io::trajectory::TrajectoryError;
 use crate::mesh::marching_cubes::{extract_mesh, MeshBound};
 use crate::mesh::TriMesh;
+use crate::pipeline::fusion::{resolve_bound, BoundRule};
 use crate::tsdf::io::VolumeIoError;
 use crate::tsdf::Volume;
 
@@ -731,21 +732,30 @@ pub const SWEEP_SCHEMA: &str = "pvfusion-sweep/1";
 
 /// The quantity a sweep bounds.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "lowercase")]
+#[serde(rename_all = "kebab-case")]
 pub enum BoundKind {
     /// The paper's `1/W` ([`MeshBound::MaxUncertainty`]).
     Uncertainty,
-    /// The fused SDF's standard deviation in voxels ([`MeshBound::MaxStd`], scale-free).
+    /// The fused SDF's standard deviation in voxels ([`MeshBound::MaxStd`]).
     Std,
+    /// The fused SDF's standard deviation relative to the volume's reference std
+    /// (`reconstruct`'s default, scale-free rule, [`BoundRule::MaxStdRel`]).
+    StdRel,
 }
 
 impl BoundKind {
-    /// The mesh bound at `b`.
-    pub fn mesh_bound(self, b: f64) -> MeshBound {
+    /// The rule at `b`.
+    pub fn rule(self, b: f64) -> BoundRule {
         match self {
-            BoundKind::Uncertainty => MeshBound::MaxUncertainty(b),
-            BoundKind::Std => MeshBound::MaxStd(b),
+            BoundKind::Uncertainty => BoundRule::MaxUncertainty(b),
+            BoundKind::Std => BoundRule::MaxStd(b),
+            BoundKind::StdRel => BoundRule::MaxStdRel(b),
         }
+    }
+
+    /// The mesh bound at `b` for `volume` (see [`resolve_bound`]).
+    pub fn mesh_bound(self, volume: &Volume, b: f64) -> MeshBound {
+        resolve_bound(volume, self.rule(b))
     }
 }
 
@@ -872,7 +882,7 @@ impl SweepResult {
 }
 
 /// Runs a sweep: aligns once, reads the ground truth, the marker meshes and the volume, then
-/// for each bound extracts the mesh (`extract_mesh(volume, kind.mesh_bound(b))`) and
+/// for each bound extracts the mesh (`extract_mesh(volume, kind.mesh_bound(volume, b))`) and
 /// evaluates it; then the marker meshes. `progress("sweep", done, total)` is called after each evaluation.
 pub fn run_sweep(
     p: &SweepParams,
@@ -893,7 +903,7 @@ pub fn run_sweep(
     progress("sweep", 0, total);
     let mut rows = Vec::with_capacity(p.bounds.len());
     for (i, &b) in p.bounds.iter().enumerate() {
-        let mesh = extract_mesh(&volume, p.kind.mesh_bound(b));
+        let mesh = extract_mesh(&volume, p.kind.mesh_bound(&volume, b));
         let report = if mesh.faces.is_empty() {
             None
         } else {
@@ -960,6 +970,7 @@ pub fn sweep_text(r: &SweepResult) -> String {
     let kind = match r.bound_kind {
         BoundKind::Uncertainty => "1/W",
         BoundKind::Std => "SDF std (voxels)",
+        BoundKind::StdRel => "SDF std / reference std",
     };
     let _ = writeln!(s, "volume: {} (bound on {kind})", r.volume.display());
     let _ = writeln!(

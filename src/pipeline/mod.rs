@@ -3,6 +3,7 @@
 
 pub mod check;
 pub mod evaluate;
+pub mod fusion;
 pub mod memory;
 pub mod reconstruct;
 

@@ -144,6 +144,7 @@ fn run_sweep_cmd(
         kind: match s.bound_kind {
             BoundKindArg::Uncertainty => BoundKind::Uncertainty,
             BoundKindArg::Std => BoundKind::Std,
+            BoundKindArg::StdRel => BoundKind::StdRel,
         },
         baseline: s.baseline.clone(),
         droid_filter: s.droid_filter.clone(),

@@ -4,6 +4,7 @@
 mod check;
 mod evaluate;
 mod reconstruct;
+mod remesh;
 mod synth;
 
 use std::process::ExitCode;
@@ -11,22 +12,15 @@ use std::process::ExitCode;
 use anyhow::Result;
 
 use super::args::{Cli, Command};
-use super::EXIT_FAILURE;
 
 /// Runs the chosen subcommand.
 pub fn run(cli: &Cli) -> Result<ExitCode> {
     let quiet = cli.global.quiet;
     match &cli.command {
         Command::Reconstruct(a) => reconstruct::run(a, quiet, cli.global.verbose),
-        Command::Remesh(_) => not_implemented("remesh"),
+        Command::Remesh(a) => remesh::run(a, quiet),
         Command::Evaluate(a) => evaluate::run(a, quiet),
         Command::Synth(a) => synth::run(a, quiet),
         Command::Check(a) => check::run(a, quiet),
     }
-}
-
-/// Subcommands whose issue has not landed yet say so and exit 2.
-fn not_implemented(name: &str) -> Result<ExitCode> {
-    eprintln!("error: `pvfusion {name}` is not implemented yet");
-    Ok(ExitCode::from(EXIT_FAILURE))
 }
