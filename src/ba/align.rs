@@ -9,7 +9,7 @@
 //! S = diag(1, 1, sign(det U · det V)), R = U S Vᵀ, s = tr(D S) / σ_x², t = μ_y − s R μ_x.
 //! ```
 
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::Vector3;
 
 use crate::geom::{Se3, Sim3};
 
@@ -19,44 +19,15 @@ pub fn camera_center(cam_from_world: &Se3) -> Vector3<f64> {
 }
 
 /// The Sim(3) `target_from_source` that best maps `source` onto `target` (least squares);
-/// `None` for fewer than 3 points or a degenerate (collinear-to-a-point) source.
+/// `None` for fewer than 3 points or a degenerate source. The estimator itself is the
+/// evaluation's ([`crate::eval::umeyama::umeyama`]); this is its `Vector3` front end.
 pub fn umeyama_sim3(source: &[Vector3<f64>], target: &[Vector3<f64>]) -> Option<Sim3> {
-    let n = source.len();
-    if n < 3 || target.len() != n {
+    if source.len() != target.len() {
         return None;
     }
-    let nf = n as f64;
-    let mx = source.iter().sum::<Vector3<f64>>() / nf;
-    let my = target.iter().sum::<Vector3<f64>>() / nf;
-    let mut sxy = Matrix3::<f64>::zeros();
-    let mut var_x = 0.0;
-    for (x, y) in source.iter().zip(target) {
-        let dx = x - mx;
-        let dy = y - my;
-        sxy += dy * dx.transpose();
-        var_x += dx.norm_squared();
-    }
-    sxy /= nf;
-    var_x /= nf;
-    if var_x <= 1e-300 || !var_x.is_finite() {
-        return None;
-    }
-    let svd = sxy.svd(true, true);
-    let u = svd.u?;
-    let v_t = svd.v_t?;
-    let mut s_diag = Vector3::new(1.0, 1.0, 1.0);
-    if u.determinant() * v_t.determinant() < 0.0 {
-        s_diag[2] = -1.0;
-    }
-    let r = u * Matrix3::from_diagonal(&s_diag) * v_t;
-    let scale = svd.singular_values.dot(&s_diag) / var_x;
-    let rot = UnitQuaternion::from_matrix(&r);
-    let t = my - scale * (rot * mx);
-    Some(Sim3 {
-        scale,
-        rotation: rot,
-        translation: t,
-    })
+    let src: Vec<[f64; 3]> = source.iter().map(|v| [v.x, v.y, v.z]).collect();
+    let dst: Vec<[f64; 3]> = target.iter().map(|v| [v.x, v.y, v.z]).collect();
+    crate::eval::umeyama::umeyama(&src, &dst, crate::eval::umeyama::AlignKind::Sim3).ok()
 }
 
 /// Root-mean-square distance between `target` and `sim · source`.
@@ -87,6 +58,7 @@ pub fn ate_sim3(est: &[Se3], truth: &[Se3]) -> f64 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::UnitQuaternion;
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
