@@ -306,6 +306,9 @@ pub struct Volume {
     map: FxHashMap<[i32; 3], u32>,
     blocks: Vec<Block>,
     has_color: bool,
+    /// Per-pixel measurement buffer of the last frame, reused so that every frame does not
+    /// fault in fresh pages (contents are meaningless between calls).
+    scratch: Vec<[f32; 3]>,
 }
 
 impl Volume {
@@ -317,6 +320,7 @@ impl Volume {
             map: FxHashMap::default(),
             blocks: Vec::new(),
             has_color: false,
+            scratch: Vec::new(),
         })
     }
 
@@ -417,24 +421,30 @@ impl Volume {
         let p = self.params;
         let max_depth = p.max_depth;
         let weighting = p.weighting;
-        // Per-pixel measurement [z, w, w² σ²]; z = 0 marks an invalid pixel.
-        let meas: Vec<[f32; 3]> = frame
-            .depth
-            .par_iter()
-            .zip(frame.depth_sigma.par_iter())
-            .map(|(&z, &s)| {
-                let ok =
-                    z > 0.0 && z.is_finite() && (z as f64) <= max_depth && s.is_finite() && s > 0.0;
-                let w = weighting.weight(s as f64);
-                if ok && w.is_finite() && w > 0.0 {
-                    let ws = w * s as f64;
-                    [z, w as f32, (ws * ws) as f32]
-                } else {
-                    [0.0; 3]
+        // Per-pixel measurement [z, w, w² σ²]; z = 0 marks an invalid pixel. Rows in parallel
+        // into the reused buffer.
+        let mut meas = std::mem::take(&mut self.scratch);
+        meas.clear();
+        meas.resize(n, [0.0; 3]);
+        meas.par_chunks_mut(wd.max(1))
+            .zip(frame.depth.par_chunks(wd.max(1)))
+            .zip(frame.depth_sigma.par_chunks(wd.max(1)))
+            .for_each(|((m_row, z_row), s_row)| {
+                for ((m, &z), &s) in m_row.iter_mut().zip(z_row).zip(s_row) {
+                    let ok = z > 0.0
+                        && z.is_finite()
+                        && (z as f64) <= max_depth
+                        && s.is_finite()
+                        && s > 0.0;
+                    let w = weighting.weight(s as f64);
+                    *m = if ok && w.is_finite() && w > 0.0 {
+                        let ws = w * s as f64;
+                        [z, w as f32, (ws * ws) as f32]
+                    } else {
+                        [0.0; 3]
+                    };
                 }
-            })
-            .collect();
-        let valid = |i: usize| -> bool { meas[i][0] > 0.0 };
+            });
 
         // (a) Blocks touched by the truncation band [z − τ, z + τ] of the valid pixels.
         let world_from_cam = frame.cam_from_world.inverse();
@@ -446,32 +456,46 @@ impl Volume {
         let samples = ((2.0 * p.truncation) / (0.5 * block_len)).ceil() as usize + 1;
         let stride = p.alloc_stride;
         let rows: Vec<usize> = (0..ht).step_by(stride).collect();
+        // Sample fractions along the band, k / (samples − 1).
+        let fracs: Vec<f64> = (0..samples)
+            .map(|k| k as f64 / (samples - 1).max(1) as f64)
+            .collect();
+        // World ray of pixel (x, y) at unit camera depth, in block units, is affine in x:
+        // dir(x, y) = R_wc ((x − cx)/fx, (y − cy)/fy, 1) / L = d_row(y) + x d_x.
+        let d_x = rw.column(0) * (inv_block_len / fx);
         let per_row: Vec<Vec<[i32; 3]>> = rows
-            .par_iter()
-            .map(|&y| {
+            .par_chunks(8)
+            .map(|ys| {
                 let mut out: Vec<[i32; 3]> = Vec::new();
                 // Neighbouring pixels mostly hit the same blocks at the same sample.
                 let mut last: Vec<Option<[i32; 3]>> = vec![None; samples];
-                for x in (0..wd).step_by(stride) {
-                    let i = y * wd + x;
-                    if !valid(i) {
+                for &y in ys {
+                    last.iter_mut().for_each(|l| *l = None);
+                    let d_row = (rw * nalgebra::Vector3::new(-cx / fx, (y as f64 - cy) / fy, 1.0))
+                        * inv_block_len;
+                    let (Some(z_row), Some(m_row)) = (
+                        frame.depth.get(y * wd..(y + 1) * wd),
+                        meas.get(y * wd..(y + 1) * wd),
+                    ) else {
                         continue;
-                    }
-                    let z = frame.depth[i] as f64;
-                    // World direction of the pixel's ray at unit camera depth, in block units.
-                    let ray =
-                        nalgebra::Vector3::new((x as f64 - cx) / fx, (y as f64 - cy) / fy, 1.0);
-                    let dir = (rw * ray) * inv_block_len;
-                    let z0 = (z - p.truncation).max(0.0);
-                    let z1 = z + p.truncation;
-                    for (k, last_k) in last.iter_mut().enumerate() {
-                        let zk = z0 + (z1 - z0) * k as f64 / (samples - 1).max(1) as f64;
-                        let pb = origin_b + dir * zk; // world position / block length
-                        let b = [block_coord(pb.x), block_coord(pb.y), block_coord(pb.z)];
-                        if let Some(b) = b[0].zip(b[1]).zip(b[2]).map(|((a, b), c)| [a, b, c]) {
-                            if *last_k != Some(b) {
-                                *last_k = Some(b);
-                                out.push(b);
+                    };
+                    for x in (0..wd).step_by(stride) {
+                        if !(m_row[x][0] > 0.0) {
+                            continue;
+                        }
+                        let z = z_row[x] as f64;
+                        let dir = d_row + d_x * x as f64;
+                        let z0 = (z - p.truncation).max(0.0);
+                        let dz = z + p.truncation - z0;
+                        for (&f, last_k) in fracs.iter().zip(last.iter_mut()) {
+                            let pb = origin_b + dir * (z0 + dz * f); // world position / L
+                            let b = (block_coord(pb.x), block_coord(pb.y), block_coord(pb.z));
+                            if let (Some(bx), Some(by), Some(bz)) = b {
+                                let b = [bx, by, bz];
+                                if *last_k != Some(b) {
+                                    *last_k = Some(b);
+                                    out.push(b);
+                                }
                             }
                         }
                     }
@@ -485,12 +509,24 @@ impl Volume {
         coords.sort_unstable();
         coords.dedup();
         let before = self.blocks.len();
-        let mut touched = vec![false; before + coords.len()];
-        for &c in &coords {
-            let i = self.insert_block(c);
-            touched[i] = true;
+        // New blocks are created in parallel (their zeroed pages are faulted in by both
+        // threads), then appended in coordinate order.
+        let missing: Vec<[i32; 3]> = coords
+            .iter()
+            .filter(|c| !self.map.contains_key(*c))
+            .copied()
+            .collect();
+        let fresh: Vec<Block> = missing.par_iter().map(|&c| Block::new(c)).collect();
+        for b in fresh {
+            self.map.insert(b.coord, self.blocks.len() as u32);
+            self.blocks.push(b);
         }
-        touched.truncate(self.blocks.len());
+        let mut touched = vec![false; self.blocks.len()];
+        for c in &coords {
+            if let Some(&i) = self.map.get(c) {
+                touched[i as usize] = true;
+            }
+        }
         let new_blocks = self.blocks.len() - before;
 
         // (b) Update the voxels of the touched blocks, one task per block.
@@ -510,9 +546,18 @@ impl Volume {
         let hax = kmul(r.column(0) * s);
         let hay = kmul(r.column(1) * s);
         let haz = kmul(r.column(2) * s);
-        let tau = p.truncation as f32;
-        let cap = p.weight_cap.map(|c| c as f32);
-        let (wd_f, ht_f) = (wd as f32, ht as f32);
+        let ctx = UpdateCtx {
+            hax,
+            hay,
+            haz,
+            tau: p.truncation as f32,
+            cap: p.weight_cap.map(|c| c as f32),
+            wd_f: wd as f32,
+            ht_f: ht as f32,
+            wd,
+            meas: &meas,
+            color: frame.color,
+        };
         let updated: u64 = self
             .blocks
             .par_iter_mut()
@@ -522,83 +567,13 @@ impl Volume {
                 let g0 = blk.coord.map(|c| c as f64 * BLOCK as f64 * s);
                 // p_c(g) = R (g s) + t at the block's first voxel.
                 let hb = kmul(r * nalgebra::Vector3::new(g0[0], g0[1], g0[2]) + t);
-                // Disjoint &mut views of the arrays (lets the compiler keep the pointers).
-                let Block {
-                    sdf: b_sdf,
-                    weight: b_weight,
-                    q: b_q,
-                    color: b_color,
-                    ..
-                } = blk;
-                let (b_sdf, b_weight, b_q, b_color) =
-                    (&mut **b_sdf, &mut **b_weight, &mut **b_q, &mut **b_color);
-                let mut count = 0u64;
-                for lz in 0..BLOCK {
-                    for ly in 0..BLOCK {
-                        let (fy_, fz_) = (ly as f32, lz as f32);
-                        let row = [
-                            hb[0] + hay[0] * fy_ + haz[0] * fz_,
-                            hb[1] + hay[1] * fy_ + haz[1] * fz_,
-                            hb[2] + hay[2] * fy_ + haz[2] * fz_,
-                        ];
-                        for lx in 0..BLOCK {
-                            let fx_ = lx as f32;
-                            let h = [
-                                row[0] + hax[0] * fx_,
-                                row[1] + hax[1] * fx_,
-                                row[2] + hax[2] * fx_,
-                            ];
-                            if !(h[2] > 0.0) {
-                                continue;
-                            }
-                            // Nearest pixel: round(x) = ⌊x + 0.5⌋ for x > −0.5.
-                            let inv_z = 1.0 / h[2];
-                            let uf = h[0] * inv_z + 0.5;
-                            let vf = h[1] * inv_z + 0.5;
-                            if !(uf >= 0.0 && vf >= 0.0 && uf < wd_f && vf < ht_f) {
-                                continue;
-                            }
-                            let (u, v) = (uf as usize, vf as usize);
-                            let [zm, w, w2s2] = meas[v * wd + u];
-                            if !(zm > 0.0) {
-                                continue;
-                            }
-                            let sdf = zm - h[2];
-                            if sdf < -tau {
-                                continue;
-                            }
-                            let sdf = sdf.min(tau);
-                            let vi = Block::index(lx, ly, lz);
-                            let w_old = b_weight[vi];
-                            let mut w_new = w_old + w;
-                            let inv_w = 1.0 / w_new;
-                            b_sdf[vi] = (w_old * b_sdf[vi] + w * sdf) * inv_w;
-                            if let Some(img) = frame.color {
-                                let px = img.get_pixel(u as u32, v as u32).0;
-                                for (cv, &pc) in b_color[vi].iter_mut().zip(&px) {
-                                    *cv = (w_old * *cv + w * pc as f32) * inv_w;
-                                }
-                            }
-                            let mut q_new = b_q[vi] + w2s2;
-                            if let Some(c) = cap {
-                                if w_new > c {
-                                    let a = c / w_new;
-                                    q_new *= a * a;
-                                    w_new = c;
-                                }
-                            }
-                            b_weight[vi] = w_new;
-                            b_q[vi] = q_new;
-                            count += 1;
-                        }
-                    }
-                }
-                count
+                update_block(blk, hb, &ctx)
             })
             .sum();
         if frame.color.is_some() {
             self.has_color = true;
         }
+        self.scratch = meas;
         Ok(IntegrateStats {
             touched_blocks: coords.len(),
             new_blocks,
@@ -649,6 +624,143 @@ impl Volume {
             std_voxels: std_p,
         }
     }
+}
+
+/// Frame-constant inputs of [`update_block`].
+struct UpdateCtx<'a> {
+    /// `K R e_a s` (premultiplied camera-frame step per voxel along world axis a).
+    hax: [f32; 3],
+    hay: [f32; 3],
+    haz: [f32; 3],
+    /// Truncation `τ` (export units).
+    tau: f32,
+    /// Weight cap.
+    cap: Option<f32>,
+    /// Image size as f32 and the row stride.
+    wd_f: f32,
+    ht_f: f32,
+    wd: usize,
+    /// Per-pixel `[z, w, w² σ²]`, `z = 0` = invalid.
+    meas: &'a [[f32; 3]],
+    color: Option<&'a image::RgbImage>,
+}
+
+/// Updates one block from one frame; `hb` is the premultiplied camera coordinate
+/// `h = (fx x + cx z, fy y + cy z, z)` of the block's first voxel. Returns the number of voxel
+/// updates.
+///
+/// Works on rows of 8 voxels along x in three passes, so that the projection and the update
+/// are straight-line lane-wise code the compiler vectorises (no per-voxel branches):
+/// (1) project the 8 voxels, giving a pixel index or "none"; (2) gather the pixels'
+/// measurements (scalar loads); (3) update lanes with a valid measurement by a select, leaving
+/// the others bit-for-bit unchanged. The arithmetic per voxel is the module's update, in the
+/// same operation order for every lane, so results do not depend on how lanes are grouped.
+#[inline]
+fn update_block(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -> u64 {
+    const NONE: u32 = u32::MAX;
+    let Block {
+        sdf: b_sdf,
+        weight: b_weight,
+        q: b_q,
+        color: b_color,
+        ..
+    } = blk;
+    let (b_sdf, b_weight, b_q, b_color) =
+        (&mut **b_sdf, &mut **b_weight, &mut **b_q, &mut **b_color);
+    let lanes: [f32; BLOCK] = std::array::from_fn(|l| l as f32);
+    let (umax, vmax) = (c.wd_f, c.ht_f);
+    let wd = c.wd as i32;
+    // No cap = an infinite cap (`w > ∞` is never true, so the select is the identity).
+    let cap = c.cap.unwrap_or(f32::INFINITY);
+    let mut count = 0u64;
+    let rows_sdf = b_sdf.chunks_exact_mut(BLOCK);
+    let rows_w = b_weight.chunks_exact_mut(BLOCK);
+    let rows_q = b_q.chunks_exact_mut(BLOCK);
+    for (row_i, ((rs, rw), rq)) in rows_sdf.zip(rows_w).zip(rows_q).enumerate() {
+        let (ly, lz) = ((row_i % BLOCK) as f32, (row_i / BLOCK) as f32);
+        let row = [
+            hb[0] + c.hay[0] * ly + c.haz[0] * lz,
+            hb[1] + c.hay[1] * ly + c.haz[1] * lz,
+            hb[2] + c.hay[2] * ly + c.haz[2] * lz,
+        ];
+        // (1) Projection. Nearest pixel: round(x) = ⌊x + 0.5⌋ for x > −0.5.
+        let mut pix = [NONE; BLOCK];
+        let mut hz = [0f32; BLOCK];
+        let mut any = false;
+        for l in 0..BLOCK {
+            let fx_ = lanes[l];
+            let h0 = row[0] + c.hax[0] * fx_;
+            let h1 = row[1] + c.hax[1] * fx_;
+            let h2 = row[2] + c.hax[2] * fx_;
+            let inv_z = 1.0 / h2;
+            let uf = h0 * inv_z + 0.5;
+            let vf = h1 * inv_z + 0.5;
+            // `&` (not `&&`): no branches, so the lanes vectorise.
+            let ok = (h2 > 0.0) & (uf >= 0.0) & (vf >= 0.0) & (uf < umax) & (vf < vmax);
+            // In range when ok; clamped otherwise so the conversion is always defined.
+            let u = uf.max(0.0).min(umax - 1.0) as i32;
+            let v = vf.max(0.0).min(vmax - 1.0) as i32;
+            pix[l] = if ok { (v * wd + u) as u32 } else { NONE };
+            hz[l] = h2;
+            any |= ok;
+        }
+        if !any {
+            continue;
+        }
+        // (2) Gather.
+        let mut zm = [0f32; BLOCK];
+        let mut wm = [0f32; BLOCK];
+        let mut qm = [0f32; BLOCK];
+        for l in 0..BLOCK {
+            if pix[l] != NONE {
+                if let Some(&[z, w, q]) = c.meas.get(pix[l] as usize) {
+                    zm[l] = z;
+                    wm[l] = w;
+                    qm[l] = q;
+                }
+            }
+        }
+        // (3) Update (selects).
+        let mut upd = [false; BLOCK];
+        let mut inv_ws = [0f32; BLOCK];
+        let w_olds: [f32; BLOCK] = std::array::from_fn(|l| rw[l]);
+        for l in 0..BLOCK {
+            let sdf = zm[l] - hz[l];
+            let ok = (zm[l] > 0.0) & (sdf >= -c.tau);
+            let sdf = sdf.min(c.tau);
+            let w = wm[l];
+            let w_old = w_olds[l];
+            let mut w_new = w_old + w;
+            let inv_w = 1.0 / w_new;
+            let d_new = (w_old * rs[l] + w * sdf) * inv_w;
+            let mut q_new = rq[l] + qm[l];
+            let a = cap / w_new;
+            let over = w_new > cap;
+            q_new = if over { q_new * (a * a) } else { q_new };
+            w_new = if over { cap } else { w_new };
+            rs[l] = if ok { d_new } else { rs[l] };
+            rw[l] = if ok { w_new } else { w_old };
+            rq[l] = if ok { q_new } else { rq[l] };
+            upd[l] = ok;
+            inv_ws[l] = inv_w;
+            count += ok as u64;
+        }
+        if let Some(img) = c.color {
+            for l in 0..BLOCK {
+                if !upd[l] {
+                    continue;
+                }
+                let (u, v) = (pix[l] % wd as u32, pix[l] / wd as u32);
+                let px = img.get_pixel(u, v).0;
+                let (w, w_old, inv_w) = (wm[l], w_olds[l], inv_ws[l]);
+                let cv = &mut b_color[row_i * BLOCK + l];
+                for (cv, &pc) in cv.iter_mut().zip(&px) {
+                    *cv = (w_old * *cv + w * pc as f32) * inv_w;
+                }
+            }
+        }
+    }
+    count
 }
 
 /// `⌊x⌋` (a position in block units) as a block coordinate; `None` if not finite or out of
