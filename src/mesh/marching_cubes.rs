@@ -287,9 +287,13 @@ pub fn extract_mesh(volume: &Volume, bound: MeshBound) -> TriMesh {
         .par_iter()
         .map(|&bi| block_triangles(volume, &blocks[bi], &bound))
         .collect();
-    let mut ids: FxHashMap<EdgeKey, u32> = FxHashMap::default();
-    let mut keys: Vec<EdgeKey> = Vec::new();
-    let mut faces: Vec<[u32; 3]> = Vec::with_capacity(per_block.iter().map(Vec::len).sum());
+    let n_tris: usize = per_block.iter().map(Vec::len).sum();
+    // A closed triangulated surface has about half as many vertices as triangles; reserving
+    // that avoids rehashing the weld map while it grows.
+    let mut ids: FxHashMap<EdgeKey, u32> =
+        FxHashMap::with_capacity_and_hasher(n_tris / 2 + 16, Default::default());
+    let mut keys: Vec<EdgeKey> = Vec::with_capacity(n_tris / 2 + 16);
+    let mut faces: Vec<[u32; 3]> = Vec::with_capacity(n_tris);
     for tris in &per_block {
         for tri in tris {
             let mut f = [0u32; 3];

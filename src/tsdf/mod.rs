@@ -431,14 +431,17 @@ impl Volume {
             .zip(frame.depth_sigma.par_chunks(wd.max(1)))
             .for_each(|((m_row, z_row), s_row)| {
                 for ((m, &z), &s) in m_row.iter_mut().zip(z_row).zip(s_row) {
-                    let ok = z > 0.0
-                        && z.is_finite()
-                        && (z as f64) <= max_depth
-                        && s.is_finite()
-                        && s > 0.0;
+                    // `&` rather than `&&`: straight-line code. `!(x < ∞)`-style tests below
+                    // also reject NaN.
+                    let ok = (z > 0.0)
+                        & (z < f32::INFINITY)
+                        & ((z as f64) <= max_depth)
+                        & (s > 0.0)
+                        & (s < f32::INFINITY);
                     let w = weighting.weight(s as f64);
-                    *m = if ok && w.is_finite() && w > 0.0 {
-                        let ws = w * s as f64;
+                    let ws = w * s as f64;
+                    let ok = ok & (w > 0.0) & (w < f64::INFINITY);
+                    *m = if ok {
                         [z, w as f32, (ws * ws) as f32]
                     } else {
                         [0.0; 3]
@@ -567,7 +570,11 @@ impl Volume {
                 let g0 = blk.coord.map(|c| c as f64 * BLOCK as f64 * s);
                 // p_c(g) = R (g s) + t at the block's first voxel.
                 let hb = kmul(r * nalgebra::Vector3::new(g0[0], g0[1], g0[2]) + t);
-                update_block(blk, hb, &ctx)
+                if ctx.cap.is_some() {
+                    update_block::<true>(blk, hb, &ctx)
+                } else {
+                    update_block::<false>(blk, hb, &ctx)
+                }
             })
             .sum();
         if frame.color.is_some() {
@@ -656,7 +663,7 @@ struct UpdateCtx<'a> {
 /// the others bit-for-bit unchanged. The arithmetic per voxel is the module's update, in the
 /// same operation order for every lane, so results do not depend on how lanes are grouped.
 #[inline]
-fn update_block(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -> u64 {
+fn update_block<const CAP: bool>(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -> u64 {
     const NONE: u32 = u32::MAX;
     let Block {
         sdf: b_sdf,
@@ -670,7 +677,7 @@ fn update_block(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -> u64 {
     let lanes: [f32; BLOCK] = std::array::from_fn(|l| l as f32);
     let (umax, vmax) = (c.wd_f, c.ht_f);
     let wd = c.wd as i32;
-    // No cap = an infinite cap (`w > ∞` is never true, so the select is the identity).
+    // `CAP` is `c.cap.is_some()` (the loop is compiled without the cap when there is none).
     let cap = c.cap.unwrap_or(f32::INFINITY);
     let mut count = 0u64;
     let rows_sdf = b_sdf.chunks_exact_mut(BLOCK);
@@ -698,8 +705,11 @@ fn update_block(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -> u64 {
             // `&` (not `&&`): no branches, so the lanes vectorise.
             let ok = (h2 > 0.0) & (uf >= 0.0) & (vf >= 0.0) & (uf < umax) & (vf < vmax);
             // In range when ok; clamped otherwise so the conversion is always defined.
-            let u = uf.max(0.0).min(umax - 1.0) as i32;
-            let v = vf.max(0.0).min(vmax - 1.0) as i32;
+            let (uc, vc) = (uf.max(0.0).min(umax - 1.0), vf.max(0.0).min(vmax - 1.0));
+            // SAFETY: `f32::max` returns the non-NaN operand, so uc ∈ [0, W − 1] and
+            // vc ∈ [0, H − 1] are finite and in i32 range (the image size fits in memory, and
+            // `DepthFrame` sizes are checked against the slices' lengths).
+            let (u, v): (i32, i32) = unsafe { (uc.to_int_unchecked(), vc.to_int_unchecked()) };
             pix[l] = if ok { (v * wd + u) as u32 } else { NONE };
             hz[l] = h2;
             any |= ok;
@@ -734,10 +744,12 @@ fn update_block(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -> u64 {
             let inv_w = 1.0 / w_new;
             let d_new = (w_old * rs[l] + w * sdf) * inv_w;
             let mut q_new = rq[l] + qm[l];
-            let a = cap / w_new;
-            let over = w_new > cap;
-            q_new = if over { q_new * (a * a) } else { q_new };
-            w_new = if over { cap } else { w_new };
+            if CAP {
+                let a = cap / w_new;
+                let over = w_new > cap;
+                q_new = if over { q_new * (a * a) } else { q_new };
+                w_new = if over { cap } else { w_new };
+            }
             rs[l] = if ok { d_new } else { rs[l] };
             rw[l] = if ok { w_new } else { w_old };
             rq[l] = if ok { q_new } else { rq[l] };
