@@ -963,6 +963,152 @@ pub(crate) mod tests {
         assert!(Volume::new(VolumeParams::new(0.0, 1.0)).is_err());
     }
 
+    /// The module-doc update evaluated per voxel in f64 (the oracle for the lane-wise f32
+    /// kernel), applied to every voxel of `blocks`.
+    fn reference_update(blocks: &mut [Block], frame: &DepthFrame, p: &VolumeParams) {
+        let [fx, fy, cx, cy] = frame.intrinsics;
+        let s = p.voxel_size;
+        for b in blocks.iter_mut() {
+            for lz in 0..BLOCK {
+                for ly in 0..BLOCK {
+                    for lx in 0..BLOCK {
+                        let g = Vector3::new(
+                            (b.coord[0] * 8 + lx as i32) as f64 * s,
+                            (b.coord[1] * 8 + ly as i32) as f64 * s,
+                            (b.coord[2] * 8 + lz as i32) as f64 * s,
+                        );
+                        let pc = frame.cam_from_world.transform_point(&g);
+                        if !(pc.z > 0.0) {
+                            continue;
+                        }
+                        let u = (fx * pc.x / pc.z + cx).round();
+                        let v = (fy * pc.y / pc.z + cy).round();
+                        if !(u >= 0.0
+                            && v >= 0.0
+                            && u < frame.width as f64
+                            && v < frame.height as f64)
+                        {
+                            continue;
+                        }
+                        let i = v as usize * frame.width + u as usize;
+                        let (zm, sg) = (frame.depth[i] as f64, frame.depth_sigma[i] as f64);
+                        if !(zm > 0.0 && zm <= p.max_depth && sg > 0.0 && sg.is_finite()) {
+                            continue;
+                        }
+                        let sdf = zm - pc.z;
+                        if sdf < -p.truncation {
+                            continue;
+                        }
+                        let sdf = sdf.min(p.truncation);
+                        let w = p.weighting.weight(sg);
+                        let vi = Block::index(lx, ly, lz);
+                        let w_old = b.weight[vi] as f64;
+                        let mut w_new = w_old + w;
+                        b.sdf[vi] = ((w_old * b.sdf[vi] as f64 + w * sdf) / w_new) as f32;
+                        let mut q = b.q[vi] as f64 + (w * sg).powi(2);
+                        if let Some(c) = p.weight_cap {
+                            if w_new > c {
+                                q *= (c / w_new).powi(2);
+                                w_new = c;
+                            }
+                        }
+                        b.weight[vi] = w_new as f32;
+                        b.q[vi] = q as f32;
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn lane_wise_update_matches_the_per_voxel_f64_reference() {
+        // A tilted plane with a bump, seen obliquely, two frames; inv-var weights and a cap
+        // so that every branch of the kernel runs.
+        let (w, h) = (96, 72);
+        let k = [80.0, 80.0, 47.5, 35.5];
+        let mut params = VolumeParams::new(0.03, 0.12);
+        params.weighting = Weighting::InvVar;
+        params.weight_cap = Some(3000.0);
+        params.max_depth = 3.5;
+        let poses = [
+            look_at(Vector3::new(0.1, -0.2, -0.3), Vector3::new(0.4, 0.3, 2.5)),
+            look_at(Vector3::new(-0.3, 0.1, 0.2), Vector3::new(0.2, 0.2, 2.4)),
+        ];
+        let mut vol = Volume::new(params).unwrap();
+        let mut checked = 0usize;
+        for (f, pose) in poses.iter().enumerate() {
+            let depth: Vec<f32> = (0..w * h)
+                .map(|i| {
+                    let (x, y) = ((i % w) as f32, (i / w) as f32);
+                    let bump = 0.2 * (-((x - 50.0).powi(2) + (y - 30.0).powi(2)) / 200.0).exp();
+                    let z = 2.0 + 0.01 * x - 0.005 * y - bump + 0.3 * f as f32;
+                    if i % 97 == 0 {
+                        0.0 // some invalid pixels
+                    } else {
+                        z
+                    }
+                })
+                .collect();
+            let sigma: Vec<f32> = depth.iter().map(|z| 0.02 + 0.01 * z * z).collect();
+            let frame = DepthFrame {
+                width: w,
+                height: h,
+                depth: &depth,
+                depth_sigma: &sigma,
+                color: None,
+                intrinsics: k,
+                cam_from_world: *pose,
+            };
+            // Allocate with the kernel, then replay the update on a copy of the state before.
+            let before: FxHashMap<[i32; 3], Block> =
+                vol.blocks().iter().map(|b| (b.coord, b.clone())).collect();
+            vol.integrate(&frame).unwrap();
+            let expect: Vec<Block> = vol
+                .blocks()
+                .iter()
+                .map(|b| {
+                    before
+                        .get(&b.coord)
+                        .cloned()
+                        .unwrap_or_else(|| Block::new(b.coord))
+                })
+                .collect();
+            // The frame updates only the blocks it touches: the blocks a fresh volume
+            // allocates for this frame alone.
+            let mut alone = Volume::new(params).unwrap();
+            alone.integrate(&frame).unwrap();
+            let (mut touched, mut rest): (Vec<Block>, Vec<Block>) = expect
+                .into_iter()
+                .partition(|b| alone.block(b.coord).is_some());
+            reference_update(&mut touched, &frame, &params);
+            touched.append(&mut rest);
+            let expect: FxHashMap<[i32; 3], Block> =
+                touched.into_iter().map(|b| (b.coord, b)).collect();
+            let mut mismatched = 0usize;
+            for got in vol.blocks() {
+                let want = &expect[&got.coord];
+                for i in 0..BLOCK_VOXELS {
+                    let same_obs = (got.weight[i] > 0.0) == (want.weight[i] > 0.0);
+                    let close = (got.sdf[i] - want.sdf[i]).abs() < 1e-4
+                        && (got.weight[i] - want.weight[i]).abs() <= 1e-4 * want.weight[i]
+                        && (got.q[i] - want.q[i]).abs() <= 1e-4 * want.q[i].max(1e-6);
+                    if !(same_obs && close) {
+                        mismatched += 1;
+                    }
+                    checked += (want.weight[i] > 0.0) as usize;
+                }
+            }
+            // f32 vs f64 may round a voxel to the neighbouring pixel right at a pixel
+            // boundary (a handful of voxels); anything systematic would show up as many.
+            let total = vol.blocks().len() * BLOCK_VOXELS;
+            assert!(
+                mismatched * 2000 < total,
+                "{mismatched} of {total} voxels differ"
+            );
+        }
+        assert!(checked > 20_000, "{checked}");
+    }
+
     #[test]
     fn frame_shape_errors() {
         let mut vol = Volume::new(VolumeParams::new(0.1, 0.4)).unwrap();
