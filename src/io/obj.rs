@@ -20,36 +20,10 @@ fn invalid(msg: String) -> std::io::Error {
 ///   exist, else `f a b c`.
 ///
 /// Floats use Rust's shortest round-trip representation, so the bytes are deterministic.
-/// Fails with `ErrorKind::InvalidInput` on inconsistent per-vertex array lengths,
-/// non-finite positions or out-of-range face indices.
+/// Fails with `ErrorKind::InvalidInput` when [`TriMesh::validate`] does.
 pub fn write_obj<W: Write>(w: W, mesh: &TriMesh) -> std::io::Result<()> {
+    mesh.validate().map_err(invalid)?;
     let n = mesh.positions.len();
-    for (what, len) in [
-        ("normals", mesh.normals.as_ref().map(Vec::len)),
-        ("colours", mesh.colors.as_ref().map(Vec::len)),
-    ] {
-        if let Some(l) = len {
-            if l != n {
-                return Err(invalid(format!("mesh has {n} positions but {l} {what}")));
-            }
-        }
-    }
-    if let Some(i) = mesh
-        .positions
-        .iter()
-        .position(|p| !p.iter().all(|c| c.is_finite()))
-    {
-        return Err(invalid(format!("vertex {i} has a non-finite position")));
-    }
-    if let Some(fi) = mesh
-        .faces
-        .iter()
-        .position(|f| f.iter().any(|&v| v as usize >= n))
-    {
-        return Err(invalid(format!(
-            "face {fi} references a vertex out of range (mesh has {n} vertices)"
-        )));
-    }
     let mut w = BufWriter::with_capacity(1 << 16, w);
     writeln!(
         w,

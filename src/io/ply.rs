@@ -1079,37 +1079,11 @@ fn invalid(msg: String) -> std::io::Error {
 /// Checks the mesh is writable: per-vertex arrays as long as `positions`, finite positions,
 /// face indices in range and representable as PLY `int`.
 fn validate_mesh(mesh: &TriMesh) -> std::io::Result<()> {
+    mesh.validate().map_err(invalid)?;
     let n = mesh.positions.len();
-    let check_len = |what: &str, len: Option<usize>| match len {
-        Some(l) if l != n => Err(invalid(format!("mesh has {n} positions but {l} {what}"))),
-        _ => Ok(()),
-    };
-    check_len("normals", mesh.normals.as_ref().map(Vec::len))?;
-    check_len("colours", mesh.colors.as_ref().map(Vec::len))?;
-    check_len("uncertainties", mesh.uncertainty.as_ref().map(Vec::len))?;
-    if let Some(i) = mesh
-        .positions
-        .iter()
-        .position(|p| !p.iter().all(|c| c.is_finite()))
-    {
-        return Err(invalid(format!(
-            "vertex {i} has a non-finite position {:?}",
-            mesh.positions[i]
-        )));
-    }
     if n > i32::MAX as usize {
         return Err(invalid(format!(
             "{n} vertices exceed the PLY int index range"
-        )));
-    }
-    if let Some((fi, f)) = mesh
-        .faces
-        .iter()
-        .enumerate()
-        .find(|(_, f)| f.iter().any(|&v| v as usize >= n))
-    {
-        return Err(invalid(format!(
-            "face {fi} {f:?} references a vertex out of range (mesh has {n} vertices)"
         )));
     }
     Ok(())

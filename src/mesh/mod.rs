@@ -30,4 +30,41 @@ impl TriMesh {
     pub fn is_empty(&self) -> bool {
         self.positions.is_empty()
     }
+
+    /// Checks the mesh is consistent enough to write: every per-vertex array as long as
+    /// `positions`, finite positions, face indices in range. The message says what is wrong.
+    pub fn validate(&self) -> Result<(), String> {
+        let n = self.positions.len();
+        for (what, len) in [
+            ("normals", self.normals.as_ref().map(Vec::len)),
+            ("colours", self.colors.as_ref().map(Vec::len)),
+            ("uncertainties", self.uncertainty.as_ref().map(Vec::len)),
+        ] {
+            match len {
+                Some(l) if l != n => return Err(format!("mesh has {n} positions but {l} {what}")),
+                _ => {}
+            }
+        }
+        if let Some(i) = self
+            .positions
+            .iter()
+            .position(|p| !p.iter().all(|c| c.is_finite()))
+        {
+            return Err(format!(
+                "vertex {i} has a non-finite position {:?}",
+                self.positions[i]
+            ));
+        }
+        if let Some((fi, f)) = self
+            .faces
+            .iter()
+            .enumerate()
+            .find(|(_, f)| f.iter().any(|&v| v as usize >= n))
+        {
+            return Err(format!(
+                "face {fi} {f:?} references a vertex out of range (mesh has {n} vertices)"
+            ));
+        }
+        Ok(())
+    }
 }
