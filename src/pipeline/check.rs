@@ -340,8 +340,9 @@ fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckRepo
     }
 }
 
-/// Index of the element of sorted `stamps` nearest to `t`, if within `tol`.
-fn nearest_within(stamps: &[u64], t: u64, tol: u64) -> Option<usize> {
+/// Index of the element of sorted `stamps` nearest to `t`, if within `tol` (ties go to the
+/// earlier stamp).
+pub(crate) fn nearest_within(stamps: &[u64], t: u64, tol: u64) -> Option<usize> {
     let i = stamps.partition_point(|&s| s < t);
     let mut best: Option<(u64, usize)> = None;
     for k in [i.checked_sub(1), Some(i)].into_iter().flatten() {

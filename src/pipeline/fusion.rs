@@ -408,15 +408,11 @@ fn keyframe_color(
     map: &UndistortMap,
 ) -> Option<image::RgbImage> {
     let t = u64::try_from(t).ok()?;
-    let i = stamps.partition_point(|&s| s < t);
-    let best = [i.checked_sub(1), Some(i)]
-        .into_iter()
-        .flatten()
-        .filter(|&j| j < stamps.len())
-        .min_by_key(|&j| stamps[j].abs_diff(t))?;
-    if stamps[best].abs_diff(t) > crate::pipeline::check::IMAGE_MATCH_TOLERANCE_NS {
-        return None;
-    }
+    let best = crate::pipeline::check::nearest_within(
+        stamps,
+        t,
+        crate::pipeline::check::IMAGE_MATCH_TOLERANCE_NS,
+    )?;
     let gray = crate::io::euroc::load_gray(&ds.images()[best].1).ok()?;
     let out = map.remap_gray(&gray);
     Some(image::DynamicImage::ImageLuma8(out).to_rgb8())
