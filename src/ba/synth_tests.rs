@@ -126,35 +126,53 @@ fn check_common(o: &Outcome) {
 
 #[test]
 fn synth_tiny_as_exported() {
+    // Measured (seed 1): ATE 1.64e-2 -> 9.6e-3 export units. `tiny`'s 16×12 grid leaves the
+    // BA a noise floor of ≈ 8e-3 (the same run without outliers ends at 8.2e-3, with a fifth
+    // of the flow noise at 0.9e-3), so the gain is smaller than on `small`.
     let o = run(SynthOptions::new(Preset::Tiny, 1), 0.0);
     check_common(&o);
+    assert!(
+        o.ate_after < 0.7 * o.ate_before,
+        "ATE {} -> {}",
+        o.ate_before,
+        o.ate_after
+    );
+    assert!(
+        o.sigma[2] > 1.2 * o.sigma[0],
+        "repeating σ_d {} vs textured {}",
+        o.sigma[2],
+        o.sigma[0]
+    );
 }
 
 #[test]
 fn synth_small_as_exported() {
+    // Measured (seed 1): ATE 8.5e-3 -> 2.1e-3 export units.
     let o = run(SynthOptions::new(Preset::Small, 1), 0.0);
     check_common(&o);
-    // On `small` the BA also lowers the trajectory error of the export itself.
     assert!(
-        o.ate_after < o.ate_before,
+        o.ate_after < 0.4 * o.ate_before,
         "ATE {} -> {}",
         o.ate_before,
         o.ate_after
+    );
+    assert!(
+        o.sigma[2] > 1.2 * o.sigma[0],
+        "repeating σ_d {} vs textured {}",
+        o.sigma[2],
+        o.sigma[0]
     );
 }
 
 #[test]
 fn synth_tiny_perturbed_start() {
-    // On `tiny` (8 keyframes, 16×12 grid) the emulated outliers, which keep a mean weight of
-    // about 0.2 and make up ~85 % of the cost at the truth, put the cost minimum about
-    // 0.025 export units (ATE) away from the truth: further than the export's own
-    // perturbation (0.003). From a start perturbed beyond that floor the BA returns to the
-    // same minimum as from the export.
+    // From a start perturbed further (±0.05 per tangent component) the BA returns to the
+    // minimum it finds from the export (measured: 3.5e-2 -> 9.6e-3).
     let exported = run(SynthOptions::new(Preset::Tiny, 1), 0.0);
     let o = run(SynthOptions::new(Preset::Tiny, 1), 0.05);
     check_common(&o);
     assert!(
-        o.ate_after < o.ate_before,
+        o.ate_after < 0.4 * o.ate_before,
         "ATE {} -> {}",
         o.ate_before,
         o.ate_after
@@ -169,6 +187,7 @@ fn synth_tiny_perturbed_start() {
 
 #[test]
 fn synth_small_perturbed_start() {
+    // Measured (seed 1): 3.1e-2 -> 2.1e-3.
     let o = run(SynthOptions::new(Preset::Small, 1), 0.03);
     check_common(&o);
     assert!(

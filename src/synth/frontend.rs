@@ -41,6 +41,11 @@ pub struct EmulationParams {
     pub p_out_repeat: f64,
     /// Probability that the front end notices an outlier (lowers its weight).
     pub p_detect: f64,
+    /// Logit subtracted from the weight of an outlier the front end notices.
+    pub detect_penalty: f64,
+    /// Logit subtracted from the weight of every pixel on a repeating pattern (an ambiguous
+    /// correlation volume with several peaks makes the update operator less confident).
+    pub repeat_penalty: f64,
     /// Weight given to occluded or out-of-view pixels is uniform in `[0, w_invalid)`.
     pub w_invalid: f64,
     /// DROID's guard: a projection is invalid when the homogeneous depth `z_j / z_i` is
@@ -59,7 +64,9 @@ impl Default for EmulationParams {
             p_out_base: 0.003,
             p_out_lowtex: 0.3,
             p_out_repeat: 0.3,
-            p_detect: 0.7,
+            p_detect: 0.97,
+            detect_penalty: 6.0,
+            repeat_penalty: 1.0,
             w_invalid: 0.02,
             min_depth: 0.25,
         }
@@ -246,8 +253,11 @@ pub fn emulate_edge(
             target[2 * p + 1] = t.y as f32;
             let c = prm.lowness(src.texture[p]);
             let mut b = 2.8 - 3.5 * c - if long_range { 0.5 } else { 0.0 };
+            if label == LABEL_REPEATING {
+                b -= prm.repeat_penalty;
+            }
             if is_out && u_det < prm.p_detect {
-                b -= 3.5;
+                b -= prm.detect_penalty;
             }
             for comp in 0..2 {
                 let wv = sigmoid(b + 0.8 * n_shared + 0.4 * n_comp[comp]);
@@ -326,11 +336,14 @@ pub fn upmask_logits(depth: &[f32], hw_full: [usize; 2], seed: u64, kf: usize) -
     out
 }
 
-/// The front end's pose estimate: the truth with a rotation random walk (0.025° per keyframe)
-/// plus white rotation noise (0.25°), and a centre random walk of 4 % of each step's length
-/// plus 3 mm white noise, all zero at keyframe 0 (which fixes the export frame). Input and
-/// output are `world_from_cam` in metres.
-pub fn perturb_poses(world_from_cam: &[Se3], seed: u64) -> Vec<Se3> {
+/// The front end's pose estimate: the truth with a rotation random walk (0.05° per keyframe)
+/// plus white rotation noise (0.5°), and a centre random walk of 5 % of each step's length
+/// plus 5 mm white noise, all zero at keyframe 0 (which fixes the export frame), every
+/// magnitude times `px_scale`. The front end's pose error is commensurate with the angle of
+/// one coarse pixel, so `px_scale = max(1, 64 / w)` for a coarse grid `w` pixels wide: 1 for a
+/// 512-pixel-wide front end, 4 for `tiny`'s 128. Input and output are `world_from_cam` in
+/// metres.
+pub fn perturb_poses(world_from_cam: &[Se3], seed: u64, px_scale: f64) -> Vec<Se3> {
     let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(seed, 0x706f_7365, 0, 0));
     let deg = std::f64::consts::PI / 180.0;
     let mut rw_rot = Vector3::zeros();
@@ -347,10 +360,10 @@ pub fn perturb_poses(world_from_cam: &[Se3], seed: u64) -> Vec<Se3> {
             continue;
         }
         let step = (t.translation - world_from_cam[k - 1].translation).norm();
-        rw_rot += a * (0.025 * deg);
-        rw_c += b * (0.04 * step);
-        let rot = so3_exp(&(rw_rot + c * (0.25 * deg))) * t.rotation;
-        let centre = t.translation + rw_c + d * 0.003;
+        rw_rot += a * (0.05 * deg * px_scale);
+        rw_c += b * (0.05 * step * px_scale);
+        let rot = so3_exp(&(rw_rot + c * (0.5 * deg * px_scale))) * t.rotation;
+        let centre = t.translation + rw_c + d * (0.005 * px_scale);
         out.push(Se3::new(rot, centre));
     }
     out

@@ -373,7 +373,8 @@ fn build(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Result<Synth
         Se3::new(t.rotation, t.translation * s)
     };
     let cam_from_export: Vec<Se3> = world_from_cam.iter().map(to_export).collect();
-    let est_world_from_cam = frontend::perturb_poses(&world_from_cam, st.seed);
+    let est_world_from_cam =
+        frontend::perturb_poses(&world_from_cam, st.seed, (64.0 / w as f64).max(1.0));
     let est_poses: Vec<Se3> = est_world_from_cam.iter().map(to_export).collect();
     let disps: Vec<f32> = est_inv.iter().flatten().map(|d| (d / s) as f32).collect();
     let inv_depth: Vec<f32> = inv_metric

@@ -280,7 +280,7 @@ fn weights_correlate_imperfectly_with_the_error() {
     });
     let (mi, mo) = (w_in / n_in as f64, w_out / n_out as f64);
     assert!(mi > mo + 0.2, "inlier mean weight {mi}, outlier {mo}");
-    assert!(confident_out > 10, "{confident_out} confident outliers");
+    assert!(confident_out > 3, "{confident_out} confident outliers");
     assert!(timid_in > 50, "{timid_in} timid inliers");
 }
 
@@ -362,7 +362,8 @@ fn export_frame_scale_and_perturbation_are_droid_like() {
         let ct = t.inverse().translation;
         max_t = max_t.max((ce - ct).norm());
     }
-    assert!(max_rot > 0.05 && max_rot < 2.0, "{max_rot}°");
+    // `tiny`'s coarse pixel spans several degrees; the perturbation scales with it (×4).
+    assert!(max_rot > 0.2 && max_rot < 10.0, "{max_rot}°");
     // Translation error relative to a mean depth of ~1 export unit.
     assert!(max_t > 1e-4 && max_t < 0.05, "{max_t}");
     let mut log_err = 0.0;
