@@ -63,9 +63,22 @@ pub enum Error {
         /// The underlying error.
         source: std::io::Error,
     },
+    /// Evaluation (alignment, reading meshes, sweeps) failed.
+    #[error(transparent)]
+    Evaluate(Box<crate::pipeline::evaluate::EvaluateError>),
     /// Invalid user-supplied parameters or inconsistent inputs.
     #[error("{0}")]
     Invalid(String),
+}
+
+impl From<crate::pipeline::evaluate::EvaluateError> for Error {
+    fn from(e: crate::pipeline::evaluate::EvaluateError) -> Self {
+        match e {
+            // A write failure is already a library error: unwrap it.
+            crate::pipeline::evaluate::EvaluateError::Write(inner) => inner,
+            other => Error::Evaluate(Box::new(other)),
+        }
+    }
 }
 
 impl Error {

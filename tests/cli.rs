@@ -7,7 +7,14 @@ fn help_lists_every_subcommand() {
     let o = pvfusion().arg("--help").output().unwrap();
     assert!(o.status.success());
     let out = stdout(&o);
-    for sub in ["reconstruct", "remesh", "evaluate", "synth", "check"] {
+    for sub in [
+        "reconstruct",
+        "remesh",
+        "evaluate",
+        "synth",
+        "check",
+        "demo",
+    ] {
         assert!(out.contains(sub), "missing {sub} in help:\n{out}");
     }
 }

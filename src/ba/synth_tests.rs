@@ -117,7 +117,7 @@ fn check_common(o: &Outcome) {
         o.cost_truth
     );
     assert!(
-        o.sigma[1] > 1.2 * o.sigma[0],
+        o.sigma[1] > 2.0 * o.sigma[0],
         "textureless σ_d {} vs textured {}",
         o.sigma[1],
         o.sigma[0]
@@ -126,19 +126,17 @@ fn check_common(o: &Outcome) {
 
 #[test]
 fn synth_tiny_as_exported() {
-    // Measured (seed 1): ATE 1.64e-2 -> 9.6e-3 export units. `tiny`'s 16×12 grid leaves the
-    // BA a noise floor of ≈ 8e-3 (the same run without outliers ends at 8.2e-3, with a fifth
-    // of the flow noise at 0.9e-3), so the gain is smaller than on `small`.
+    // Measured (seed 1): ATE 8.65e-3 -> 1.14e-3 export units.
     let o = run(SynthOptions::new(Preset::Tiny, 1), 0.0);
     check_common(&o);
     assert!(
-        o.ate_after < 0.7 * o.ate_before,
+        o.ate_after < 0.3 * o.ate_before,
         "ATE {} -> {}",
         o.ate_before,
         o.ate_after
     );
     assert!(
-        o.sigma[2] > 1.2 * o.sigma[0],
+        o.sigma[2] > 1.3 * o.sigma[0],
         "repeating σ_d {} vs textured {}",
         o.sigma[2],
         o.sigma[0]
@@ -147,7 +145,7 @@ fn synth_tiny_as_exported() {
 
 #[test]
 fn synth_small_as_exported() {
-    // Measured (seed 1): ATE 8.5e-3 -> 2.1e-3 export units.
+    // Measured (seed 1): ATE 8.49e-3 -> 2.06e-3 export units.
     let o = run(SynthOptions::new(Preset::Small, 1), 0.0);
     check_common(&o);
     assert!(
@@ -157,7 +155,7 @@ fn synth_small_as_exported() {
         o.ate_after
     );
     assert!(
-        o.sigma[2] > 1.2 * o.sigma[0],
+        o.sigma[2] > 1.3 * o.sigma[0],
         "repeating σ_d {} vs textured {}",
         o.sigma[2],
         o.sigma[0]
@@ -167,12 +165,12 @@ fn synth_small_as_exported() {
 #[test]
 fn synth_tiny_perturbed_start() {
     // From a start perturbed further (±0.05 per tangent component) the BA returns to the
-    // minimum it finds from the export (measured: 3.5e-2 -> 9.6e-3).
+    // minimum it finds from the export (measured: 3.58e-2 -> 1.14e-3).
     let exported = run(SynthOptions::new(Preset::Tiny, 1), 0.0);
     let o = run(SynthOptions::new(Preset::Tiny, 1), 0.05);
     check_common(&o);
     assert!(
-        o.ate_after < 0.4 * o.ate_before,
+        o.ate_after < 0.1 * o.ate_before,
         "ATE {} -> {}",
         o.ate_before,
         o.ate_after
@@ -187,7 +185,7 @@ fn synth_tiny_perturbed_start() {
 
 #[test]
 fn synth_small_perturbed_start() {
-    // Measured (seed 1): 3.1e-2 -> 2.1e-3.
+    // Measured (seed 1): 3.08e-2 -> 2.06e-3.
     let o = run(SynthOptions::new(Preset::Small, 1), 0.03);
     check_common(&o);
     assert!(

@@ -49,6 +49,9 @@ pub enum Command {
     Synth(SynthArgs),
     /// Validate a dataset folder and its front-end export and print a summary.
     Check(CheckArgs),
+    /// The paper's comparison on a synthetic sequence: synthesize, reconstruct three ways
+    /// (raw baseline, DROID's filter, uncertainty-weighted), evaluate, sweep the bound.
+    Demo(DemoArgs),
 }
 
 /// `pvfusion reconstruct`.
@@ -94,7 +97,8 @@ pub struct ReconstructArgs {
     /// Per-pixel fusion weight: 1/σ_z (the paper), 1/σ_z², or 1 (the raw baseline).
     #[arg(long, default_value = "inv-sigma", value_parser = ["inv-sigma", "inv-var", "uniform"])]
     pub weighting: String,
-    /// Voxel size in export units, or `auto` (median depth / 200).
+    /// Voxel size in export units, or `auto` (median depth / 200, but at least the
+    /// footprint of one full-resolution pixel at the median depth).
     #[arg(long, default_value = "auto", value_name = "S|auto")]
     pub voxel_size: String,
     /// TSDF truncation in export units, or `auto` (4 voxels).
@@ -330,6 +334,37 @@ pub struct SynthArgs {
     /// Multiplier of the emulated gross-outlier rate.
     #[arg(long, default_value_t = 1.0, value_name = "S")]
     pub outliers: f64,
+}
+
+/// `pvfusion demo`.
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Output folder (created if missing): the sequence, one folder per method, the sweep,
+    /// demo.json and demo.txt.
+    #[arg(long, short = 'o', value_name = "DIR", default_value = "pvfusion-demo")]
+    pub out: PathBuf,
+    /// Size of the synthetic sequence.
+    #[arg(long, default_value = "small", value_parser = ["tiny", "small", "euroc"])]
+    pub preset: String,
+    /// Random seed of the synthetic sequence.
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Use this EuRoC-style dataset (with frontend.safetensors, the ground-truth CSV and
+    /// mav0/pointcloud0/data.ply) instead of synthesizing one.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["preset", "seed"])]
+    pub dataset: Option<PathBuf>,
+    /// The paper's bound on 1/W, meshed from the weighted volume for reference.
+    #[arg(long, default_value_t = 0.1, value_name = "B")]
+    pub paper_bound: f64,
+    /// Sweep bounds on the fused SDF std relative to the volume's reference std,
+    /// comma-separated (`inf` keeps everything observed).
+    #[arg(
+        long,
+        value_name = "K,...",
+        value_delimiter = ',',
+        default_value = "inf,4,2,1.5,1.25,1,0.8,0.6,0.45,0.3"
+    )]
+    pub sweep_bounds: Vec<String>,
 }
 
 /// `pvfusion check`.

@@ -322,7 +322,7 @@ pub fn evaluate(est: &TriMesh, gt: &TriMesh, opts: &EvalOptions) -> Result<EvalR
 /// Full evaluation:
 /// 1. the estimate's vertices are mapped by `opts.gt_from_est`, then a mesh is sampled at
 ///    `density_per_m2` in the ground-truth frame (seed `seed`); a cloud is used as is;
-/// 2. the ground truth likewise (seed `seed + 1`; no transform);
+/// 2. the ground truth likewise (seed `seed + 1`; no transform), see [`PreparedGroundTruth`];
 /// 3. optional point-to-plane ICP of the estimate onto the ground truth, with the normals of
 ///    the ground-truth mesh faces, else the cloud's normals, else PCA normals;
 /// 4. nearest-neighbour distances both ways (searched within `max(max_distance, tau)`) and
@@ -332,8 +332,101 @@ pub fn evaluate_detailed(
     gt: &TriMesh,
     opts: &EvalOptions,
 ) -> Result<Evaluation, EvalError> {
+    let prepared = PreparedGroundTruth::new(gt, opts)?;
+    evaluate_against(est, &prepared, opts)
+}
+
+/// The ground truth sampled and indexed once, so that several estimates can be scored
+/// against it ([`evaluate_against`]) without re-sampling it or rebuilding its kd-tree.
+/// Depends on `opts.density_per_m2` and `opts.seed` only.
+pub struct PreparedGroundTruth {
+    points: Vec<[f64; 3]>,
+    normals: Option<Vec<[f64; 3]>>,
+    normal_source: &'static str,
+    sampled: bool,
+    tree: KdTree,
+    density_per_m2: f64,
+    seed: u64,
+}
+
+impl PreparedGroundTruth {
+    /// Samples (a mesh) or takes (a cloud) the ground-truth points and builds their kd-tree.
+    pub fn new(gt: &TriMesh, opts: &EvalOptions) -> Result<Self, EvalError> {
+        validate(gt, "ground-truth mesh")?;
+        check_positive("density", opts.density_per_m2)?;
+        let gt_vertices = sample::positions_f64(gt);
+        let (gt_points, gt_normals, normal_source) = if gt.faces.is_empty() {
+            let normals = gt
+                .normals
+                .as_ref()
+                .filter(|n| n.len() == gt.len())
+                .map(|n| {
+                    n.iter()
+                        .map(|v| [v[0] as f64, v[1] as f64, v[2] as f64])
+                        .collect::<Vec<_>>()
+                });
+            (gt_vertices, normals, "cloud")
+        } else {
+            let s = sample::sample_triangles(
+                &gt_vertices,
+                &gt.faces,
+                opts.density_per_m2,
+                opts.seed.wrapping_add(1),
+            )?;
+            let normals = s
+                .faces
+                .iter()
+                .map(|&f| {
+                    gt.faces
+                        .get(f as usize)
+                        .map_or([0.0; 3], |face| sample::face_normal(&gt_vertices, face))
+                })
+                .collect();
+            (s.points, Some(normals), "mesh")
+        };
+        if gt_points.is_empty() {
+            return Err(EvalError::Empty {
+                what: "ground-truth mesh samples (total area × density < 1)",
+            });
+        }
+        let tree = KdTree::new(&gt_points);
+        Ok(PreparedGroundTruth {
+            points: gt_points,
+            normals: gt_normals,
+            normal_source,
+            sampled: !gt.faces.is_empty(),
+            tree,
+            density_per_m2: opts.density_per_m2,
+            seed: opts.seed,
+        })
+    }
+
+    /// Number of ground-truth points.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Whether there is no point (never true for a successfully prepared ground truth).
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+}
+
+/// Steps 1, 3 and 4 of [`evaluate_detailed`] against a prepared ground truth, which must have
+/// been prepared with the same density and seed as `opts`.
+pub fn evaluate_against(
+    est: &TriMesh,
+    gt: &PreparedGroundTruth,
+    opts: &EvalOptions,
+) -> Result<Evaluation, EvalError> {
+    if gt.density_per_m2 != opts.density_per_m2 || gt.seed != opts.seed {
+        return Err(EvalError::InvalidOption {
+            name: "density",
+            value: opts.density_per_m2,
+            reason: "the ground truth was prepared with another density or seed",
+        });
+    }
     validate(est, "estimated mesh")?;
-    validate(gt, "ground-truth mesh")?;
     check_positive("density", opts.density_per_m2)?;
     check_positive("max distance", opts.metrics.max_distance)?;
     check_positive("tau", opts.metrics.tau)?;
@@ -365,57 +458,20 @@ pub fn evaluate_detailed(
         });
     }
 
-    // 2. Ground truth.
-    let gt_vertices = sample::positions_f64(gt);
-    let (gt_points, gt_normals, normal_source) = if gt.faces.is_empty() {
-        let normals = gt
-            .normals
-            .as_ref()
-            .filter(|n| n.len() == gt.len())
-            .map(|n| {
-                n.iter()
-                    .map(|v| [v[0] as f64, v[1] as f64, v[2] as f64])
-                    .collect::<Vec<_>>()
-            });
-        (gt_vertices, normals, "cloud")
-    } else {
-        let s = sample::sample_triangles(
-            &gt_vertices,
-            &gt.faces,
-            opts.density_per_m2,
-            opts.seed.wrapping_add(1),
-        )?;
-        let normals = s
-            .faces
-            .iter()
-            .map(|&f| {
-                gt.faces
-                    .get(f as usize)
-                    .map_or([0.0; 3], |face| sample::face_normal(&gt_vertices, face))
-            })
-            .collect();
-        (s.points, Some(normals), "mesh")
-    };
-    if gt_points.is_empty() {
-        return Err(EvalError::Empty {
-            what: "ground-truth mesh samples (total area × density < 1)",
-        });
-    }
-    let gt_tree = KdTree::new(&gt_points);
-
     // 3. ICP.
     let mut final_t = *g;
     let icp_report = match &opts.icp {
         None => None,
         Some(io) => {
-            let (normals, source) = match gt_normals {
-                Some(n) => (n, normal_source),
-                None => (
-                    icp::estimate_normals(&gt_tree, &gt_points, io.normal_neighbours),
-                    "pca",
-                ),
+            let pca;
+            let (normals, source) = match &gt.normals {
+                Some(n) => (n, gt.normal_source),
+                None => {
+                    pca = icp::estimate_normals(&gt.tree, &gt.points, io.normal_neighbours);
+                    (&pca, "pca")
+                }
             };
-            let r = icp_point_to_plane(&est_points, &gt_tree, &normals, &Se3::identity(), io)?;
+            let r = icp_point_to_plane(&est_points, &gt.tree, normals, &Se3::identity(), io)?;
             est_points = icp::transform_all(&r.target_from_source, &est_points);
             let corr = sim3_of(&r.target_from_source);
             final_t = corr.compose(g);
@@ -434,18 +490,17 @@ pub fn evaluate_detailed(
 
     // 4. Distances and metrics.
     let radius = opts.metrics.max_distance.max(opts.metrics.tau);
-    let accuracy_distances = knn::nearest_distances_bounded_in(&gt_tree, &est_points, radius);
-    drop(gt_tree);
+    let accuracy_distances = knn::nearest_distances_bounded_in(&gt.tree, &est_points, radius);
     let est_tree = KdTree::new(&est_points);
-    let completeness_distances = knn::nearest_distances_bounded_in(&est_tree, &gt_points, radius);
+    let completeness_distances = knn::nearest_distances_bounded_in(&est_tree, &gt.points, radius);
     drop(est_tree);
     let m = metrics::compute_metrics(&accuracy_distances, &completeness_distances, &opts.metrics);
     let report = EvalReport {
         schema: "pvfusion-eval/1".into(),
         est_points: est_points.len(),
-        gt_points: gt_points.len(),
+        gt_points: gt.points.len(),
         est_sampled: !est.faces.is_empty(),
-        gt_sampled: !gt.faces.is_empty(),
+        gt_sampled: gt.sampled,
         density_per_m2: opts.density_per_m2,
         seed: opts.seed,
         metrics_options: opts.metrics,
@@ -463,7 +518,7 @@ pub fn evaluate_detailed(
         report,
         est_points,
         accuracy_distances,
-        gt_points,
+        gt_points: gt.points.clone(),
         completeness_distances,
     })
 }

@@ -16,9 +16,9 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use crate::eval::{
-    align_trajectories, error_cloud, evaluate_detailed, sweep_plots, write_sweep_csv, Alignment,
+    align_trajectories, error_cloud, evaluate_against, sweep_plots, write_sweep_csv, Alignment,
     ErrorCloudOptions, EvalError, EvalOptions, EvalReport, Evaluation, IcpOptions, MetricOptions,
-    SweepRow, TrajectoryReport, TransformReport,
+    PreparedGroundTruth, SweepRow, TrajectoryReport, TransformReport,
 };
 use crate::geom::{Se3, Sim3};
 use crate::io::euroc::{EurocDataset, EurocError, StampMatch};
@@ -358,7 +358,8 @@ fn read_obj_vertices(bytes: &[u8], path: &Path) -> Result<TriMesh, EvaluateError
     Ok(mesh)
 }
 
-fn read_input(path: &Path, what: &'static str) -> Result<TriMesh, EvaluateError> {
+/// [`read_mesh`], refusing an input without points (`what` names it in the error).
+pub fn read_input(path: &Path, what: &'static str) -> Result<TriMesh, EvaluateError> {
     let mesh = read_mesh(path)?;
     if mesh.positions.is_empty() {
         return Err(EvaluateError::EmptyInput {
@@ -468,7 +469,34 @@ pub fn evaluate_mesh(
     opts: &EvalOptions,
     trajectory: Option<TrajectoryReport>,
 ) -> Result<Evaluation, EvaluateError> {
-    let mut e = evaluate_detailed(est, gt, opts).map_err(|source| EvaluateError::Eval {
+    let prepared = prepare_ground_truth(gt, gt_path, opts)?;
+    evaluate_prepared(est, est_path, &prepared, gt_path, opts, trajectory)
+}
+
+/// Samples and indexes the ground truth once for several [`evaluate_prepared`] calls.
+pub fn prepare_ground_truth(
+    gt: &TriMesh,
+    gt_path: &Path,
+    opts: &EvalOptions,
+) -> Result<PreparedGroundTruth, EvaluateError> {
+    PreparedGroundTruth::new(gt, opts).map_err(|source| EvaluateError::Eval {
+        est: PathBuf::from("(none)"),
+        gt: gt_path.to_path_buf(),
+        source,
+    })
+}
+
+/// [`evaluate_mesh`] against a ground truth prepared by [`prepare_ground_truth`] with the
+/// same options.
+pub fn evaluate_prepared(
+    est: &TriMesh,
+    est_path: &Path,
+    gt: &PreparedGroundTruth,
+    gt_path: &Path,
+    opts: &EvalOptions,
+    trajectory: Option<TrajectoryReport>,
+) -> Result<Evaluation, EvaluateError> {
+    let mut e = evaluate_against(est, gt, opts).map_err(|source| EvaluateError::Eval {
         est: est_path.to_path_buf(),
         gt: gt_path.to_path_buf(),
         source,
@@ -882,8 +910,8 @@ impl SweepResult {
 }
 
 /// Runs a sweep: aligns once, reads the ground truth, the marker meshes and the volume, then
-/// for each bound extracts the mesh (`extract_mesh(volume, kind.mesh_bound(volume, b))`) and
-/// evaluates it; then the marker meshes. `progress("sweep", done, total)` is called after each evaluation.
+/// evaluates each bound with [`sweep_volume`]. `progress("sweep", done, total)` is called
+/// after each evaluation.
 pub fn run_sweep(
     p: &SweepParams,
     progress: &dyn Fn(&str, u64, u64),
@@ -894,21 +922,73 @@ pub fn run_sweep(
     let mut marker_meshes = Vec::new();
     for (label, path) in [("baseline", &p.baseline), ("DROID filter", &p.droid_filter)] {
         if let Some(path) = path {
-            marker_meshes.push((label, path.clone(), read_input(path, "marker mesh")?));
+            marker_meshes.push((
+                label.to_string(),
+                path.clone(),
+                read_input(path, "marker mesh")?,
+            ));
         }
     }
     let volume = Volume::read_safetensors(&p.volume)?;
     let opts = eval_options(&p.eval, g);
-    let total = (p.bounds.len() + marker_meshes.len()) as u64;
+    let gt = prepare_ground_truth(&gt, &p.gt, &opts)?;
+    let input = SweepInput {
+        volume: &volume,
+        volume_path: &p.volume,
+        gt: &gt,
+        gt_path: &p.gt,
+        opts: &opts,
+        trajectory: traj,
+    };
+    sweep_volume(&input, &p.bounds, p.kind, marker_meshes, progress)
+}
+
+/// What [`sweep_volume`] evaluates against.
+pub struct SweepInput<'a> {
+    /// The fused volume.
+    pub volume: &'a Volume,
+    /// Its file (names the meshes in errors and in `sweep.json`).
+    pub volume_path: &'a Path,
+    /// Ground truth, sampled and indexed.
+    pub gt: &'a PreparedGroundTruth,
+    /// Its file (for errors).
+    pub gt_path: &'a Path,
+    /// Evaluation options, the alignment included.
+    pub opts: &'a EvalOptions,
+    /// The trajectory alignment's report, copied into every report.
+    pub trajectory: Option<TrajectoryReport>,
+}
+
+/// For each bound, extracts the mesh (`extract_mesh(volume, kind.mesh_bound(volume, b))`) and
+/// evaluates it; then evaluates the `(label, path, mesh)` markers. An empty mesh gets no
+/// report. `progress("sweep", done, total)` is called after each evaluation.
+pub fn sweep_volume(
+    input: &SweepInput<'_>,
+    bounds: &[f64],
+    kind: BoundKind,
+    markers: Vec<(String, PathBuf, TriMesh)>,
+    progress: &dyn Fn(&str, u64, u64),
+) -> Result<SweepResult, EvaluateError> {
+    let total = (bounds.len() + markers.len()) as u64;
     progress("sweep", 0, total);
-    let mut rows = Vec::with_capacity(p.bounds.len());
-    for (i, &b) in p.bounds.iter().enumerate() {
-        let mesh = extract_mesh(&volume, p.kind.mesh_bound(&volume, b));
+    let mut rows = Vec::with_capacity(bounds.len());
+    for (i, &b) in bounds.iter().enumerate() {
+        let mesh = extract_mesh(input.volume, kind.mesh_bound(input.volume, b));
         let report = if mesh.faces.is_empty() {
             None
         } else {
-            let label = PathBuf::from(format!("{} (bound {b})", p.volume.display()));
-            Some(evaluate_mesh(&mesh, &label, &gt, &p.gt, &opts, traj.clone())?.report)
+            let label = PathBuf::from(format!("{} (bound {b})", input.volume_path.display()));
+            Some(
+                evaluate_prepared(
+                    &mesh,
+                    &label,
+                    input.gt,
+                    input.gt_path,
+                    input.opts,
+                    input.trajectory.clone(),
+                )?
+                .report,
+            )
         };
         rows.push(SweepEntry {
             bound: b,
@@ -918,23 +998,29 @@ pub fn run_sweep(
         });
         progress("sweep", i as u64 + 1, total);
     }
-    drop(volume);
-    let mut markers = Vec::new();
-    for (k, (label, path, mesh)) in marker_meshes.into_iter().enumerate() {
-        let e = evaluate_mesh(&mesh, &path, &gt, &p.gt, &opts, traj.clone())?;
-        markers.push(SweepMarker {
-            label: label.into(),
+    let mut out = Vec::new();
+    for (k, (label, path, mesh)) in markers.into_iter().enumerate() {
+        let e = evaluate_prepared(
+            &mesh,
+            &path,
+            input.gt,
+            input.gt_path,
+            input.opts,
+            input.trajectory.clone(),
+        )?;
+        out.push(SweepMarker {
+            label,
             path,
             report: e.report,
         });
-        progress("sweep", (p.bounds.len() + k + 1) as u64, total);
+        progress("sweep", (bounds.len() + k + 1) as u64, total);
     }
     Ok(SweepResult {
         schema: SWEEP_SCHEMA.into(),
-        bound_kind: p.kind,
-        volume: p.volume.clone(),
+        bound_kind: kind,
+        volume: input.volume_path.to_path_buf(),
         rows,
-        markers,
+        markers: out,
     })
 }
 

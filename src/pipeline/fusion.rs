@@ -122,7 +122,8 @@ pub struct FusionParams {
     /// Per-pixel weight.
     #[serde(serialize_with = "ser_weighting")]
     pub weighting: Weighting,
-    /// Voxel size; `None` = auto (median depth / 200).
+    /// Voxel size; `None` = auto (median depth / 200, at least one pixel's footprint: see
+    /// [`resolve_geometry`]).
     pub voxel_size: Option<f64>,
     /// Truncation τ; `None` = auto (4 voxels).
     pub truncation: Option<f64>,
@@ -262,9 +263,17 @@ pub fn keyframe_maps(
 }
 
 /// Chooses the voxel size, truncation and depth range from the BA's coarse depths.
+///
+/// Auto voxel size: `s = max(median(z) / 200, median(z) / f)` with `f` the smaller focal
+/// length of the full-resolution (×8) maps, in pixels: the scene-relative resolution of
+/// [`auto_params`], but never finer than the footprint of one full-resolution pixel at the
+/// median depth — a voxel smaller than a pixel's footprint is hit by no ray of many
+/// keyframes and only adds noise. (512-pixel-wide maps have `f` ≈ 300 > 200, so the
+/// footprint only matters for small images such as synth `tiny`.)
 pub fn resolve_geometry(
     state: &BaState,
     cov: &Covariance,
+    intrinsics: [f64; 4],
     params: &FusionParams,
 ) -> Result<(f64, f64, [f64; 2])> {
     let depths: Vec<f32> = state
@@ -274,10 +283,12 @@ pub fn resolve_geometry(
         .filter(|(d, v)| v.is_finite() && **d > 0.0)
         .map(|(d, _)| (1.0 / d) as f32)
         .collect();
-    let (auto_voxel, _) = auto_params(&depths)?;
-    let voxel = params.voxel_size.unwrap_or(auto_voxel);
+    let (relative_voxel, _) = auto_params(&depths)?;
+    let median = relative_voxel * 200.0;
+    let f_full = 8.0 * intrinsics[0].min(intrinsics[1]);
+    let footprint = if f_full > 0.0 { median / f_full } else { 0.0 };
+    let voxel = params.voxel_size.unwrap_or(relative_voxel.max(footprint));
     let trunc = params.truncation.unwrap_or(4.0 * voxel);
-    let median = auto_voxel * 200.0;
     let max_depth = params.max_depth.unwrap_or(4.0 * median);
     Ok((voxel, trunc, [params.min_depth, max_depth]))
 }
@@ -293,7 +304,7 @@ pub fn fuse(
     params: &FusionParams,
     progress: &(dyn Fn(&str, u64, u64) + Sync),
 ) -> Result<(Volume, TriMesh, FusionReport)> {
-    let (voxel, trunc, range) = resolve_geometry(state, cov, params)?;
+    let (voxel, trunc, range) = resolve_geometry(state, cov, export.intrinsics, params)?;
     let mut vp = VolumeParams::new(voxel, trunc);
     vp.max_depth = range[1];
     vp.weighting = params.weighting;

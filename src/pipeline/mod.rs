@@ -2,6 +2,7 @@
 //! validated parameters and an optional progress callback, so the library needs no terminal.
 
 pub mod check;
+pub mod demo;
 pub mod evaluate;
 pub mod fusion;
 pub mod memory;

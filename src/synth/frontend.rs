@@ -41,6 +41,10 @@ pub struct EmulationParams {
     pub p_out_repeat: f64,
     /// Probability that the front end notices an outlier (lowers its weight).
     pub p_detect: f64,
+    /// Weight logit of a well-textured, short-range, inlier pixel.
+    pub conf_bias: f64,
+    /// Weight logit lost per e-fold of the pixel's flow noise over the floor σ₀.
+    pub conf_slope: f64,
     /// Logit subtracted from the weight of an outlier the front end notices.
     pub detect_penalty: f64,
     /// Logit subtracted from the weight of every pixel on a repeating pattern (an ambiguous
@@ -65,6 +69,8 @@ impl Default for EmulationParams {
             p_out_lowtex: 0.3,
             p_out_repeat: 0.3,
             p_detect: 0.97,
+            conf_bias: 2.8,
+            conf_slope: 3.0,
             detect_penalty: 6.0,
             repeat_penalty: 1.0,
             w_invalid: 0.02,
@@ -138,8 +144,10 @@ fn sigmoid(x: f64) -> f64 {
 ///   [`EmulationParams::p_outlier`] an outlier: on a repeating pattern the projection of
 ///   `X_p ± P·u` or `X_p ± P·v` (one period along a pattern direction), elsewhere
 ///   `p* + ρ (cos α, sin α)` with ρ ~ U(2, 6) coarse pixels;
-/// * weight per component `σ(b + 0.8 n₁ + 0.4 n_c)` with `b = 2.8 − 3.5 c − 0.5 [|i−j| > radius]`,
-///   minus 3.5 for an outlier the front end notices (probability `p_detect`), so some
+/// * weight per component `σ(b + 0.8 n₁ + 0.4 n_c)` with
+///   `b = 2.8 − 3 ln(σ̄/σ₀) − 0.5 [|i−j| > radius] − 1 [repeating]` (`σ̄` the pixel's flow
+///   noise without the noise multiplier), minus 6 for an outlier the front end notices
+///   (probability `p_detect`), so some
 ///   outliers stay confident and some inliers are timid;
 /// * invalid pixels: weight uniform in `[0, w_invalid)`, target finite (clamped projection,
 ///   or the pixel itself when behind the camera).
@@ -251,8 +259,15 @@ pub fn emulate_edge(
             let t = tgt + Vector2::new(n[0], n[1]) * sigma;
             target[2 * p] = t.x as f32;
             target[2 * p + 1] = t.y as f32;
+            // Confidence falls with the expected flow error: logit slope −conf_slope per
+            // e-fold of σ/σ₀ (σ without the noise multiplier), so the weight tracks the
+            // inverse noise variance over most of its range (a trained network's
+            // calibration), with some saturation at the top.
             let c = prm.lowness(src.texture[p]);
-            let mut b = 2.8 - 3.5 * c - if long_range { 0.5 } else { 0.0 };
+            let rel_sigma = (prm.sigma_floor + prm.sigma_amp * c) / prm.sigma_floor;
+            let mut b = prm.conf_bias
+                - prm.conf_slope * rel_sigma.ln()
+                - if long_range { 0.5 } else { 0.0 };
             if label == LABEL_REPEATING {
                 b -= prm.repeat_penalty;
             }

@@ -38,7 +38,7 @@ use world::Scene;
 /// A size preset.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Preset {
-    /// About 8 keyframes at 128×96: unit tests, seconds.
+    /// About 8 keyframes at 256×192: unit tests, seconds.
     Tiny,
     /// About 40 keyframes at 512×384: the demo.
     Small,
@@ -143,7 +143,7 @@ impl Settings {
     /// Resolves and validates the options.
     pub fn from_options(opts: &SynthOptions) -> Result<Settings> {
         let (kf, size, stride, ss) = match opts.preset {
-            Preset::Tiny => (8, [96, 128], 4, 1),
+            Preset::Tiny => (8, [192, 256], 4, 1),
             Preset::Small => (40, [384, 512], 5, 2),
             Preset::Euroc => (300, [384, 512], 4, 1),
         };

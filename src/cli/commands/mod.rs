@@ -2,6 +2,7 @@
 //! One file per subcommand.
 
 mod check;
+mod demo;
 mod evaluate;
 mod reconstruct;
 mod remesh;
@@ -22,5 +23,6 @@ pub fn run(cli: &Cli) -> Result<ExitCode> {
         Command::Evaluate(a) => evaluate::run(a, quiet),
         Command::Synth(a) => synth::run(a, quiet),
         Command::Check(a) => check::run(a, quiet),
+        Command::Demo(a) => demo::run(a, quiet),
     }
 }

@@ -1,0 +1,422 @@
+//! `pvfusion demo`: the paper's comparison (its Tables 1 and 2) on a synthetic sequence, in
+//! one call.
+//!
+//! 1. [`crate::synth::generate`] writes a synthetic EuRoC-style sequence with its front-end
+//!    export and ground truth to `OUT/sequence` (or an existing dataset with a ground-truth
+//!    cloud is used as given).
+//! 2. The dense BA and the covariance run **once** ([`crate::ba::solve_with_covariance`]);
+//!    every method fuses the same optimised state, so the comparison isolates the fusion.
+//! 3. Three fusions, as the paper compares them:
+//!    * **raw baseline**: every pixel weight 1, no bound (`--weighting uniform
+//!      --max-uncertainty inf`);
+//!    * **DROID filter**: DROID-SLAM's multi-view consistency filter, then uniform weights
+//!      and no bound (`--filter droid --weighting uniform --max-uncertainty inf`);
+//!    * **uncertainty-weighted**: `w = 1/σ_z` with the default bound (`--max-std-rel 1`),
+//!      and the same volume meshed at the paper's `1/W ≤ 0.1` for reference.
+//! 4. The trajectory is aligned once to the dataset's ground truth (Sim(3) Umeyama on the
+//!    keyframe positions, exactly as `pvfusion evaluate --align trajectory`), and every mesh
+//!    is scored with the same options: accuracy and completeness RMSE (metres, distances
+//!    beyond the cap dropped), precision, recall and F-score at τ.
+//! 5. The weighted volume is swept over the std-rel bound (the sweep of
+//!    `pvfusion evaluate --sweep`), with the two baselines as markers.
+//!
+//! Outputs in `OUT`: `sequence/` (unless a dataset was given), `trajectory.txt`,
+//! `baseline/mesh.ply`, `droid-filter/mesh.ply`, `weighted/mesh.ply` with
+//! `weighted/volume.safetensors`, `weighted-paper/mesh.ply`, `sweep/` (CSV, JSON, two SVG
+//! plots), `demo.json` and `demo.txt` (the printed table). Every file is written atomically.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::ba::{self, BaParams};
+use crate::error::{Error, Result};
+use crate::eval::{EvalReport, TrajectoryReport};
+use crate::filter::DroidFilterOptions;
+use crate::io::atomic;
+use crate::io::euroc::EurocDataset;
+use crate::io::frontend::read_export;
+use crate::mesh::marching_cubes::extract_mesh;
+use crate::mesh::TriMesh;
+use crate::pipeline::evaluate::{
+    align_to_dataset, eval_options, evaluate_prepared, prepare_ground_truth, read_input,
+    sweep_volume, write_sweep, BoundKind, EvaluateParams, SweepInput, SweepResult,
+};
+use crate::pipeline::fusion::{
+    self, resolve_bound, BoundRule, DepthFilter, FusionParams, FusionReport, MeshFormat,
+};
+use crate::pipeline::reconstruct::{write_trajectory, StageTime};
+use crate::synth::{self, SynthOptions};
+use crate::tsdf::Weighting;
+
+/// Where the sequence comes from.
+#[derive(Clone, Debug)]
+pub enum DemoInput {
+    /// Generate a synthetic sequence into `OUT/sequence`.
+    Synth(SynthOptions),
+    /// Use an existing EuRoC-style dataset folder with `frontend.safetensors`, the
+    /// ground-truth CSV and `mav0/pointcloud0/data.ply`.
+    Dataset(PathBuf),
+}
+
+/// Parameters of a demo run.
+#[derive(Clone, Debug)]
+pub struct DemoParams {
+    /// The sequence.
+    pub input: DemoInput,
+    /// Output folder (created if missing).
+    pub out: PathBuf,
+    /// Bundle-adjustment parameters (shared by every method).
+    pub ba: BaParams,
+    /// Fusion parameters of the weighted method; the baselines change only the weighting,
+    /// the filter and the bound.
+    pub fusion: FusionParams,
+    /// The paper's reference bound on `1/W` (0.1 in the paper).
+    pub paper_bound: f64,
+    /// Sweep bounds on the fused std relative to the volume's reference std.
+    pub sweep_bounds: Vec<f64>,
+    /// Evaluation parameters (sampling density, seed, cap, τ); the alignment is computed
+    /// by the demo.
+    pub eval: EvaluateParams,
+}
+
+/// The sweep's default std-rel bounds: from everything observed to a quarter of the
+/// reference std, the default (1) included.
+pub const DEFAULT_SWEEP_BOUNDS: [f64; 10] =
+    [f64::INFINITY, 4.0, 2.0, 1.5, 1.25, 1.0, 0.8, 0.6, 0.45, 0.3];
+
+impl DemoParams {
+    /// Defaults for a synthetic sequence.
+    pub fn new(input: DemoInput, out: PathBuf) -> Self {
+        DemoParams {
+            input,
+            out,
+            ba: BaParams::default(),
+            fusion: FusionParams::default(),
+            paper_bound: 0.1,
+            sweep_bounds: DEFAULT_SWEEP_BOUNDS.to_vec(),
+            eval: EvaluateParams::default(),
+        }
+    }
+}
+
+/// One compared method.
+#[derive(Clone, Debug, Serialize)]
+pub struct DemoMethod {
+    /// Short key, also the sub-folder name.
+    pub key: String,
+    /// Label in the table.
+    pub label: String,
+    /// The equivalent `pvfusion reconstruct` options.
+    pub options: String,
+    /// The mesh file.
+    pub mesh: PathBuf,
+    /// Mesh triangles.
+    pub triangles: usize,
+    /// The evaluation; `None` when the mesh is empty.
+    pub report: Option<EvalReport>,
+}
+
+/// What a demo run found (serialised as `demo.json`).
+#[derive(Clone, Debug, Serialize)]
+pub struct DemoResult {
+    /// `"pvfusion-demo/1"`.
+    pub schema: String,
+    /// The dataset folder used.
+    pub dataset: PathBuf,
+    /// Preset and seed when synthetic.
+    pub synth: Option<String>,
+    /// Keyframes and edges of the export.
+    pub keyframes: usize,
+    /// Edges of the export.
+    pub edges: usize,
+    /// The trajectory alignment (ATE in metres).
+    pub trajectory: TrajectoryReport,
+    /// The methods, in table order.
+    pub methods: Vec<DemoMethod>,
+    /// The fusion reports of the baseline, the DROID filter and the weighted fusion.
+    pub fusion: Vec<FusionReport>,
+    /// The sweep of the weighted volume.
+    pub sweep: SweepResult,
+    /// `1 − acc_rmse(weighted) / acc_rmse(baseline)`: the accuracy gain of the default.
+    pub accuracy_gain: Option<f64>,
+    /// Per-stage wall times.
+    pub stages: Vec<StageTime>,
+}
+
+/// Schema identifier of `demo.json`.
+pub const DEMO_SCHEMA: &str = "pvfusion-demo/1";
+
+/// Runs the demo; see the module docs. `progress(stage, done, total)` as elsewhere.
+pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Result<DemoResult> {
+    let mut stages = Vec::new();
+    let mut stage = |name: &str, t: Instant| {
+        stages.push(StageTime {
+            stage: name.into(),
+            seconds: t.elapsed().as_secs_f64(),
+        })
+    };
+    std::fs::create_dir_all(&p.out).map_err(|e| Error::io(&p.out, e))?;
+
+    // 1. The sequence.
+    let t = Instant::now();
+    let (dataset, synth_desc) = match &p.input {
+        DemoInput::Synth(o) => {
+            let dir = p.out.join("sequence");
+            synth::generate(o, &dir, progress)?;
+            (dir, Some(format!("{} seed {}", o.preset, o.seed)))
+        }
+        DemoInput::Dataset(d) => (d.clone(), None),
+    };
+    stage("synth", t);
+    let frontend = crate::pipeline::check::default_frontend(&dataset);
+    let gt_path = dataset.join("mav0").join("pointcloud0").join("data.ply");
+    let export = read_export(&frontend)?;
+    let ds = EurocDataset::open(&dataset)?;
+
+    // 2. BA and covariance, once.
+    let t = Instant::now();
+    let iters = p.ba.max_iters as u64;
+    progress("ba", 0, iters);
+    let (state, _ba_report, cov) = ba::solve_with_covariance(&export, &p.ba, &mut |i, _| {
+        progress("ba", (i as u64 + 1).min(iters), iters)
+    })
+    .map_err(|source| Error::Ba {
+        path: frontend.clone(),
+        source,
+    })?;
+    progress("ba", iters, iters);
+    stage("ba+covariance", t);
+    let isolated = export.isolated_keyframes();
+    let traj_path = p.out.join("trajectory.txt");
+    write_trajectory(&traj_path, &export, &state, &isolated)?;
+    let alignment = align_to_dataset(&traj_path, &dataset)?;
+    let trajectory = TrajectoryReport::from(&alignment);
+    let opts = eval_options(&p.eval, alignment.gt_from_est);
+
+    // 3. The three fusions.
+    let baseline = FusionParams {
+        weighting: Weighting::Uniform,
+        bound: BoundRule::MaxUncertainty(f64::INFINITY),
+        filter: DepthFilter::None,
+        ..p.fusion.clone()
+    };
+    let droid = FusionParams {
+        filter: DepthFilter::Droid(DroidFilterOptions::default()),
+        ..baseline.clone()
+    };
+    let runs = [
+        ("baseline", &baseline),
+        ("droid-filter", &droid),
+        ("weighted", &p.fusion),
+    ];
+    let mut meshes: Vec<(String, TriMesh)> = Vec::new();
+    let mut fusion_reports = Vec::new();
+    let mut weighted_volume = None;
+    for (key, params) in runs {
+        let t = Instant::now();
+        let (volume, mesh, report) = fusion::fuse(
+            Some(&ds),
+            &export,
+            &state,
+            &cov,
+            &isolated,
+            params,
+            progress,
+        )?;
+        let dir = p.out.join(key);
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        fusion::write_mesh(&dir, &mesh, MeshFormat::Ply, false)?;
+        if key == "weighted" {
+            fusion::write_volume(&dir.join("volume.safetensors"), &volume)?;
+            weighted_volume = Some(volume);
+        }
+        meshes.push((key.to_string(), mesh));
+        fusion_reports.push(report);
+        stage(&format!("fusion {key}"), t);
+    }
+    let Some(volume) = weighted_volume else {
+        return Err(Error::Invalid(
+            "demo: the weighted fusion produced no volume".into(),
+        ));
+    };
+    let paper_mesh = extract_mesh(
+        &volume,
+        resolve_bound(&volume, BoundRule::MaxUncertainty(p.paper_bound)),
+    );
+    let dir = p.out.join("weighted-paper");
+    std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+    fusion::write_mesh(&dir, &paper_mesh, MeshFormat::Ply, false)?;
+    meshes.push(("weighted-paper".into(), paper_mesh));
+
+    // 4. Evaluation of every mesh with the same alignment and options.
+    let t = Instant::now();
+    let gt = read_input(&gt_path, "ground truth")?;
+    let gt = prepare_ground_truth(&gt, &gt_path, &opts)?;
+    let labels = [
+        (
+            "raw baseline",
+            "--weighting uniform --max-uncertainty inf".to_string(),
+        ),
+        (
+            "DROID filter",
+            "--filter droid --weighting uniform --max-uncertainty inf".to_string(),
+        ),
+        (
+            "uncertainty-weighted (default bound)",
+            format!(
+                "--weighting {} --{}",
+                p.fusion.weighting.name(),
+                fusion::rule_desc(&p.fusion.bound)
+            ),
+        ),
+        (
+            "uncertainty-weighted, paper's bound",
+            format!(
+                "--weighting {} --max-uncertainty {}",
+                p.fusion.weighting.name(),
+                p.paper_bound
+            ),
+        ),
+    ];
+    let mut methods = Vec::new();
+    let n_eval = meshes.len() as u64;
+    progress("evaluate", 0, n_eval);
+    for (i, ((key, mesh), (label, options))) in meshes.iter().zip(labels).enumerate() {
+        let path = p.out.join(key).join("mesh.ply");
+        let report = if mesh.faces.is_empty() {
+            None
+        } else {
+            Some(
+                evaluate_prepared(mesh, &path, &gt, &gt_path, &opts, Some(trajectory.clone()))?
+                    .report,
+            )
+        };
+        methods.push(DemoMethod {
+            key: key.clone(),
+            label: label.to_string(),
+            options,
+            mesh: path,
+            triangles: mesh.faces.len(),
+            report,
+        });
+        progress("evaluate", i as u64 + 1, n_eval);
+    }
+    stage("evaluate", t);
+
+    // 5. The sweep of the weighted volume, the baselines as markers.
+    let t = Instant::now();
+    let markers: Vec<(String, PathBuf, TriMesh)> = meshes
+        .into_iter()
+        .zip(&methods)
+        .filter(|((key, m), _)| (key == "baseline" || key == "droid-filter") && !m.faces.is_empty())
+        .map(|((_, m), d)| (d.label.clone(), d.mesh.clone(), m))
+        .collect();
+    let volume_path = p.out.join("weighted").join("volume.safetensors");
+    let input = SweepInput {
+        volume: &volume,
+        volume_path: &volume_path,
+        gt: &gt,
+        gt_path: &gt_path,
+        opts: &opts,
+        trajectory: Some(trajectory.clone()),
+    };
+    let sweep = sweep_volume(
+        &input,
+        &p.sweep_bounds,
+        BoundKind::StdRel,
+        markers,
+        progress,
+    )?;
+    write_sweep(&sweep, &p.out.join("sweep"))?;
+    stage("sweep", t);
+
+    let acc = |key: &str| {
+        methods
+            .iter()
+            .find(|m| m.key == key)
+            .and_then(|m| m.report.as_ref())
+            .and_then(|r| r.accuracy.rmse)
+    };
+    let accuracy_gain = match (acc("weighted"), acc("baseline")) {
+        (Some(w), Some(b)) if b > 0.0 => Some(1.0 - w / b),
+        _ => None,
+    };
+    let result = DemoResult {
+        schema: DEMO_SCHEMA.into(),
+        dataset,
+        synth: synth_desc,
+        keyframes: export.n,
+        edges: export.e,
+        trajectory,
+        methods,
+        fusion: fusion_reports,
+        sweep,
+        accuracy_gain,
+        stages,
+    };
+    let json = serde_json::to_vec_pretty(&result)
+        .map_err(|e| Error::Invalid(format!("demo.json: {e}")))?;
+    atomic::write_bytes_atomic(&p.out.join("demo.json"), &json)?;
+    atomic::write_bytes_atomic(&p.out.join("demo.txt"), demo_text(&result).as_bytes())?;
+    Ok(result)
+}
+
+/// A length in metres, or `-` when absent.
+fn m(x: Option<f64>) -> String {
+    x.map_or_else(|| "-".into(), |v| format!("{v:.4}"))
+}
+
+/// The table `pvfusion demo` prints, in the shape of the paper's Tables 1 and 2.
+pub fn demo_text(r: &DemoResult) -> String {
+    use std::fmt::Write as _;
+    let mut s = String::new();
+    let src = r.synth.as_deref().unwrap_or("dataset");
+    let _ = writeln!(
+        s,
+        "{} ({src}): {} keyframes, {} edges; ATE after Sim(3) alignment {:.4} m",
+        r.dataset.display(),
+        r.keyframes,
+        r.edges,
+        r.trajectory.rmse_after
+    );
+    let _ = writeln!(
+        s,
+        "{:<38} {:>11} {:>12} {:>9} {:>9} {:>9} {:>10}",
+        "method", "acc RMSE m", "comp RMSE m", "precision", "recall", "F-score", "triangles"
+    );
+    for d in &r.methods {
+        let (a, c, pr, re, f) = match &d.report {
+            Some(x) => (
+                m(x.accuracy.rmse),
+                m(x.completeness.rmse),
+                format!("{:.3}", x.precision),
+                format!("{:.3}", x.recall),
+                format!("{:.3}", x.fscore),
+            ),
+            None => ("-".into(), "-".into(), "-".into(), "-".into(), "-".into()),
+        };
+        let _ = writeln!(
+            s,
+            "{:<38} {a:>11} {c:>12} {pr:>9} {re:>9} {f:>9} {:>10}",
+            d.label, d.triangles
+        );
+    }
+    if let Some(rep) = r.methods.first().and_then(|d| d.report.as_ref()) {
+        let o = &rep.metrics_options;
+        let _ = writeln!(
+            s,
+            "distances beyond {} m dropped from the RMSEs; precision/recall at τ = {} m",
+            o.max_distance, o.tau
+        );
+    }
+    if let Some(g) = r.accuracy_gain {
+        let _ = writeln!(
+            s,
+            "uncertainty-weighted vs raw baseline: accuracy RMSE {:+.0} %",
+            -100.0 * g
+        );
+    }
+    s
+}
