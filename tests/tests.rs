@@ -3,6 +3,7 @@
 
 mod check;
 mod cli;
+mod demo;
 mod evaluate;
 mod reconstruct;
 mod synth;

@@ -1,0 +1,89 @@
+//! `pvfusion demo` end to end on the `tiny` preset: the paper's ordering holds.
+
+use serde_json::Value;
+
+use crate::util::{pvfusion, stderr, stdout};
+
+fn acc(d: &Value, key: &str) -> f64 {
+    let m = d["methods"]
+        .as_array()
+        .expect("methods")
+        .iter()
+        .find(|m| m["key"] == key)
+        .unwrap_or_else(|| panic!("no method {key}"));
+    m["report"]["accuracy"]["rmse"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{key} has no accuracy RMSE"))
+}
+
+fn comp(d: &Value, key: &str) -> f64 {
+    let m = d["methods"]
+        .as_array()
+        .expect("methods")
+        .iter()
+        .find(|m| m["key"] == key)
+        .unwrap_or_else(|| panic!("no method {key}"));
+    m["report"]["completeness"]["rmse"]
+        .as_f64()
+        .unwrap_or_else(|| panic!("{key} has no completeness RMSE"))
+}
+
+#[test]
+fn tiny_weighted_fusion_is_more_accurate_than_the_raw_baseline() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let o = pvfusion()
+        .args([
+            "demo",
+            "--preset",
+            "tiny",
+            "--seed",
+            "1",
+            "--sweep-bounds",
+            "inf,1,0.5",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    for label in ["raw baseline", "DROID filter", "uncertainty-weighted"] {
+        assert!(
+            text.contains(label),
+            "{label} missing from the table:\n{text}"
+        );
+    }
+    for f in [
+        "demo.json",
+        "demo.txt",
+        "trajectory.txt",
+        "baseline/mesh.ply",
+        "droid-filter/mesh.ply",
+        "weighted/mesh.ply",
+        "weighted/volume.safetensors",
+        "weighted-paper/mesh.ply",
+        "sweep/sweep.csv",
+        "sweep/sweep_tradeoff.svg",
+        "sequence/frontend.safetensors",
+    ] {
+        assert!(out.join(f).is_file(), "{f} not written");
+    }
+    let d: Value = serde_json::from_slice(&std::fs::read(out.join("demo.json")).unwrap()).unwrap();
+    let (w, b) = (acc(&d, "weighted"), acc(&d, "baseline"));
+    // The paper's claim, with margin: measured 0.071 vs 0.168 m (−58 %) on seed 1.
+    assert!(w < 0.7 * b, "weighted accuracy RMSE {w} vs baseline {b}");
+    // The weighted mesh keeps more of the surface than DROID's filter.
+    let (cw, cd) = (comp(&d, "weighted"), comp(&d, "droid-filter"));
+    assert!(
+        cw < cd,
+        "weighted completeness RMSE {cw} vs DROID filter {cd}"
+    );
+    // Raising the bound never makes the sweep's mesh smaller.
+    let rows = d["sweep"]["rows"].as_array().unwrap();
+    let faces: Vec<u64> = rows
+        .iter()
+        .map(|r| r["mesh_faces"].as_u64().unwrap())
+        .collect();
+    assert!(faces.windows(2).all(|f| f[0] >= f[1]), "{faces:?}");
+}
