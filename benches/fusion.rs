@@ -7,6 +7,15 @@
 //! 1 m around the room's centre; depth is ray-cast exactly, `σ_z = 0.01 z²`, the weighting is
 //! the default 1/σ_z and τ = 4 voxels.
 //!
+//! `--depths FILE --export FILE` fuses real pipeline keyframes instead: the full-resolution
+//! `depth`, `depth_sigma` and `poses` (`cam_from_world`) of a `depths.safetensors` written by
+//! `pvfusion reconstruct --save-depths`, with the export's intrinsics × 8 (e.g. synth `euroc`;
+//! `--frames N` keeps the first N keyframes, `--voxels` must then be given; there is no analytic
+//! surface to score the mesh against).
+//!
+//! `--bound-rel K` meshes at `reconstruct`'s relative std bound (`--max-std-rel K`; its default
+//! is K = 1) instead of everything observed.
+//!
 //! `--dump DIR` writes the keyframes as NumPy files (`depth.npy` [N, H, W] f32 metres,
 //! `depth_sigma.npy` [N, H, W] f32, `cam_from_world.npy` [N, 4, 4] f64, `intrinsics.npy`
 //! [3, 3] f64) and the timings and mesh scores as `pvfusion.json`, for
@@ -14,7 +23,9 @@
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use pvfusion::geom::Se3;
+use pvfusion::io::safetensors::SafeTensorsFile;
 use pvfusion::mesh::marching_cubes::{extract_mesh, MeshBound};
+use pvfusion::pipeline::fusion::{resolve_bound, BoundRule};
 use pvfusion::tsdf::{DepthFrame, Volume, VolumeParams, Weighting};
 use std::io::Write;
 use std::path::Path;
@@ -23,6 +34,59 @@ use std::time::Instant;
 const W: usize = 512;
 const H: usize = 384;
 const K: [f64; 4] = [300.0, 300.0, 255.5, 191.5];
+
+/// The keyframes to fuse: size, intrinsics, poses, depth and σ_z maps.
+struct Keyframes {
+    width: usize,
+    height: usize,
+    intrinsics: [f64; 4],
+    poses: Vec<Se3>,
+    depths: Vec<Vec<f32>>,
+    sigmas: Vec<Vec<f32>>,
+    /// The analytic room (mesh errors can be scored) or pipeline keyframes.
+    analytic: bool,
+}
+
+/// Reads `depth`, `depth_sigma` and `poses` of the first `frames` keyframes of a
+/// `depths.safetensors` and the full-resolution intrinsics (coarse × 8) of the export.
+fn load_keyframes(depths: &Path, export: &Path, frames: Option<usize>) -> Keyframes {
+    let f = SafeTensorsFile::open(depths).expect("open depths.safetensors");
+    let d = f.tensor("depth").expect("tensor depth");
+    let sg = f.tensor("depth_sigma").expect("tensor depth_sigma");
+    let shape = d.shape().to_vec();
+    assert_eq!(shape.len(), 3, "depth must be [N, H, W]");
+    let (n, height, width) = (shape[0], shape[1], shape[2]);
+    let n = frames.map_or(n, |k| k.min(n));
+    let poses_v = f.tensor("poses").expect("tensor poses").to_f64_vec();
+    let poses = (0..n)
+        .map(|k| {
+            let mut a = [0.0; 7];
+            a.copy_from_slice(&poses_v[7 * k..7 * k + 7]);
+            Se3::from_txyz_qxyzw(&a)
+        })
+        .collect();
+    let depths = (0..n)
+        .map(|k| d.slice_first_axis(k).expect("depth row"))
+        .collect();
+    let sigmas = (0..n)
+        .map(|k| sg.slice_first_axis(k).expect("depth_sigma row"))
+        .collect();
+    let e = SafeTensorsFile::open(export).expect("open export");
+    let kc = e
+        .tensor("intrinsics")
+        .expect("tensor intrinsics")
+        .to_f64_vec();
+    assert_eq!(kc.len(), 4, "intrinsics must be [4]");
+    Keyframes {
+        width,
+        height,
+        intrinsics: [8.0 * kc[0], 8.0 * kc[1], 8.0 * kc[2], 8.0 * kc[3]],
+        poses,
+        depths,
+        sigmas,
+        analytic: false,
+    }
+}
 
 fn look_at(eye: Vector3<f64>, target: Vector3<f64>) -> Se3 {
     let z = (target - eye).normalize();
@@ -126,20 +190,21 @@ fn f64_bytes(v: &[f64]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
 }
 
-fn dump_inputs(dir: &Path, poses: &[Se3], depths: &[Vec<f32>], sigmas: &[Vec<f32>]) {
+fn dump_inputs(dir: &Path, kf: &Keyframes) {
     std::fs::create_dir_all(dir).expect("create dump dir");
-    let n = poses.len();
+    let n = kf.poses.len();
+    let (h, w) = (kf.height, kf.width);
     let flat = |v: &[Vec<f32>]| f32_bytes(&v.concat());
-    write_npy(&dir.join("depth.npy"), "<f4", &[n, H, W], &flat(depths)).expect("depth.npy");
+    write_npy(&dir.join("depth.npy"), "<f4", &[n, h, w], &flat(&kf.depths)).expect("depth.npy");
     write_npy(
         &dir.join("depth_sigma.npy"),
         "<f4",
-        &[n, H, W],
-        &flat(sigmas),
+        &[n, h, w],
+        &flat(&kf.sigmas),
     )
     .expect("depth_sigma.npy");
     let mut m = Vec::with_capacity(16 * n);
-    for p in poses {
+    for p in &kf.poses {
         let h = p.to_matrix();
         for r in 0..4 {
             for c in 0..4 {
@@ -154,7 +219,8 @@ fn dump_inputs(dir: &Path, poses: &[Se3], depths: &[Vec<f32>], sigmas: &[Vec<f32
         &f64_bytes(&m),
     )
     .expect("cam_from_world.npy");
-    let k = [K[0], 0.0, K[2], 0.0, K[1], K[3], 0.0, 0.0, 1.0];
+    let [fx, fy, cx, cy] = kf.intrinsics;
+    let k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0];
     write_npy(&dir.join("intrinsics.npy"), "<f8", &[3, 3], &f64_bytes(&k)).expect("intrinsics");
 }
 
@@ -189,50 +255,80 @@ fn median(v: &mut [f64]) -> f64 {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let frames = args
-        .iter()
-        .position(|a| a == "--frames")
-        .and_then(|i| args.get(i + 1))
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(20usize);
-    let skip_mesh = args.iter().any(|a| a == "--skip-mesh");
     let opt = |name: &str| {
         args.iter()
             .position(|a| a == name)
             .and_then(|i| args.get(i + 1))
             .cloned()
     };
-    let voxels: Vec<f64> = opt("--voxels")
-        .map(|s| s.split(',').filter_map(|v| v.parse().ok()).collect())
-        .unwrap_or_else(|| vec![0.02, 0.01]);
+    let frames: Option<usize> = opt("--frames").and_then(|s| s.parse().ok());
+    let skip_mesh = args.iter().any(|a| a == "--skip-mesh");
+    let voxels: Option<Vec<f64>> =
+        opt("--voxels").map(|s| s.split(',').filter_map(|v| v.parse().ok()).collect());
     let weighting = opt("--weighting")
         .map(|s| Weighting::from_name(&s).expect("--weighting inv-sigma|inv-var|uniform"))
         .unwrap_or_default();
     let dump = opt("--dump").map(std::path::PathBuf::from);
-    let poses: Vec<Se3> = (0..frames)
-        .map(|k| {
-            let a = k as f64 / frames as f64 * std::f64::consts::TAU;
-            let eye = Vector3::new(a.cos(), -0.2 * (2.0 * a).sin(), a.sin());
-            let target = eye + Vector3::new((a + 1.2).cos(), 0.25, (a + 1.2).sin());
-            look_at(eye, target)
-        })
-        .collect();
+    let bound_rel: Option<f64> = opt("--bound-rel").map(|s| s.parse().expect("--bound-rel K"));
     let t0 = Instant::now();
-    let depths: Vec<Vec<f32>> = poses.iter().map(render).collect();
-    let sigmas: Vec<Vec<f32>> = depths
-        .iter()
-        .map(|d| d.iter().map(|z| 0.01 * z * z).collect())
-        .collect();
+    let kf = match (opt("--depths"), opt("--export")) {
+        (Some(d), Some(e)) => load_keyframes(Path::new(&d), Path::new(&e), frames),
+        (None, None) => {
+            let frames = frames.unwrap_or(20);
+            let poses: Vec<Se3> = (0..frames)
+                .map(|k| {
+                    let a = k as f64 / frames as f64 * std::f64::consts::TAU;
+                    let eye = Vector3::new(a.cos(), -0.2 * (2.0 * a).sin(), a.sin());
+                    let target = eye + Vector3::new((a + 1.2).cos(), 0.25, (a + 1.2).sin());
+                    look_at(eye, target)
+                })
+                .collect();
+            let depths: Vec<Vec<f32>> = poses.iter().map(render).collect();
+            let sigmas: Vec<Vec<f32>> = depths
+                .iter()
+                .map(|d| d.iter().map(|z| 0.01 * z * z).collect())
+                .collect();
+            Keyframes {
+                width: W,
+                height: H,
+                intrinsics: K,
+                poses,
+                depths,
+                sigmas,
+                analytic: true,
+            }
+        }
+        _ => panic!("--depths and --export go together"),
+    };
+    let voxels = match voxels {
+        Some(v) => v,
+        None if kf.analytic => vec![0.02, 0.01],
+        None => panic!("--voxels is required with --depths"),
+    };
+    let frames = kf.poses.len();
     println!(
-        "fusion bench: {frames} keyframes {W}x{H}, {} rayon threads, rendering {:.2} s",
+        "fusion bench: {frames} keyframes {}x{} ({}), {} rayon threads, inputs {:.2} s",
+        kf.width,
+        kf.height,
+        if kf.analytic {
+            "analytic room"
+        } else {
+            "depths.safetensors"
+        },
         rayon::current_num_threads(),
         t0.elapsed().as_secs_f64()
     );
     if let Some(dir) = &dump {
-        dump_inputs(dir, &poses, &depths, &sigmas);
+        dump_inputs(dir, &kf);
         println!("keyframes written to {}", dir.display());
     }
-    println!("weighting {}", weighting.name());
+    println!(
+        "weighting {}, mesh bound {}",
+        weighting.name(),
+        bound_rel.map_or("everything observed".to_string(), |k| format!(
+            "max-std-rel {k}"
+        ))
+    );
     println!(
         "| voxel | blocks | integrate ms/kf (median wall) | mean wall | CPU ms/kf | mesh ms | triangles | mean / max vertex error (mm) | VmHWM MiB |"
     );
@@ -244,14 +340,14 @@ fn main() {
         let mut vol = Volume::new(params).expect("params");
         let mut times = Vec::new();
         let cpu0 = cpu_seconds();
-        for (k, pose) in poses.iter().enumerate() {
+        for (k, pose) in kf.poses.iter().enumerate() {
             let frame = DepthFrame {
-                width: W,
-                height: H,
-                depth: &depths[k],
-                depth_sigma: &sigmas[k],
+                width: kf.width,
+                height: kf.height,
+                depth: &kf.depths[k],
+                depth_sigma: &kf.sigmas[k],
                 color: None,
-                intrinsics: K,
+                intrinsics: kf.intrinsics,
                 cam_from_world: *pose,
             };
             let t = Instant::now();
@@ -261,41 +357,64 @@ fn main() {
         let cpu_ms = (cpu_seconds() - cpu0) * 1e3 / frames as f64;
         let mean = times.iter().sum::<f64>() / times.len() as f64;
         let med = median(&mut times);
+        let vox = if voxel >= 0.01 {
+            format!("{:.0} cm", voxel * 100.0)
+        } else {
+            format!("{voxel:.5}")
+        };
         if skip_mesh {
             println!(
-                "| {:.0} cm | {} | {med:.1} | {mean:.1} | {cpu_ms:.1} | - | - | - | - |",
-                voxel * 100.0,
-                vol.blocks().len()
+                "| {vox} | {} | {med:.1} | {mean:.1} | {cpu_ms:.1} | - | - | - | {:.0} |",
+                vol.blocks().len(),
+                vm_hwm_kib().unwrap_or(0) as f64 / 1024.0
             );
             continue;
         }
         let t = Instant::now();
         let cpu1 = cpu_seconds();
-        let mesh = extract_mesh(&vol, MeshBound::MaxUncertainty(f64::INFINITY));
+        let bound = match bound_rel {
+            Some(k) => resolve_bound(&vol, BoundRule::MaxStdRel(k)),
+            None => MeshBound::MaxUncertainty(f64::INFINITY),
+        };
+        let mesh = extract_mesh(&vol, bound);
         let mesh_ms = t.elapsed().as_secs_f64() * 1e3;
         let mesh_cpu_ms = (cpu_seconds() - cpu1) * 1e3;
-        let (err_mean, err_max) = mesh_score(&mesh.positions);
+        let (err_mean, err_max) = if kf.analytic {
+            mesh_score(&mesh.positions)
+        } else {
+            (f64::NAN, f64::NAN)
+        };
+        let hwm = vm_hwm_kib().unwrap_or(0) as f64 / 1024.0;
         println!(
-            "| {:.0} cm | {} | {med:.1} | {mean:.1} | {cpu_ms:.1} | {mesh_ms:.0} (CPU {mesh_cpu_ms:.0}) | {} | {:.2} / {:.2} | {:.0} |",
-            voxel * 100.0,
+            "| {vox} | {} | {med:.1} | {mean:.1} | {cpu_ms:.1} | {mesh_ms:.0} (CPU {mesh_cpu_ms:.0}) | {} | {:.2} / {:.2} | {hwm:.0} |",
             vol.blocks().len(),
             mesh.faces.len(),
             err_mean * 1e3,
             err_max * 1e3,
-            vm_hwm_kib().unwrap_or(0) as f64 / 1024.0
         );
+        // NaN is not JSON: unscored runs write null.
+        let js = |x: f64| {
+            if x.is_finite() {
+                x.to_string()
+            } else {
+                "null".into()
+            }
+        };
         json.push(format!(
-            "{{\"voxel\": {voxel}, \"blocks\": {}, \"integrate_ms_median\": {med}, \"integrate_ms_mean\": {mean}, \"integrate_cpu_ms\": {cpu_ms}, \"mesh_ms\": {mesh_ms}, \"mesh_cpu_ms\": {mesh_cpu_ms}, \"triangles\": {}, \"vertices\": {}, \"err_mean_m\": {err_mean}, \"err_max_m\": {err_max}}}",
+            "{{\"voxel\": {voxel}, \"blocks\": {}, \"integrate_ms_median\": {med}, \"integrate_ms_mean\": {mean}, \"integrate_cpu_ms\": {cpu_ms}, \"mesh_ms\": {mesh_ms}, \"mesh_cpu_ms\": {mesh_cpu_ms}, \"triangles\": {}, \"vertices\": {}, \"err_mean_m\": {}, \"err_max_m\": {}, \"peak_rss_mib\": {hwm}}}",
             vol.blocks().len(),
             mesh.faces.len(),
-            mesh.positions.len()
+            mesh.positions.len(),
+            js(err_mean),
+            js(err_max)
         ));
     }
     if let Some(dir) = &dump {
         let body = format!(
-            "{{\"frames\": {frames}, \"threads\": {}, \"weighting\": \"{}\", \"runs\": [{}]}}\n",
+            "{{\"frames\": {frames}, \"threads\": {}, \"weighting\": \"{}\", \"analytic\": {}, \"runs\": [{}]}}\n",
             rayon::current_num_threads(),
             weighting.name(),
+            kf.analytic,
             json.join(", ")
         );
         std::fs::write(dir.join("pvfusion.json"), body).expect("pvfusion.json");

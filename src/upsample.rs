@@ -167,7 +167,12 @@ where
         .zip(inv_var.par_chunks_mut(row_len))
         .enumerate()
         .for_each(|(i, (out_d, out_v))| match mask {
-            Some(m) => convex_row(d, var, h, w, m, opts, i, out_d, out_v),
+            Some(m) => {
+                // The softmax calls libm's `exp` 9 times per pixel; see
+                // [`clear_upper_simd_state`] for why this comes first.
+                clear_upper_simd_state();
+                convex_row(d, var, h, w, m, opts, i, out_d, out_v)
+            }
             None => bilinear_row(d, var, h, w, opts.variance, i, out_d, out_v),
         });
 
@@ -190,6 +195,30 @@ where
         depth,
         depth_sigma,
     })
+}
+
+/// Zeroes the upper halves of the AVX/AVX-512 vector registers (`vzeroupper`) on x86-64
+/// CPUs with AVX; a no-op elsewhere. Results do not change (no Rust value lives there).
+///
+/// Why: hand-written AVX-512 GEMM kernels (faer's `private-gemm-x86`, used by the bundle
+/// adjustment) return without `vzeroupper`, leaving every rayon worker thread with a dirty
+/// upper state. glibc's `exp` (an SSE wrapper around a VEX-encoded `__exp_fma`) then pays an
+/// SSE/AVX transition on every call: measured on this 2-core Xeon VM, 230–330 ns per call
+/// instead of 7–12 ns, which made the upsampling (1.8 M `exp` per 512×384 keyframe) 70 % of a
+/// whole `reconstruct` of synth `euroc` (docs/performance.md).
+#[inline]
+pub fn clear_upper_simd_state() {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx")]
+        unsafe fn zeroupper() {
+            std::arch::x86_64::_mm256_zeroupper();
+        }
+        if std::arch::is_x86_feature_detected!("avx") {
+            // SAFETY: the CPU supports AVX (checked just above).
+            unsafe { zeroupper() }
+        }
+    }
 }
 
 /// `z = 1/d`, `σ_z = σ_d / d²`; `(0, +∞)` when `d ≤ 0` or anything is non-finite.
