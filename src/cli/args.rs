@@ -362,7 +362,7 @@ pub struct DemoArgs {
         long,
         value_name = "K,...",
         value_delimiter = ',',
-        default_value = "inf,4,2,1.5,1.25,1,0.8,0.6,0.45,0.3"
+        default_value = "inf,4,2,1.5,1,0.7,0.5,0.3"
     )]
     pub sweep_bounds: Vec<String>,
 }

@@ -18,7 +18,8 @@
 //!    is scored with the same options: accuracy and completeness RMSE (metres, distances
 //!    beyond the cap dropped), precision, recall and F-score at τ.
 //! 5. The weighted volume is swept over the std-rel bound (the sweep of
-//!    `pvfusion evaluate --sweep`), with the two baselines as markers.
+//!    `pvfusion evaluate --sweep`), with the two baselines as markers; the sweep's row at
+//!    the default bound is the weighted method's evaluation.
 //!
 //! Outputs in `OUT`: `sequence/` (unless a dataset was given), `trajectory.txt`,
 //! `baseline/mesh.ply`, `droid-filter/mesh.ply`, `weighted/mesh.ply` with
@@ -41,7 +42,7 @@ use crate::mesh::marching_cubes::extract_mesh;
 use crate::mesh::TriMesh;
 use crate::pipeline::evaluate::{
     align_to_dataset, eval_options, evaluate_prepared, prepare_ground_truth, read_input,
-    sweep_volume, write_sweep, BoundKind, EvaluateParams, SweepInput, SweepResult,
+    sweep_volume, write_sweep, BoundKind, EvaluateParams, SweepInput, SweepMarker, SweepResult,
 };
 use crate::pipeline::fusion::{
     self, resolve_bound, BoundRule, DepthFilter, FusionParams, FusionReport, MeshFormat,
@@ -250,10 +251,43 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
     fusion::write_mesh(&dir, &paper_mesh, MeshFormat::Ply, false)?;
     meshes.push(("weighted-paper".into(), paper_mesh));
 
-    // 4. Evaluation of every mesh with the same alignment and options.
+    // 4. The sweep of the weighted volume first: its row at the default bound is the
+    //    weighted method's mesh (remeshing reproduces it byte for byte), so it is not
+    //    evaluated twice.
     let t = Instant::now();
     let gt = read_input(&gt_path, "ground truth")?;
     let gt = prepare_ground_truth(&gt, &gt_path, &opts)?;
+    let volume_path = p.out.join("weighted").join("volume.safetensors");
+    let input = SweepInput {
+        volume: &volume,
+        volume_path: &volume_path,
+        gt: &gt,
+        gt_path: &gt_path,
+        opts: &opts,
+        trajectory: Some(trajectory.clone()),
+    };
+    let mut sweep = sweep_volume(
+        &input,
+        &p.sweep_bounds,
+        BoundKind::StdRel,
+        Vec::new(),
+        progress,
+    )?;
+    stage("sweep", t);
+    let default_k = match p.fusion.bound {
+        BoundRule::MaxStdRel(k) => Some(k),
+        _ => None,
+    };
+    let from_sweep = default_k.and_then(|k| {
+        sweep
+            .rows
+            .iter()
+            .find(|r| r.bound == k)
+            .and_then(|r| r.report.clone())
+    });
+
+    // 5. Evaluation of the other meshes with the same alignment and options.
+    let t = Instant::now();
     let labels = [
         (
             "raw baseline",
@@ -287,6 +321,8 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         let path = p.out.join(key).join("mesh.ply");
         let report = if mesh.faces.is_empty() {
             None
+        } else if key == "weighted" && from_sweep.is_some() {
+            from_sweep.clone()
         } else {
             Some(
                 evaluate_prepared(mesh, &path, &gt, &gt_path, &opts, Some(trajectory.clone()))?
@@ -304,33 +340,20 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         progress("evaluate", i as u64 + 1, n_eval);
     }
     stage("evaluate", t);
-
-    // 5. The sweep of the weighted volume, the baselines as markers.
-    let t = Instant::now();
-    let markers: Vec<(String, PathBuf, TriMesh)> = meshes
-        .into_iter()
-        .zip(&methods)
-        .filter(|((key, m), _)| (key == "baseline" || key == "droid-filter") && !m.faces.is_empty())
-        .map(|((_, m), d)| (d.label.clone(), d.mesh.clone(), m))
-        .collect();
-    let volume_path = p.out.join("weighted").join("volume.safetensors");
-    let input = SweepInput {
-        volume: &volume,
-        volume_path: &volume_path,
-        gt: &gt,
-        gt_path: &gt_path,
-        opts: &opts,
-        trajectory: Some(trajectory.clone()),
-    };
-    let sweep = sweep_volume(
-        &input,
-        &p.sweep_bounds,
-        BoundKind::StdRel,
-        markers,
-        progress,
-    )?;
+    // The baselines are the sweep plot's markers.
+    for d in methods
+        .iter()
+        .filter(|d| d.key == "baseline" || d.key == "droid-filter")
+    {
+        if let Some(r) = &d.report {
+            sweep.markers.push(SweepMarker {
+                label: d.label.clone(),
+                path: d.mesh.clone(),
+                report: r.clone(),
+            });
+        }
+    }
     write_sweep(&sweep, &p.out.join("sweep"))?;
-    stage("sweep", t);
 
     let acc = |key: &str| {
         methods

@@ -932,6 +932,15 @@ pub fn run_sweep(
     let volume = Volume::read_safetensors(&p.volume)?;
     let opts = eval_options(&p.eval, g);
     let gt = prepare_ground_truth(&gt, &p.gt, &opts)?;
+    let mut markers = Vec::new();
+    for (label, path, mesh) in marker_meshes {
+        let e = evaluate_prepared(&mesh, &path, &gt, &p.gt, &opts, traj.clone())?;
+        markers.push(SweepMarker {
+            label,
+            path,
+            report: e.report,
+        });
+    }
     let input = SweepInput {
         volume: &volume,
         volume_path: &p.volume,
@@ -940,7 +949,7 @@ pub fn run_sweep(
         opts: &opts,
         trajectory: traj,
     };
-    sweep_volume(&input, &p.bounds, p.kind, marker_meshes, progress)
+    sweep_volume(&input, &p.bounds, p.kind, markers, progress)
 }
 
 /// What [`sweep_volume`] evaluates against.
@@ -960,16 +969,17 @@ pub struct SweepInput<'a> {
 }
 
 /// For each bound, extracts the mesh (`extract_mesh(volume, kind.mesh_bound(volume, b))`) and
-/// evaluates it; then evaluates the `(label, path, mesh)` markers. An empty mesh gets no
-/// report. `progress("sweep", done, total)` is called after each evaluation.
+/// evaluates it; `markers` (already evaluated reference meshes) are carried into the result.
+/// An empty mesh gets no report. `progress("sweep", done, total)` is called after each
+/// evaluation.
 pub fn sweep_volume(
     input: &SweepInput<'_>,
     bounds: &[f64],
     kind: BoundKind,
-    markers: Vec<(String, PathBuf, TriMesh)>,
+    markers: Vec<SweepMarker>,
     progress: &dyn Fn(&str, u64, u64),
 ) -> Result<SweepResult, EvaluateError> {
-    let total = (bounds.len() + markers.len()) as u64;
+    let total = bounds.len() as u64;
     progress("sweep", 0, total);
     let mut rows = Vec::with_capacity(bounds.len());
     for (i, &b) in bounds.iter().enumerate() {
@@ -998,29 +1008,12 @@ pub fn sweep_volume(
         });
         progress("sweep", i as u64 + 1, total);
     }
-    let mut out = Vec::new();
-    for (k, (label, path, mesh)) in markers.into_iter().enumerate() {
-        let e = evaluate_prepared(
-            &mesh,
-            &path,
-            input.gt,
-            input.gt_path,
-            input.opts,
-            input.trajectory.clone(),
-        )?;
-        out.push(SweepMarker {
-            label,
-            path,
-            report: e.report,
-        });
-        progress("sweep", (bounds.len() + k + 1) as u64, total);
-    }
     Ok(SweepResult {
         schema: SWEEP_SCHEMA.into(),
         bound_kind: kind,
         volume: input.volume_path.to_path_buf(),
         rows,
-        markers: out,
+        markers,
     })
 }
 
