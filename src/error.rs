@@ -41,8 +41,8 @@ pub enum Error {
     /// TSDF fusion failed (bad parameters or frame).
     #[error(transparent)]
     Tsdf(#[from] crate::tsdf::TsdfError),
-    /// `volume.safetensors` is malformed or could not be written.
-    #[error("{}: {source}", path.display())]
+    /// `volume.safetensors` is malformed or could not be written (the source names the file).
+    #[error("{source}")]
     Volume {
         /// The volume file.
         path: PathBuf,

@@ -5,5 +5,6 @@ mod check;
 mod cli;
 mod evaluate;
 mod reconstruct;
+mod robustness;
 mod synth;
 mod util;

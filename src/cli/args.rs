@@ -132,6 +132,10 @@ pub struct ReconstructArgs {
     /// Do not colour the mesh from the cam0 images.
     #[arg(long)]
     pub no_color: bool,
+    /// Memory budget (e.g. 512M, 4G, 1.5GiB): refuse an export whose estimated need is
+    /// larger, before allocating. Default: 75% of the available memory.
+    #[arg(long, value_name = "SIZE")]
+    pub max_memory: Option<String>,
 }
 
 /// Mesh output and bound options shared by `reconstruct` and `remesh`.
@@ -343,4 +347,8 @@ pub struct CheckArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     pub json: bool,
+    /// Memory budget (e.g. 512M, 4G, 1.5GiB): an export whose estimated need is larger is
+    /// reported as a problem. Default: 75% of the available memory.
+    #[arg(long, value_name = "SIZE")]
+    pub max_memory: Option<String>,
 }

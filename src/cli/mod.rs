@@ -36,17 +36,38 @@ pub fn main() -> ExitCode {
     match commands::run(&cli) {
         Ok(code) => code,
         Err(e) => {
-            // One line: the chain joined with ": ".
-            let msg = format!("{e:#}").replace('\n', " ");
-            eprintln!("error: {msg}");
+            eprintln!("error: {}", one_line(&e));
             ExitCode::from(EXIT_FAILURE)
         }
     }
 }
 
+/// The error and its causes on one line, joined with ": ". A cause whose text the message
+/// already contains (library errors embed their source's text) is not repeated.
+pub fn one_line(e: &anyhow::Error) -> String {
+    let mut msg = e.to_string();
+    for cause in e.chain().skip(1) {
+        let t = cause.to_string();
+        if !msg.contains(&t) {
+            msg.push_str(": ");
+            msg.push_str(&t);
+        }
+    }
+    msg.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn one_line_drops_repeated_causes_and_newlines() {
+        let io = std::io::Error::other("disk on fire");
+        let e = anyhow::Error::new(io).context("f.bin: disk on fire");
+        assert_eq!(one_line(&e), "f.bin: disk on fire");
+        let e = anyhow::anyhow!("first\nsecond").context("outer");
+        assert_eq!(one_line(&e), "outer: first second");
+    }
     use clap::CommandFactory;
 
     #[test]

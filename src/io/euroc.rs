@@ -117,6 +117,10 @@ pub struct CameraCalib {
     pub rate_hz: Option<f64>,
 }
 
+/// Largest accepted side of cam0's `resolution` (pixels): far above any camera, far below
+/// sizes whose pixel count could overflow or exhaust memory.
+pub const MAX_RESOLUTION: usize = 1 << 16;
+
 /// Maximum deviation `max |RᵀR − I|` accepted for the `T_BS` rotation block.
 pub const ROTATION_ORTHONORMALITY_TOL: f64 = 1e-3;
 
@@ -173,6 +177,12 @@ impl CameraCalib {
         })?;
         if res[0] == 0 || res[1] == 0 {
             return Err(doc.field_error("resolution", "width and height must be positive"));
+        }
+        if res[0] > MAX_RESOLUTION || res[1] > MAX_RESOLUTION {
+            return Err(doc.field_error(
+                "resolution",
+                format!("{res:?} exceeds {MAX_RESOLUTION} pixels a side"),
+            ));
         }
 
         let d = doc.get_f64_list("distortion_coefficients")?;
@@ -757,6 +767,12 @@ impl EurocDataset {
         let csv = cam_dir.join("data.csv");
         let yaml = cam_dir.join("sensor.yaml");
         for (p, what) in [(&csv, "cam0 image list"), (&yaml, "cam0 calibration")] {
+            if p.is_dir() {
+                return Err(EurocError::Missing {
+                    path: p.clone(),
+                    what: format!("{what} (found a folder, expected a file)"),
+                });
+            }
             if !p.is_file() {
                 return Err(EurocError::Missing {
                     path: p.clone(),
@@ -767,13 +783,22 @@ impl EurocDataset {
         let cam0 = CameraCalib::read(&yaml)?;
         let text = std::fs::read_to_string(&csv).map_err(|e| EurocError::io(&csv, e))?;
         let data_dir = cam_dir.join("data");
-        let images = parse_cam_csv(&text, &csv)?
+        let images: Vec<(u64, PathBuf)> = parse_cam_csv(&text, &csv)?
             .into_iter()
             .map(|(t, name)| (t, data_dir.join(name)))
             .collect();
+        if images.is_empty() {
+            return Err(EurocError::Syntax {
+                path: csv,
+                line: 1,
+                msg: "no image listed (expected `timestamp,filename` rows)".into(),
+            });
+        }
 
         let gt_path = mav0.join("state_groundtruth_estimate0").join("data.csv");
-        let groundtruth = if gt_path.is_file() {
+        // Present means read: a folder or an unreadable file in its place is an error, not
+        // a dataset without ground truth.
+        let groundtruth = if gt_path.exists() {
             Some(GroundTruth::read(&gt_path)?)
         } else {
             None

@@ -478,6 +478,12 @@ impl std::fmt::Debug for SafeTensorsFile {
 /// Memory-maps a whole file read-only (a zero-length file is reported as too short by callers
 /// before mapping).
 pub(crate) fn map_file(path: &Path) -> Result<Mmap, ContainerError> {
+    if path.is_dir() {
+        return Err(ContainerError::Io {
+            path: path.to_path_buf(),
+            source: std::io::Error::other("is a folder, expected a file"),
+        });
+    }
     let file = File::open(path).map_err(|e| ContainerError::Io {
         path: path.to_path_buf(),
         source: e,

@@ -326,17 +326,42 @@ fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckRepo
         ));
     }
     let [w, h] = ds.cam0().camera.resolution;
-    if let Some((_, path)) = ds.images().iter().find(|(_, p)| p.is_file()) {
-        match image::image_dimensions(path) {
-            Ok((iw, ih)) if (iw as usize, ih as usize) != (w, h) => report.warnings.push(format!(
-                "{}: image is {iw} x {ih} but cam0/sensor.yaml says resolution [{w}, {h}]",
-                path.display()
-            )),
-            Ok(_) => {}
-            Err(e) => report
-                .problems
-                .push(format!("{}: cannot read image: {e}", path.display())),
+    // The first present image is decoded whole (a truncated body is found, not only a bad
+    // header); the other keyframes' images have their header read.
+    let mut first = true;
+    for (k, &t) in x.timestamps.iter().enumerate() {
+        let Ok(t) = u64::try_from(t) else { continue };
+        let Some(i) = nearest_within(&stamps, t, IMAGE_MATCH_TOLERANCE_NS) else {
+            continue;
+        };
+        let Some((_, path)) = ds.images().get(i) else {
+            continue;
+        };
+        if !path.is_file() {
+            continue;
         }
+        let dims = if first {
+            crate::io::euroc::load_gray(path)
+                .map(|g| g.dimensions())
+                .map_err(|e| e.to_string())
+        } else {
+            image::image_dimensions(path)
+                .map_err(|e| format!("{}: cannot read image: {e}", path.display()))
+        };
+        match dims {
+            Ok((iw, ih)) if first && (iw as usize, ih as usize) != (w, h) => {
+                report.warnings.push(format!(
+                    "{}: image is {iw} x {ih} but cam0/sensor.yaml says resolution [{w}, {h}]",
+                    path.display()
+                ))
+            }
+            Ok(_) => {}
+            Err(e) => {
+                report.problems.push(format!("{e} (keyframe {k})"));
+                break;
+            }
+        }
+        first = false;
     }
 }
 

@@ -307,6 +307,11 @@ fn read_obj(path: &Path) -> Result<TriMesh, EvaluateError> {
         // tobj only exports vertices referenced by faces: read a cloud's `v` lines here.
         return read_obj_vertices(&bytes, path);
     }
+    if mesh.positions.iter().flatten().any(|c| !c.is_finite()) {
+        // tobj accepts `nan`/`inf`: locate the first bad `v` line ourselves.
+        read_obj_vertices(&bytes, path)?;
+        return Err(obj_error(path, "non-finite vertex coordinate"));
+    }
     if all_colored && colors.len() == mesh.positions.len() {
         mesh.colors = Some(colors);
     }

@@ -361,7 +361,7 @@ pub fn fuse(
             continue;
         }
         let color = match (&remap, dataset) {
-            (Some(map), Some(ds)) => keyframe_color(ds, &stamps, export.timestamps[k], map),
+            (Some(map), Some(ds)) => keyframe_color(ds, &stamps, export.timestamps[k], map)?,
             _ => None,
         };
         if color.is_some() {
@@ -399,23 +399,35 @@ pub fn fuse(
 }
 
 /// The keyframe's colour image as the front end saw it: the cam0 image with the keyframe's
-/// stamp (within 1 ms), remapped (undistorted and resized), grey to RGB. `None` when the
-/// image is missing or unreadable (the keyframe is then fused without colour).
+/// stamp (within 1 ms), remapped (undistorted and resized), grey to RGB. `None` when no
+/// image has the stamp or its file is absent (the keyframe is then fused without colour);
+/// an error when the file exists but cannot be decoded (a corrupt input is reported, not
+/// silently replaced by grey; `--no-color` skips the images).
 fn keyframe_color(
     ds: &EurocDataset,
     stamps: &[u64],
     t: i64,
     map: &UndistortMap,
-) -> Option<image::RgbImage> {
-    let t = u64::try_from(t).ok()?;
-    let best = crate::pipeline::check::nearest_within(
+) -> Result<Option<image::RgbImage>> {
+    let Ok(t) = u64::try_from(t) else {
+        return Ok(None);
+    };
+    let Some(best) = crate::pipeline::check::nearest_within(
         stamps,
         t,
         crate::pipeline::check::IMAGE_MATCH_TOLERANCE_NS,
-    )?;
-    let gray = crate::io::euroc::load_gray(&ds.images()[best].1).ok()?;
+    ) else {
+        return Ok(None);
+    };
+    let Some((_, path)) = ds.images().get(best) else {
+        return Ok(None);
+    };
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let gray = crate::io::euroc::load_gray(path)?;
     let out = map.remap_gray(&gray);
-    Some(image::DynamicImage::ImageLuma8(out).to_rgb8())
+    Ok(Some(image::DynamicImage::ImageLuma8(out).to_rgb8()))
 }
 
 /// Writes the mesh in the requested formats (atomically); returns the file names.

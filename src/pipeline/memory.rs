@@ -60,6 +60,154 @@ pub fn estimate(n: usize, e: usize, h: usize, w: usize) -> MemoryEstimate {
     }
 }
 
+/// Parses a memory size: a number with an optional unit, `512M`, `4G`, `1.5GiB`, `800MB`,
+/// `65536` (bytes). `K`/`M`/`G`/`T` (with or without `B`/`iB`, any case) are powers of 1024:
+/// a budget is compared with allocations, which the OS counts in pages of 2¹⁰ multiples.
+pub fn parse_size(s: &str) -> Result<u64, String> {
+    let t = s.trim();
+    let split = t
+        .find(|c: char| !(c.is_ascii_digit() || c == '.'))
+        .unwrap_or(t.len());
+    let (num, unit) = t.split_at(split);
+    let v: f64 = num
+        .parse()
+        .map_err(|_| format!("`{s}`: expected a size such as 512M, 4G or 1.5GiB"))?;
+    let mult: f64 = match unit.trim().to_ascii_lowercase().as_str() {
+        "" | "b" => 1.0,
+        "k" | "kb" | "kib" => 1024.0,
+        "m" | "mb" | "mib" => 1024.0 * 1024.0,
+        "g" | "gb" | "gib" => 1024.0 * 1024.0 * 1024.0,
+        "t" | "tb" | "tib" => 1024.0 * 1024.0 * 1024.0 * 1024.0,
+        u => return Err(format!("`{s}`: unknown unit `{u}` (use K, M, G or T)")),
+    };
+    let bytes = v * mult;
+    if !(bytes.is_finite() && bytes >= 1.0 && bytes < u64::MAX as f64) {
+        return Err(format!("`{s}`: must be at least 1 byte"));
+    }
+    Ok(bytes.round() as u64)
+}
+
+/// The fraction of the machine's memory that the default budget allows.
+pub const DEFAULT_BUDGET_FRACTION: f64 = 0.75;
+
+/// The budget used when the machine's memory cannot be read (`/proc/meminfo` absent).
+pub const FALLBACK_BUDGET: u64 = 4 << 30;
+
+/// Where the default budget comes from, for messages.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct Budget {
+    /// Bytes allowed.
+    pub bytes: u64,
+    /// How it was chosen (`--max-memory`, `75% of MemAvailable`, …).
+    pub source: String,
+}
+
+/// `MemAvailable` (else `MemTotal`) of `/proc/meminfo`-format text, in bytes.
+pub fn meminfo_available(text: &str) -> Option<(u64, &'static str)> {
+    let field = |key: &str| -> Option<u64> {
+        let line = text.lines().find(|l| l.starts_with(key))?;
+        let kb: u64 = line[key.len()..]
+            .trim()
+            .trim_end_matches("kB")
+            .trim()
+            .parse()
+            .ok()?;
+        kb.checked_mul(1024)
+    };
+    field("MemAvailable:")
+        .map(|b| (b, "MemAvailable"))
+        .or_else(|| field("MemTotal:").map(|b| (b, "MemTotal")))
+}
+
+/// The default budget: [`DEFAULT_BUDGET_FRACTION`] of the memory available to this process
+/// — `MemAvailable` of `/proc/meminfo` (else `MemTotal`), lowered to the cgroup limit
+/// (`/sys/fs/cgroup/memory.max`) when that is smaller — or [`FALLBACK_BUDGET`] when neither
+/// can be read.
+pub fn default_budget() -> Budget {
+    let mem = std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|t| meminfo_available(&t));
+    let cgroup = std::fs::read_to_string("/sys/fs/cgroup/memory.max")
+        .ok()
+        .and_then(|t| t.trim().parse::<u64>().ok());
+    let (bytes, what) = match (mem, cgroup) {
+        (Some((m, _)), Some(c)) if c < m => (c, "the cgroup memory limit".to_string()),
+        (Some((m, what)), _) => (m, what.to_string()),
+        (None, Some(c)) => (c, "the cgroup memory limit".to_string()),
+        (None, None) => {
+            return Budget {
+                bytes: FALLBACK_BUDGET,
+                source: "default (machine memory unknown)".into(),
+            }
+        }
+    };
+    Budget {
+        bytes: (bytes as f64 * DEFAULT_BUDGET_FRACTION) as u64,
+        source: format!("default: {:.0}% of {what}", 100.0 * DEFAULT_BUDGET_FRACTION),
+    }
+}
+
+/// `--max-memory` if given (parsed by [`parse_size`]), else [`default_budget`].
+pub fn budget_from_option(opt: Option<&str>) -> Result<Budget, String> {
+    match opt {
+        Some(s) => Ok(Budget {
+            bytes: parse_size(s).map_err(|e| format!("--max-memory {e}"))?,
+            source: "--max-memory".into(),
+        }),
+        None => Ok(default_budget()),
+    }
+}
+
+/// The export's dimensions `(N, E, h, w)` read from its header alone (tensor shapes of
+/// `poses`, `ii` and `disps`; nothing is decoded or allocated in proportion to the data).
+/// `None` when a shape is missing or unusual: the full reader then reports the fault.
+pub fn export_dims(
+    path: &std::path::Path,
+) -> Result<Option<(usize, usize, usize, usize)>, crate::io::frontend::FrontendError> {
+    let src = crate::io::frontend::open_source(path)?;
+    let n = src.info("poses").and_then(|(_, s)| s.first().copied());
+    let e = src.info("ii").and_then(|(_, s)| s.first().copied());
+    let hw = src
+        .info("disps")
+        .and_then(|(_, s)| (s.len() == 3).then(|| (s[1], s[2])));
+    Ok(match (n, e, hw) {
+        (Some(n), Some(e), Some((h, w))) => Some((n, e, h, w)),
+        _ => None,
+    })
+}
+
+/// Refuses an estimate above the budget: a one-line message naming the file, the need (with
+/// its largest part) and the budget.
+pub fn check_budget(
+    what: &std::path::Path,
+    est: &MemoryEstimate,
+    budget: &Budget,
+) -> Result<(), String> {
+    if est.total <= budget.bytes {
+        return Ok(());
+    }
+    let parts = [
+        ("export", est.export),
+        ("BA linearisation", est.linearization),
+        ("reduced camera system", est.reduced_system),
+        ("per-keyframe maps", est.per_keyframe),
+    ];
+    let (name, largest) = parts
+        .iter()
+        .copied()
+        .max_by_key(|(_, b)| *b)
+        .unwrap_or(("export", 0));
+    Err(format!(
+        "{}: a reconstruction needs an estimated {} ({name}: {}) but the memory budget is {} ({}); \
+         raise --max-memory or use a smaller export",
+        what.display(),
+        human_bytes(est.total),
+        human_bytes(largest),
+        human_bytes(budget.bytes),
+        budget.source
+    ))
+}
+
 /// Formats a byte count for people: `1.5 GiB`, `320.0 MiB`, `12 KiB`.
 pub fn human_bytes(b: u64) -> String {
     const K: f64 = 1024.0;
@@ -92,6 +240,54 @@ mod tests {
         assert!((a.linearization as f64 - 3000.0 * 3072.0 * 64.0).abs() < 1e8);
         let huge = estimate(usize::MAX, usize::MAX, usize::MAX, usize::MAX);
         assert_eq!(huge.total, u64::MAX);
+    }
+
+    #[test]
+    fn sizes_parse_with_binary_units() {
+        assert_eq!(parse_size("512M"), Ok(512 << 20));
+        assert_eq!(parse_size("4G"), Ok(4 << 30));
+        assert_eq!(parse_size("1.5GiB"), Ok(3 << 29));
+        assert_eq!(parse_size("800mb"), Ok(800 << 20));
+        assert_eq!(parse_size(" 65536 "), Ok(65536));
+        assert_eq!(parse_size("2T"), Ok(2 << 40));
+        for bad in ["", "G", "-1G", "1.2.3M", "5Q", "0", "nanG", "1e999G"] {
+            assert!(parse_size(bad).is_err(), "{bad:?} accepted");
+        }
+    }
+
+    #[test]
+    fn meminfo_prefers_available_then_total() {
+        let t = "MemTotal:       16000000 kB\nMemFree:  100 kB\nMemAvailable:    8000000 kB\n";
+        assert_eq!(
+            meminfo_available(t),
+            Some((8_000_000 * 1024, "MemAvailable"))
+        );
+        let t = "MemTotal:       2000 kB\n";
+        assert_eq!(meminfo_available(t), Some((2000 * 1024, "MemTotal")));
+        assert_eq!(meminfo_available("garbage"), None);
+        let b = default_budget();
+        assert!(b.bytes > 0, "{b:?}");
+    }
+
+    #[test]
+    fn budget_refusal_names_need_and_budget() {
+        let est = estimate(300, 3000, 48, 64);
+        let small = Budget {
+            bytes: 1 << 20,
+            source: "--max-memory".into(),
+        };
+        let e = check_budget(std::path::Path::new("x.safetensors"), &est, &small).unwrap_err();
+        assert!(e.starts_with("x.safetensors: "), "{e}");
+        assert!(
+            e.contains(&human_bytes(est.total)) && e.contains("1.0 MiB"),
+            "{e}"
+        );
+        assert!(e.contains("BA linearisation"), "{e}");
+        let big = Budget {
+            bytes: est.total,
+            source: "--max-memory".into(),
+        };
+        assert!(check_budget(std::path::Path::new("x"), &est, &big).is_ok());
     }
 
     #[test]

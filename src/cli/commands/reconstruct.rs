@@ -7,6 +7,7 @@ use pvfusion::ba::{BaParams, SolverChoice};
 use pvfusion::filter::DroidFilterOptions;
 use pvfusion::pipeline::check::default_frontend;
 use pvfusion::pipeline::fusion::{BoundRule, DepthFilter, FusionParams, MeshFormat};
+use pvfusion::pipeline::memory;
 use pvfusion::pipeline::reconstruct::{reconstruct, ReconstructParams};
 use pvfusion::tsdf::Weighting;
 use pvfusion::upsample::{Padding, UpsampleOptions, VariancePropagation};
@@ -143,10 +144,17 @@ pub fn mesh_bound(m: &MeshArgs) -> Result<BoundRule> {
 /// Runs the pipeline and prints a short summary.
 pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
     let p = params(a)?;
+    let budget = memory::budget_from_option(a.max_memory.as_deref()).map_err(anyhow::Error::msg)?;
     let frontend = a
         .frontend
         .clone()
         .unwrap_or_else(|| default_frontend(&a.dataset));
+    // Refuse before anything proportional to the export is allocated: the estimate needs
+    // only the tensor shapes of the header (a malformed header is reported by the reader).
+    if let Ok(Some((n, e, h, w))) = memory::export_dims(&frontend) {
+        memory::check_budget(&frontend, &memory::estimate(n, e, h, w), &budget)
+            .map_err(anyhow::Error::msg)?;
+    }
     let bars = StageBars::new(quiet);
     let r = reconstruct(&a.dataset, &frontend, &a.out, &p, &|s, d, t| {
         bars.report(s, d, t)
