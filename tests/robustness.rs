@@ -1534,3 +1534,192 @@ fn memory_budget_refuses_before_allocating() {
     assert!(e.contains("--max-memory") && e.contains("12Q"), "{e}");
     assert_eq!(snapshot(&s.p("out")), before);
 }
+
+// ---------------------------------------------------------------------------------------
+// Interrupted runs and determinism (synth `tiny`)
+// ---------------------------------------------------------------------------------------
+
+/// Writes synth `tiny` (seed 5) into `dir/seq` through the binary.
+fn synth_tiny(dir: &Path) -> PathBuf {
+    let seq = dir.join("seq");
+    let o = pvfusion()
+        .args(["-q", "synth", "--preset", "tiny", "--seed", "5", "--out"])
+        .arg(&seq)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    seq
+}
+
+/// `report.json` without its wall times (every key starting with `seconds`).
+fn report_without_timings(bytes: &[u8]) -> serde_json::Value {
+    fn strip(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(m) => {
+                m.retain(|k, _| !k.starts_with("seconds"));
+                m.values_mut().for_each(strip);
+            }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(strip),
+            _ => {}
+        }
+    }
+    let mut v: serde_json::Value = serde_json::from_slice(bytes).unwrap();
+    strip(&mut v);
+    v
+}
+
+/// Asserts two output snapshots are identical, `report.json` compared without timings.
+fn assert_same_outputs(a: &BTreeMap<PathBuf, Vec<u8>>, b: &BTreeMap<PathBuf, Vec<u8>>, what: &str) {
+    let names_a: Vec<_> = a.keys().collect();
+    let names_b: Vec<_> = b.keys().collect();
+    assert_eq!(names_a, names_b, "{what}: different files");
+    for (name, bytes) in a {
+        if name.ends_with("report.json") {
+            assert_eq!(
+                report_without_timings(bytes),
+                report_without_timings(&b[name]),
+                "{what}: report.json differs beyond timings"
+            );
+        } else {
+            assert!(bytes == &b[name], "{what}: {} differs", name.display());
+        }
+    }
+}
+
+fn is_temp(name: &Path) -> bool {
+    name.file_name()
+        .and_then(|n| n.to_str())
+        .is_some_and(|n| n.starts_with('.') && n.contains(".tmp-"))
+}
+
+/// Run A completes; run B into the same folder is SIGKILLed while it writes its largest
+/// output (`volume.safetensors`, detected by its temporary file appearing). Every
+/// final-named file must then be byte-identical to run A's (B's identical inputs give
+/// identical files, so a renamed B output equals A's too), and the half-written file may
+/// exist only under its temporary name. A third, complete run removes the dead run's
+/// temporary file and reproduces A.
+#[test]
+fn sigkill_mid_write_keeps_previous_outputs_intact() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let out = dir.path().join("rec");
+    let bin = assert_cmd::cargo::cargo_bin("pvfusion");
+    let run = || {
+        let o = std::process::Command::new(&bin)
+            .arg("-q")
+            .arg("reconstruct")
+            .arg(&seq)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    };
+    run();
+    let a = snapshot(&out);
+    assert!(
+        a.contains_key(Path::new("volume.safetensors")),
+        "{:?}",
+        a.keys()
+    );
+
+    let mut child = std::process::Command::new(&bin)
+        .arg("-q")
+        .arg("reconstruct")
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let tmp = out.join(format!(".volume.safetensors.tmp-{}", child.id()));
+    let t0 = std::time::Instant::now();
+    let mut seen = false;
+    while t0.elapsed() < std::time::Duration::from_secs(300) {
+        if tmp.exists() {
+            seen = true;
+            break;
+        }
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    child.kill().unwrap(); // SIGKILL on unix
+    let status = child.wait().unwrap();
+    assert!(
+        seen,
+        "run B finished ({status:?}) before its volume's temporary file was seen"
+    );
+    assert!(!status.success(), "run B was not killed: {status:?}");
+    let partial = std::fs::metadata(&tmp).map(|m| m.len()).unwrap_or(0);
+    let full = a[Path::new("volume.safetensors")].len() as u64;
+    assert!(partial < full, "temporary file complete ({partial} bytes)");
+
+    let b = snapshot(&out);
+    for (name, bytes) in &b {
+        if is_temp(name) {
+            continue;
+        }
+        let Some(before) = a.get(name) else {
+            panic!("{}: created by the killed run", name.display());
+        };
+        if name.ends_with("report.json") {
+            assert_eq!(
+                report_without_timings(bytes),
+                report_without_timings(before),
+                "report.json changed beyond timings"
+            );
+        } else {
+            assert!(bytes == before, "{}: differs from run A", name.display());
+        }
+    }
+    for name in a.keys() {
+        assert!(b.contains_key(name), "{}: lost", name.display());
+    }
+    assert!(
+        b.keys().any(|n| is_temp(n)),
+        "no temporary file: was the run killed mid-write?"
+    );
+
+    run();
+    let c = snapshot(&out);
+    assert!(
+        !c.keys().any(|n| is_temp(n)),
+        "stale temporary files: {:?}",
+        c.keys().filter(|n| is_temp(n)).collect::<Vec<_>>()
+    );
+    assert_same_outputs(&a, &c, "run after the kill");
+}
+
+/// Every output (mesh, volume, trajectory, depths, previews, report without its wall times)
+/// is byte-identical across `--threads 1`, 2 and 8.
+#[test]
+fn outputs_are_identical_across_thread_counts() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let mut snaps = Vec::new();
+    for threads in ["1", "2", "8"] {
+        let out = dir.path().join(format!("rec{threads}"));
+        let o = pvfusion()
+            .args(["-q", "--threads", threads, "reconstruct"])
+            .arg(&seq)
+            .arg("--out")
+            .arg(&out)
+            .args(["--save-depths", "--format", "both"])
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        snaps.push((threads, snapshot(&out)));
+    }
+    let (_, first) = &snaps[0];
+    assert!(
+        first.contains_key(Path::new("depths.safetensors"))
+            && first.contains_key(Path::new("mesh.obj")),
+        "{:?}",
+        first.keys()
+    );
+    for (threads, s) in &snaps[1..] {
+        assert_same_outputs(first, s, &format!("--threads 1 vs {threads}"));
+    }
+}

@@ -4,6 +4,7 @@
 mod check;
 mod cli;
 mod evaluate;
+mod fuzz;
 mod reconstruct;
 mod robustness;
 mod synth;

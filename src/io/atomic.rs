@@ -44,8 +44,45 @@ where
     })();
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
+    } else {
+        remove_stale_temps(path);
     }
     result
+}
+
+/// Removes the temporary files `.<name>.tmp-<pid>` of `path` left by processes that no
+/// longer run (a run killed mid-write leaves its temporary file behind). Liveness is read
+/// from `/proc/<pid>`; where `/proc` is absent nothing is removed. Best effort: errors are
+/// ignored.
+pub fn remove_stale_temps(path: &Path) {
+    let proc_fs = Path::new("/proc/self");
+    if !proc_fs.exists() {
+        return;
+    }
+    let Some(name) = path.file_name().map(|n| n.to_string_lossy().into_owned()) else {
+        return;
+    };
+    let prefix = format!(".{name}.tmp-");
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let Ok(entries) = std::fs::read_dir(&dir) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let file = e.file_name();
+        let Some(pid) = file
+            .to_str()
+            .and_then(|f| f.strip_prefix(&prefix))
+            .and_then(|p| p.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid != std::process::id() && !Path::new("/proc").join(pid.to_string()).exists() {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
 }
 
 /// Writes a byte slice atomically.
@@ -73,5 +110,25 @@ mod tests {
             .map(|e| e.unwrap().file_name())
             .collect();
         assert_eq!(names.len(), 1, "{names:?}");
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn stale_temps_of_dead_processes_are_removed_live_ones_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("out.bin");
+        // pid 0 is never a process of /proc; our parent is alive.
+        let dead = dir.path().join(".out.bin.tmp-0");
+        let parent = std::os::unix::process::parent_id();
+        let alive = dir.path().join(format!(".out.bin.tmp-{parent}"));
+        let other = dir.path().join(".other.bin.tmp-0");
+        for f in [&dead, &alive, &other] {
+            std::fs::write(f, b"partial").unwrap();
+        }
+        write_bytes_atomic(&p, b"complete").unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"complete");
+        assert!(!dead.exists(), "stale temp of a dead process kept");
+        assert!(alive.exists(), "temp of a live process removed");
+        assert!(other.exists(), "temp of another file removed");
     }
 }

@@ -30,6 +30,8 @@ pub const FORMAT: &str = "pvfusion-volume";
 pub const VERSION: &str = "1";
 /// Largest accepted |block coordinate| (keeps global voxel indices far from overflow).
 pub const MAX_BLOCK_COORD: i64 = 1 << 27;
+/// Largest accepted |world coordinate| of a block corner (export units): well inside f32.
+pub const MAX_EXTENT: f64 = 1e30;
 
 /// Errors of reading or writing `volume.safetensors`.
 #[derive(Debug, thiserror::Error)]
@@ -213,6 +215,21 @@ impl Volume {
                     path,
                     "block_coords",
                     format!("block {k}: coordinate {c:?} out of range (|c| ≤ {MAX_BLOCK_COORD})"),
+                ));
+            }
+            // The block's far corner in world units must be an f32 (mesh vertices are f32):
+            // refuses e.g. `voxel_size = 1e308`, which passes the parameter checks.
+            let far = (c.iter().map(|v| v.abs()).max().unwrap_or(0) as f64 + 1.0)
+                * 8.0
+                * vol.params.voxel_size;
+            if !(far <= MAX_EXTENT) {
+                return Err(invalid(
+                    path,
+                    "voxel_size",
+                    format!(
+                        "block {k} at {c:?} reaches {far:e} export units, beyond the f32 range of \
+                         mesh coordinates (|x| ≤ {MAX_EXTENT:e})"
+                    ),
                 ));
             }
             let coord = [c[0] as i32, c[1] as i32, c[2] as i32];
