@@ -5,6 +5,8 @@ mod check;
 mod cli;
 mod demo;
 mod evaluate;
+mod fuzz;
 mod reconstruct;
+mod robustness;
 mod synth;
 mod util;
