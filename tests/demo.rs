@@ -4,28 +4,17 @@ use serde_json::Value;
 
 use crate::util::{pvfusion, stderr, stdout};
 
-fn acc(d: &Value, key: &str) -> f64 {
+/// The RMSE of `which` (`"accuracy"` or `"completeness"`) of the method `key` in demo.json.
+fn rmse(d: &Value, key: &str, which: &str) -> f64 {
     let m = d["methods"]
         .as_array()
         .expect("methods")
         .iter()
         .find(|m| m["key"] == key)
         .unwrap_or_else(|| panic!("no method {key}"));
-    m["report"]["accuracy"]["rmse"]
+    m["report"][which]["rmse"]
         .as_f64()
-        .unwrap_or_else(|| panic!("{key} has no accuracy RMSE"))
-}
-
-fn comp(d: &Value, key: &str) -> f64 {
-    let m = d["methods"]
-        .as_array()
-        .expect("methods")
-        .iter()
-        .find(|m| m["key"] == key)
-        .unwrap_or_else(|| panic!("no method {key}"));
-    m["report"]["completeness"]["rmse"]
-        .as_f64()
-        .unwrap_or_else(|| panic!("{key} has no completeness RMSE"))
+        .unwrap_or_else(|| panic!("{key} has no {which} RMSE"))
 }
 
 #[test]
@@ -70,11 +59,17 @@ fn tiny_weighted_fusion_is_more_accurate_than_the_raw_baseline() {
         assert!(out.join(f).is_file(), "{f} not written");
     }
     let d: Value = serde_json::from_slice(&std::fs::read(out.join("demo.json")).unwrap()).unwrap();
-    let (w, b) = (acc(&d, "weighted"), acc(&d, "baseline"));
+    let (w, b) = (
+        rmse(&d, "weighted", "accuracy"),
+        rmse(&d, "baseline", "accuracy"),
+    );
     // The paper's claim, with margin: measured 0.071 vs 0.168 m (−58 %) on seed 1.
     assert!(w < 0.7 * b, "weighted accuracy RMSE {w} vs baseline {b}");
     // The weighted mesh keeps more of the surface than DROID's filter.
-    let (cw, cd) = (comp(&d, "weighted"), comp(&d, "droid-filter"));
+    let (cw, cd) = (
+        rmse(&d, "weighted", "completeness"),
+        rmse(&d, "droid-filter", "completeness"),
+    );
     assert!(
         cw < cd,
         "weighted completeness RMSE {cw} vs DROID filter {cd}"

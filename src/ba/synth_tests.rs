@@ -107,7 +107,7 @@ fn run(opts: SynthOptions, extra: f64) -> Outcome {
 }
 
 /// The BA finds a minimum at least as good as the truth, and σ_d is larger on textureless
-/// surfaces than on textured ones.
+/// and on repeating surfaces than on textured ones.
 fn check_common(o: &Outcome) {
     assert!(o.cost_final < o.cost_initial);
     assert!(
@@ -122,6 +122,22 @@ fn check_common(o: &Outcome) {
         o.sigma[1],
         o.sigma[0]
     );
+    assert!(
+        o.sigma[2] > 1.3 * o.sigma[0],
+        "repeating σ_d {} vs textured {}",
+        o.sigma[2],
+        o.sigma[0]
+    );
+}
+
+/// The BA brought the trajectory error below `factor` × its initial value.
+fn assert_ate_drop(o: &Outcome, factor: f64) {
+    assert!(
+        o.ate_after < factor * o.ate_before,
+        "ATE {} -> {}",
+        o.ate_before,
+        o.ate_after
+    );
 }
 
 #[test]
@@ -129,18 +145,7 @@ fn synth_tiny_as_exported() {
     // Measured (seed 1): ATE 8.65e-3 -> 1.14e-3 export units.
     let o = run(SynthOptions::new(Preset::Tiny, 1), 0.0);
     check_common(&o);
-    assert!(
-        o.ate_after < 0.3 * o.ate_before,
-        "ATE {} -> {}",
-        o.ate_before,
-        o.ate_after
-    );
-    assert!(
-        o.sigma[2] > 1.3 * o.sigma[0],
-        "repeating σ_d {} vs textured {}",
-        o.sigma[2],
-        o.sigma[0]
-    );
+    assert_ate_drop(&o, 0.3);
 }
 
 #[test]
@@ -148,18 +153,7 @@ fn synth_small_as_exported() {
     // Measured (seed 1): ATE 8.49e-3 -> 2.06e-3 export units.
     let o = run(SynthOptions::new(Preset::Small, 1), 0.0);
     check_common(&o);
-    assert!(
-        o.ate_after < 0.4 * o.ate_before,
-        "ATE {} -> {}",
-        o.ate_before,
-        o.ate_after
-    );
-    assert!(
-        o.sigma[2] > 1.3 * o.sigma[0],
-        "repeating σ_d {} vs textured {}",
-        o.sigma[2],
-        o.sigma[0]
-    );
+    assert_ate_drop(&o, 0.4);
 }
 
 #[test]
@@ -169,12 +163,7 @@ fn synth_tiny_perturbed_start() {
     let exported = run(SynthOptions::new(Preset::Tiny, 1), 0.0);
     let o = run(SynthOptions::new(Preset::Tiny, 1), 0.05);
     check_common(&o);
-    assert!(
-        o.ate_after < 0.1 * o.ate_before,
-        "ATE {} -> {}",
-        o.ate_before,
-        o.ate_after
-    );
+    assert_ate_drop(&o, 0.1);
     assert!(
         (o.cost_final - exported.cost_final).abs() < 0.01 * exported.cost_final,
         "final cost {} vs {} from the export",
@@ -188,10 +177,5 @@ fn synth_small_perturbed_start() {
     // Measured (seed 1): 3.08e-2 -> 2.06e-3.
     let o = run(SynthOptions::new(Preset::Small, 1), 0.03);
     check_common(&o);
-    assert!(
-        o.ate_after < 0.2 * o.ate_before,
-        "ATE {} -> {}",
-        o.ate_before,
-        o.ate_after
-    );
+    assert_ate_drop(&o, 0.2);
 }
