@@ -1723,3 +1723,175 @@ fn outputs_are_identical_across_thread_counts() {
         assert_same_outputs(first, s, &format!("--threads 1 vs {threads}"));
     }
 }
+
+// ---------------------------------------------------------------------------------------
+// Numerical faults: handled, reported in report.json, a mesh from what is sound
+// ---------------------------------------------------------------------------------------
+
+/// Reconstructs `seq` (whose export was edited) into `dir/name`; returns the report.
+fn reconstruct_ok(seq: &Path, out: &Path, extra: &[&str]) -> serde_json::Value {
+    let o = pvfusion()
+        .arg("-q")
+        .arg("reconstruct")
+        .arg(seq)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let mesh = pvfusion::io::ply::read_ply(&out.join("mesh.ply")).unwrap();
+    assert!(!mesh.faces.is_empty(), "empty mesh");
+    serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap()
+}
+
+/// The faults of `kind` in a report.
+fn faults_of<'a>(r: &'a serde_json::Value, kind: &str) -> Vec<&'a serde_json::Value> {
+    r["faults"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|f| f["kind"] == kind)
+        .collect()
+}
+
+fn usizes(v: &serde_json::Value) -> Vec<usize> {
+    v.as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_u64().unwrap() as usize)
+        .collect()
+}
+
+#[test]
+fn fault_keyframe_whose_weights_are_all_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let f = seq.join("frontend.safetensors");
+    let mut x = pvfusion::io::frontend::read_export(&f).unwrap();
+    let k = 4;
+    let per = 2 * x.h * x.w;
+    let touching: Vec<usize> = (0..x.e).filter(|&e| x.ii[e] == k || x.jj[e] == k).collect();
+    assert!(!touching.is_empty());
+    for &e in &touching {
+        x.weight[e * per..(e + 1) * per].fill(0.0);
+    }
+    crate::util::write(&f, &x);
+    let r = reconstruct_ok(&seq, &dir.path().join("rec"), &[]);
+    let dropped = faults_of(&r, "edge_without_weight");
+    assert_eq!(dropped.len(), 1, "{}", r["faults"]);
+    assert_eq!(usizes(&dropped[0]["edges"]), touching);
+    let kf = faults_of(&r, "keyframe_without_weight");
+    assert_eq!(kf.len(), 1, "{}", r["faults"]);
+    assert_eq!(usizes(&kf[0]["frames"]), vec![k]);
+    // Left out of the trajectory and of the fusion; the others are reconstructed.
+    let traj = pvfusion::io::trajectory::read_tum(&dir.path().join("rec/trajectory.txt")).unwrap();
+    assert_eq!(traj.len(), x.n - 1);
+    assert!(traj.iter().all(|(t, _)| *t != x.timestamps[k]));
+    assert!(usizes(&r["fusion"]["skipped_keyframes"]).contains(&k));
+    assert_eq!(r["fusion"]["keyframes"], x.n - 1);
+}
+
+/// A ninth keyframe at keyframe 7's position looking the other way, linked to keyframe 7 in
+/// both directions: every point of both edges is behind the target camera, so the new pose
+/// is constrained by nothing and the covariance's reduced system is singular.
+#[test]
+fn fault_edges_behind_the_camera_and_an_indefinite_system() {
+    use pvfusion::geom::Se3;
+    use pvfusion::nalgebra::{UnitQuaternion, Vector3};
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let f = seq.join("frontend.safetensors");
+    let mut x = pvfusion::io::frontend::read_export(&f).unwrap();
+    let (n, e, hw) = (x.n, x.e, x.h * x.w);
+    let last = n - 1;
+    // cam'_from_world = R_y(π) · cam_from_world: same centre, opposite viewing direction.
+    let flip = Se3::new(
+        UnitQuaternion::from_scaled_axis(Vector3::new(0.0, std::f64::consts::PI, 0.0)),
+        Vector3::zeros(),
+    );
+    x.poses.push(flip.compose(&x.poses[last]));
+    let d: Vec<f32> = x.disps[last * hw..(last + 1) * hw].to_vec();
+    x.disps.extend(d);
+    if let Some(damping) = &mut x.damping {
+        let d: Vec<f32> = damping[last * hw..(last + 1) * hw].to_vec();
+        damping.extend(d);
+    }
+    x.upmask = None;
+    x.timestamps.push(x.timestamps[last] + 1_000_000);
+    // Edges last → new and new → last with edge 0's targets and weights.
+    for (i, j) in [(last, n), (n, last)] {
+        x.ii.push(i);
+        x.jj.push(j);
+        let t: Vec<f32> = x.target[..2 * hw].to_vec();
+        x.target.extend(t);
+        x.weight.extend(std::iter::repeat_n(0.5f32, 2 * hw));
+    }
+    x.n += 1;
+    x.e += 2;
+    crate::util::write(&f, &x);
+    let r = reconstruct_ok(&seq, &dir.path().join("rec"), &[]);
+    let behind = faults_of(&r, "edge_behind_camera");
+    assert_eq!(behind.len(), 1, "{}", r["faults"]);
+    assert_eq!(usizes(&behind[0]["edges"]), vec![e, e + 1]);
+    let indefinite = faults_of(&r, "indefinite_system");
+    assert_eq!(indefinite.len(), 1, "{}", r["faults"]);
+    assert_eq!(usizes(&indefinite[0]["frames"]), vec![n]);
+    assert_eq!(usizes(&indefinite[0]["edges"]), vec![e, e + 1]);
+    let traj = pvfusion::io::trajectory::read_tum(&dir.path().join("rec/trajectory.txt")).unwrap();
+    assert_eq!(
+        traj.len(),
+        n,
+        "the new keyframe is left out, the others kept"
+    );
+}
+
+/// A maximum depth between keyframe `k`'s nearest depth and the others' leaves `k` with no
+/// valid pixel: it is reported and not fused, the others are.
+#[test]
+fn fault_depth_map_entirely_filtered_out() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let first = dir.path().join("rec0");
+    let r0 = reconstruct_ok(&seq, &first, &["--save-depths"]);
+    assert!(faults_of(&r0, "depth_map_filtered_out").is_empty());
+    // Nearest valid depth of every keyframe (after the default range filter).
+    let f =
+        pvfusion::io::safetensors::SafeTensorsFile::open(first.join("depths.safetensors")).unwrap();
+    let depth = f.tensor("depth").unwrap();
+    let n = depth.shape()[0];
+    let nearest: Vec<f32> = (0..n)
+        .map(|k| {
+            depth
+                .slice_first_axis(k)
+                .unwrap()
+                .into_iter()
+                .filter(|z| *z > 0.0)
+                .fold(f32::INFINITY, f32::min)
+        })
+        .collect();
+    let (k, zk) = nearest
+        .iter()
+        .copied()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(&b.1))
+        .unwrap();
+    let others = nearest
+        .iter()
+        .enumerate()
+        .filter(|(j, _)| *j != k)
+        .map(|(_, z)| *z)
+        .fold(f32::INFINITY, f32::min);
+    assert!(
+        others < zk * 0.99,
+        "no keyframe whose every depth lies beyond the others' nearest: {nearest:?}"
+    );
+    let max_depth = (0.5 * (others as f64 + 0.99 * zk as f64)).to_string();
+    let r = reconstruct_ok(&seq, &dir.path().join("rec1"), &["--max-depth", &max_depth]);
+    let empty = faults_of(&r, "depth_map_filtered_out");
+    assert_eq!(empty.len(), 1, "{}", r["faults"]);
+    let frames = usizes(&empty[0]["frames"]);
+    assert!(frames.contains(&k), "{frames:?} lacks {k}");
+    assert!(frames.len() < n, "every keyframe filtered out");
+    assert_eq!(r["fusion"]["keyframes"], n - frames.len());
+}

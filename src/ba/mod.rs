@@ -182,6 +182,12 @@ pub struct BaReport {
     pub excluded_frames: Vec<usize>,
     /// Optimised pixels whose depth diagonal has no data term (only η).
     pub unobserved_pixels: usize,
+    /// Edges with no residual of positive weight in front of the camera at the start (all
+    /// their points behind the target camera, or no weight): they contribute nothing.
+    pub dead_edges: Vec<usize>,
+    /// The iteration whose reduced system was not positive definite, if any: its step was
+    /// refused and the previous (last sound) state returned.
+    pub indefinite_iteration: Option<usize>,
 }
 
 /// Errors of the BA and of the covariance.
@@ -722,15 +728,11 @@ fn solve_impl(
     let mut iterations: Vec<IterationReport> = Vec::new();
     let mut converged = false;
     let mut stop_reason = format!("reached max_iters = {}", params.max_iters);
+    let mut indefinite_iteration = None;
     for it in 0..params.max_iters {
         let t0 = Instant::now();
         let cost_before = lin.cost;
-        let Step {
-            dxi,
-            dd,
-            t_schur: seconds_schur,
-            t_solve: seconds_solve,
-        } = gn_step(&mut lin, &graph, &pat, &solver, export, params).map_err(|pivot| {
+        let step = gn_step(&mut lin, &graph, &pat, &solver, export, params).map_err(|pivot| {
             BaError::NotPositiveDefinite {
                 stage: "bundle adjustment".into(),
                 iteration: Some(it),
@@ -740,7 +742,25 @@ fn solve_impl(
                     LinearSolver::Sparse(_) => graph.free_kf.first().copied().unwrap_or(0),
                 },
             }
-        })?;
+        });
+        let Step {
+            dxi,
+            dd,
+            t_schur: seconds_schur,
+            t_solve: seconds_solve,
+        } = match step {
+            Ok(s) => s,
+            // After a sound iteration, an indefinite (numerically broken) system refuses
+            // only its own step: the last sound state is returned.
+            Err(e) if it > 0 => {
+                stop_reason = format!("{e}; step refused, previous state returned");
+                warnings.push(stop_reason.clone());
+                indefinite_iteration = Some(it);
+                lin = linearize::linearize(export, &state, params, &graph);
+                break;
+            }
+            Err(e) => return Err(e),
+        };
         check_finite_step(&graph, &dxi, &dd, it)?;
         let (next, max_pose_step, max_disp_step) =
             retract(&state, &graph, &dxi, &dd, hw, params.min_disp);
@@ -814,6 +834,8 @@ fn solve_impl(
         fixed_frames: graph.fixed_kf.clone(),
         excluded_frames: graph.excluded.clone(),
         unobserved_pixels,
+        dead_edges,
+        indefinite_iteration,
     };
     Ok(SolveResult {
         state,

@@ -192,6 +192,8 @@ pub struct FusionReport {
     pub keyframes: usize,
     /// Keyframes skipped (isolated, no optimised depth, nothing valid after filtering).
     pub skipped_keyframes: Vec<usize>,
+    /// Of which: keyframes whose depth map had no valid pixel left after the filters.
+    pub empty_keyframes: Vec<usize>,
     /// Keyframes coloured from a cam0 image.
     pub colored_keyframes: usize,
     /// Valid pixels integrated over all keyframes.
@@ -314,6 +316,7 @@ pub fn fuse(
         depth_range: range,
         keyframes: 0,
         skipped_keyframes: Vec::new(),
+        empty_keyframes: Vec::new(),
         colored_keyframes: 0,
         pixels: 0,
         filtered_pixels: 0,
@@ -358,6 +361,7 @@ pub fn fuse(
         report.filtered_pixels += dropped;
         if valid == 0 {
             report.skipped_keyframes.push(k);
+            report.empty_keyframes.push(k);
             continue;
         }
         let color = match (&remap, dataset) {

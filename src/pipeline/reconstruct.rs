@@ -102,6 +102,280 @@ pub struct ReconstructReport {
     pub stages: Vec<StageTime>,
     /// Files written (names relative to the output folder).
     pub outputs: Vec<String>,
+    /// Numerical faults met and how each was handled (see [`Fault`]).
+    pub faults: Vec<Fault>,
+}
+
+/// A numerical fault met during a reconstruction, and what was done about it. The run
+/// goes on with what is sound; `report.json` lists every fault.
+///
+/// Kinds: `edge_without_weight` (every weight of the edge is 0: dropped before the BA, it
+/// contributes nothing), `keyframe_without_weight` (every edge touching the keyframe had no
+/// weight: left out), `disconnected` (the sound edges split the keyframes: the component of
+/// the first keyframe is kept), `edge_behind_camera` (no residual of the edge lies in front
+/// of the target camera at the start: it contributes nothing while so), `indefinite_system`
+/// (the BA's or the covariance's reduced system was not positive definite: the step is
+/// refused, or the keyframe of the failing pivot is left out and the BA rerun),
+/// `depth_map_filtered_out` (no pixel of the keyframe survived the filters: not fused).
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct Fault {
+    /// The kind (see above).
+    pub kind: String,
+    /// Keyframes concerned.
+    pub frames: Vec<usize>,
+    /// Edges concerned.
+    pub edges: Vec<usize>,
+    /// The BA iteration concerned, if any.
+    pub iteration: Option<usize>,
+    /// What was found.
+    pub detail: String,
+    /// What was done.
+    pub action: String,
+}
+
+impl Fault {
+    fn new(kind: &str, detail: String, action: &str) -> Fault {
+        Fault {
+            kind: kind.into(),
+            frames: Vec::new(),
+            edges: Vec::new(),
+            iteration: None,
+            detail,
+            action: action.into(),
+        }
+    }
+}
+
+/// How often a keyframe is left out after an indefinite system before the run gives up.
+pub const MAX_FAULT_RETRIES: usize = 4;
+
+/// The export without the edges for which `drop` is true (all other tensors unchanged);
+/// `ids` (each current edge's index in the export as read) follows.
+fn without_edges(export: &FrontendExport, drop: &[bool], ids: &mut Vec<usize>) -> FrontendExport {
+    *ids = ids
+        .iter()
+        .zip(drop)
+        .filter(|(_, d)| !**d)
+        .map(|(i, _)| *i)
+        .collect();
+    let per = export.pixels() * 2;
+    let keep: Vec<usize> = (0..export.e).filter(|&e| !drop[e]).collect();
+    let mut x = export.clone();
+    x.e = keep.len();
+    x.ii = keep.iter().map(|&e| export.ii[e]).collect();
+    x.jj = keep.iter().map(|&e| export.jj[e]).collect();
+    let slice = |v: &[f32]| -> Vec<f32> {
+        keep.iter()
+            .flat_map(|&e| v[e * per..(e + 1) * per].iter().copied())
+            .collect()
+    };
+    x.target = slice(&export.target);
+    x.weight = slice(&export.weight);
+    x
+}
+
+/// Drops edges without any positive weight, then keeps only the connected component of the
+/// first keyframe that still has an edge; records what was dropped in `faults`.
+/// `ids` maps the returned export's edges to the edges as read.
+pub fn sound_export(
+    export: FrontendExport,
+    faults: &mut Vec<Fault>,
+    ids: &mut Vec<usize>,
+) -> FrontendExport {
+    let per = export.pixels() * 2;
+    let before = export.isolated_keyframes();
+    let dead: Vec<bool> = (0..export.e)
+        .map(|e| {
+            export.weight[e * per..(e + 1) * per]
+                .iter()
+                .all(|w| *w <= 0.0)
+        })
+        .collect();
+    let mut x = export;
+    if dead.iter().any(|d| *d) {
+        let edges: Vec<usize> = (0..x.e).filter(|&e| dead[e]).map(|e| ids[e]).collect();
+        let mut f = Fault::new(
+            "edge_without_weight",
+            format!("{} edge(s) have weight 0 everywhere", edges.len()),
+            "dropped before the bundle adjustment (they contribute nothing)",
+        );
+        f.edges = edges;
+        faults.push(f);
+        x = without_edges(&x, &dead, ids);
+        let lost: Vec<usize> = x
+            .isolated_keyframes()
+            .into_iter()
+            .filter(|k| !before.contains(k))
+            .collect();
+        if !lost.is_empty() {
+            let mut f = Fault::new(
+                "keyframe_without_weight",
+                format!("every edge touching keyframe(s) {lost:?} has weight 0"),
+                "left out of the bundle adjustment, the fusion and the trajectory",
+            );
+            f.frames = lost;
+            faults.push(f);
+        }
+    }
+    keep_first_component(x, faults, ids)
+}
+
+/// Keeps the edges of the connected component of the first keyframe that has an edge.
+fn keep_first_component(
+    x: FrontendExport,
+    faults: &mut Vec<Fault>,
+    ids: &mut Vec<usize>,
+) -> FrontendExport {
+    let mut parent: Vec<usize> = (0..x.n).collect();
+    fn find(p: &mut [usize], mut a: usize) -> usize {
+        while p[a] != a {
+            p[a] = p[p[a]];
+            a = p[a];
+        }
+        a
+    }
+    for (&i, &j) in x.ii.iter().zip(&x.jj) {
+        let (a, b) = (find(&mut parent, i), find(&mut parent, j));
+        if a != b {
+            parent[a.max(b)] = a.min(b);
+        }
+    }
+    let Some(&first) = x.ii.iter().chain(&x.jj).min() else {
+        return x;
+    };
+    let root = find(&mut parent, first);
+    let drop: Vec<bool> = x.ii.iter().map(|&i| find(&mut parent, i) != root).collect();
+    if !drop.iter().any(|d| *d) {
+        return x;
+    }
+    let mut frames: Vec<usize> =
+        x.ii.iter()
+            .chain(&x.jj)
+            .copied()
+            .filter(|&k| find(&mut parent, k) != root)
+            .collect();
+    frames.sort_unstable();
+    frames.dedup();
+    let mut f = Fault::new(
+        "disconnected",
+        format!(
+            "the sound edges split the keyframes; keyframes {frames:?} are not connected to \
+             keyframe {first}"
+        ),
+        "only the component of the first keyframe is reconstructed",
+    );
+    f.edges = (0..x.e).filter(|&e| drop[e]).map(|e| ids[e]).collect();
+    f.frames = frames;
+    faults.push(f);
+    without_edges(&x, &drop, ids)
+}
+
+/// The BA and the covariance on the sound part of `export`: a keyframe at which the reduced
+/// system is not positive definite (e.g. a pose that no residual constrains) is left out and
+/// the BA rerun, at most [`MAX_FAULT_RETRIES`] times. Returns the export actually solved.
+pub fn solve_sound(
+    mut export: FrontendExport,
+    params: &BaParams,
+    frontend: &Path,
+    progress: ProgressFn<'_>,
+    faults: &mut Vec<Fault>,
+    ids: &mut Vec<usize>,
+) -> Result<(FrontendExport, BaState, BaReport, Covariance)> {
+    let iters = params.max_iters as u64;
+    let mut retries = 0;
+    loop {
+        progress("ba", 0, iters);
+        let r = ba::solve_with_covariance(&export, params, &mut |i, _r| {
+            progress("ba", (i as u64 + 1).min(iters), iters);
+        });
+        match r {
+            Ok((state, report, cov)) => return Ok((export, state, report, cov)),
+            Err(e @ ba::BaError::NotPositiveDefinite { .. })
+                if retries < MAX_FAULT_RETRIES && not_pd_frame(&e, &export).is_some() =>
+            {
+                let (frame, iteration) = not_pd_frame(&e, &export).unwrap_or_default();
+                // The edges behind the camera at the start, before they are dropped with
+                // the keyframe (a BA of no iteration only linearises).
+                let probe = BaParams {
+                    max_iters: 0,
+                    ..params.clone()
+                };
+                if let Ok((_, r)) = ba::solve(&export, &probe, &mut |_, _| {}) {
+                    push_dead_edges(faults, &r.dead_edges, ids);
+                }
+                let mut f = Fault::new(
+                    "indefinite_system",
+                    e.to_string(),
+                    "the keyframe of the failing pivot is left out (its edges dropped) and \
+                     the bundle adjustment rerun",
+                );
+                f.frames = vec![frame];
+                f.iteration = iteration;
+                let drop: Vec<bool> = export
+                    .ii
+                    .iter()
+                    .zip(&export.jj)
+                    .map(|(&i, &j)| i == frame || j == frame)
+                    .collect();
+                f.edges = (0..export.e).filter(|&e| drop[e]).map(|e| ids[e]).collect();
+                faults.push(f);
+                let x = without_edges(&export, &drop, ids);
+                export = keep_first_component(x, faults, ids);
+                retries += 1;
+            }
+            Err(source) => {
+                return Err(Error::Ba {
+                    path: frontend.to_path_buf(),
+                    source,
+                })
+            }
+        }
+    }
+}
+
+/// Records edges without a weighted residual in front of the camera (indices as read),
+/// once per edge.
+fn push_dead_edges(faults: &mut Vec<Fault>, dead: &[usize], ids: &[usize]) {
+    let seen: Vec<usize> = faults
+        .iter()
+        .filter(|f| f.kind == "edge_behind_camera")
+        .flat_map(|f| f.edges.iter().copied())
+        .collect();
+    let edges: Vec<usize> = dead
+        .iter()
+        .map(|&e| ids[e])
+        .filter(|e| !seen.contains(e))
+        .collect();
+    if edges.is_empty() {
+        return;
+    }
+    let mut f = Fault::new(
+        "edge_behind_camera",
+        format!(
+            "{} edge(s) have no weighted residual in front of the target camera at the start",
+            edges.len()
+        ),
+        "they contribute nothing while their points stay behind the camera",
+    );
+    f.edges = edges;
+    faults.push(f);
+}
+
+/// The free keyframe named by a not-positive-definite error, if leaving it out is possible
+/// (it has edges, and it is not among the keyframes held fixed).
+fn not_pd_frame(e: &ba::BaError, export: &FrontendExport) -> Option<(usize, Option<usize>)> {
+    let ba::BaError::NotPositiveDefinite {
+        frame, iteration, ..
+    } = e
+    else {
+        return None;
+    };
+    let touched = export.ii.iter().chain(&export.jj).any(|k| k == frame);
+    let mut active: Vec<usize> = export.ii.iter().chain(&export.jj).copied().collect();
+    active.sort_unstable();
+    active.dedup();
+    let fixed = active.iter().take(1).any(|k| k == frame);
+    (touched && !fixed).then_some((*frame, *iteration))
 }
 
 /// Input sizes recorded in the report.
@@ -115,7 +389,8 @@ pub struct InputCounts {
     pub coarse: [usize; 2],
     /// Front-end image size `[H, W]`.
     pub image_size: [usize; 2],
-    /// Keyframes left out because no edge touches them.
+    /// Keyframes of the export that no edge touches (left out). Keyframes left out because
+    /// of a fault are listed in the report's `faults`.
     pub isolated_keyframes: Vec<usize>,
 }
 
@@ -142,15 +417,30 @@ pub fn reconstruct(
 
     let t = Instant::now();
     let iters = params.ba.max_iters as u64;
-    progress("ba", 0, iters);
-    let (state, ba_report, cov) = ba::solve_with_covariance(&export, &params.ba, &mut |i, _r| {
-        progress("ba", (i as u64 + 1).min(iters), iters);
-    })
-    .map_err(|source| Error::Ba {
-        path: frontend.to_path_buf(),
-        source,
-    })?;
+    let edges_read = export.e;
+    let isolated_read = export.isolated_keyframes();
+    let mut faults = Vec::new();
+    let mut ids: Vec<usize> = (0..export.e).collect();
+    let export = sound_export(export, &mut faults, &mut ids);
+    let (export, state, ba_report, cov) = solve_sound(
+        export,
+        &params.ba,
+        frontend,
+        progress,
+        &mut faults,
+        &mut ids,
+    )?;
     progress("ba", iters, iters);
+    push_dead_edges(&mut faults, &ba_report.dead_edges, &ids);
+    if let Some(it) = ba_report.indefinite_iteration {
+        let mut f = Fault::new(
+            "indefinite_system",
+            ba_report.stop_reason.clone(),
+            "the step was refused and the previous state kept",
+        );
+        f.iteration = Some(it);
+        faults.push(f);
+    }
     let total = t.elapsed().as_secs_f64();
     stages.push(StageTime {
         stage: "ba".into(),
@@ -176,6 +466,18 @@ pub fn reconstruct(
         stage: "fusion+mesh".into(),
         seconds: t.elapsed().as_secs_f64(),
     });
+    if !fusion_report.empty_keyframes.is_empty() {
+        let mut f = Fault::new(
+            "depth_map_filtered_out",
+            format!(
+                "no pixel of keyframe(s) {:?} survived the depth range and σ filters",
+                fusion_report.empty_keyframes
+            ),
+            "not fused; the mesh comes from the other keyframes",
+        );
+        f.frames = fusion_report.empty_keyframes.clone();
+        faults.push(f);
+    }
 
     let t = Instant::now();
     let mut outputs = fusion::write_mesh(out, &mesh, params.format, params.ascii)?;
@@ -219,10 +521,10 @@ pub fn reconstruct(
         metadata: export.metadata.clone(),
         inputs: InputCounts {
             keyframes: export.n,
-            edges: export.e,
+            edges: edges_read,
             coarse: [export.h, export.w],
             image_size: export.image_size,
-            isolated_keyframes: isolated,
+            isolated_keyframes: isolated_read,
         },
         params: params.clone(),
         ba: ba_report,
@@ -234,6 +536,7 @@ pub fn reconstruct(
         },
         stages,
         outputs,
+        faults,
     };
     let json = serde_json::to_vec_pretty(&report)
         .map_err(|e| Error::Invalid(format!("report.json: {e}")))?;
