@@ -465,11 +465,13 @@ fn fuzz_volume() {
 
 #[test]
 fn fuzz_euroc_yaml() {
-    let scratch = Scratch::new("sensor.yaml");
-    fuzz(
-        "euroc_yaml",
-        &[],
-        |bytes| match pvfusion::io::euroc::CameraCalib::read(scratch.write(bytes)) {
+    // In memory (the file read is std's read_to_string, which refuses invalid UTF-8).
+    let path = Path::new("sensor.yaml");
+    fuzz("euroc_yaml", &[], |bytes| {
+        let Ok(text) = std::str::from_utf8(bytes) else {
+            return Ok(());
+        };
+        match pvfusion::io::euroc::CameraCalib::parse(text, path) {
             Ok(c) => {
                 let k = &c.camera.intrinsics;
                 let d = &c.camera.distortion;
@@ -496,9 +498,9 @@ fn fuzz_euroc_yaml() {
                     || format!("T_BS {t:?}"),
                 )
             }
-            Err(e) => one_line_naming(&e.to_string(), &scratch.path),
-        },
-    );
+            Err(e) => one_line_naming(&e.to_string(), path),
+        }
+    });
 }
 
 #[test]
@@ -553,11 +555,12 @@ fn fuzz_groundtruth_csv() {
 
 #[test]
 fn fuzz_trajectory() {
-    let scratch = Scratch::new("trajectory.txt");
-    fuzz(
-        "trajectory",
-        &[],
-        |bytes| match pvfusion::io::trajectory::read_tum(scratch.write(bytes)) {
+    let path = Path::new("trajectory.txt");
+    fuzz("trajectory", &[], |bytes| {
+        let Ok(text) = std::str::from_utf8(bytes) else {
+            return Ok(()); // read_tum refuses it with the line (tested by the catalogue)
+        };
+        match pvfusion::io::trajectory::parse_tum(text, path) {
             Ok(rows) => {
                 ensure(rows.windows(2).all(|w| w[0].0 < w[1].0), || {
                     "stamps not increasing".into()
@@ -570,9 +573,9 @@ fn fuzz_trajectory() {
                     || "pose not finite / not unit".into(),
                 )
             }
-            Err(e) => one_line_naming(&e.to_string(), &scratch.path),
-        },
-    );
+            Err(e) => one_line_naming(&e.to_string(), path),
+        }
+    });
 }
 
 // ---------------------------------------------------------------------------------------
