@@ -1523,6 +1523,18 @@ fn memory_budget_refuses_before_allocating() {
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    // A budget that the export fits but the TSDF outgrows: refused during fusion, before
+    // anything is written.
+    let o = pvfusion()
+        .args(Cmd::Reconstruct(ST).args(&s))
+        .args(["--max-memory", &format!("{}", est.total + 1)])
+        .output()
+        .unwrap();
+    let e = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
+    assert!(e.contains("TSDF") && e.contains("--max-memory"), "{e}");
+    assert_eq!(snapshot(&s.p("out")), before);
     // A malformed size is a one-line usage error.
     let o = pvfusion()
         .args(Cmd::Reconstruct(ST).args(&s))

@@ -140,6 +140,10 @@ pub struct FusionParams {
     pub bound: BoundRule,
     /// Colour the mesh from the cam0 images.
     pub colors: bool,
+    /// Bytes the TSDF may take (`None`: no limit). Checked after every keyframe: the volume
+    /// grows with the observed surface, which no estimate made before fusion knows.
+    #[serde(skip)]
+    pub memory_budget: Option<u64>,
 }
 
 fn ser_weighting<S: serde::Serializer>(
@@ -175,6 +179,7 @@ impl Default for FusionParams {
             weight_cap: None,
             bound: BoundRule::default(),
             colors: true,
+            memory_budget: None,
         }
     }
 }
@@ -382,6 +387,19 @@ pub fn fuse(
         })?;
         report.keyframes += 1;
         report.pixels += valid;
+        if let Some(budget) = params.memory_budget {
+            let bytes = volume_bytes(&volume);
+            if bytes > budget {
+                return Err(Error::Invalid(format!(
+                    "fusion: after keyframe {k} the TSDF holds {} blocks ({}), beyond the {} \
+                     left of the memory budget (--max-memory); raise --max-memory or use a \
+                     larger --voxel-size",
+                    volume.blocks().len(),
+                    crate::pipeline::memory::human_bytes(bytes),
+                    crate::pipeline::memory::human_bytes(budget)
+                )));
+            }
+        }
     }
     progress("fusion", export.n as u64, export.n as u64);
     report.seconds_per_keyframe = t0.elapsed().as_secs_f64() / report.keyframes.max(1) as f64;
@@ -400,6 +418,14 @@ pub fn fuse(
     report.vertices = mesh.positions.len();
     report.triangles = mesh.faces.len();
     Ok((volume, mesh, report))
+}
+
+/// Heap bytes of a volume's blocks (the arrays of every block and its entry).
+pub fn volume_bytes(volume: &Volume) -> u64 {
+    let per_block = std::mem::size_of::<crate::tsdf::Block>()
+        + crate::tsdf::BLOCK_VOXELS * 6 * std::mem::size_of::<f32>()
+        + 32;
+    (volume.blocks().len() as u64).saturating_mul(per_block as u64)
 }
 
 /// The keyframe's colour image as the front end saw it: the cam0 image with the keyframe's

@@ -92,6 +92,7 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
         weight_cap: a.weight_cap,
         bound: mesh_bound(&a.mesh)?,
         colors: !a.no_color,
+        memory_budget: None,
     };
     let format = match a.mesh.format.as_str() {
         "obj" => MeshFormat::Obj,
@@ -143,7 +144,7 @@ pub fn mesh_bound(m: &MeshArgs) -> Result<BoundRule> {
 
 /// Runs the pipeline and prints a short summary.
 pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
-    let p = params(a)?;
+    let mut p = params(a)?;
     let budget = memory::budget_from_option(a.max_memory.as_deref()).map_err(anyhow::Error::msg)?;
     let frontend = a
         .frontend
@@ -151,10 +152,14 @@ pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
         .unwrap_or_else(|| default_frontend(&a.dataset));
     // Refuse before anything proportional to the export is allocated: the estimate needs
     // only the tensor shapes of the header (a malformed header is reported by the reader).
+    // What the estimate leaves is the TSDF's share, checked as it grows.
+    let mut left = budget.bytes;
     if let Ok(Some((n, e, h, w))) = memory::export_dims(&frontend) {
-        memory::check_budget(&frontend, &memory::estimate(n, e, h, w), &budget)
-            .map_err(anyhow::Error::msg)?;
+        let est = memory::estimate(n, e, h, w);
+        memory::check_budget(&frontend, &est, &budget).map_err(anyhow::Error::msg)?;
+        left = budget.bytes.saturating_sub(est.total);
     }
+    p.fusion.memory_budget = Some(left);
     let bars = StageBars::new(quiet);
     let r = reconstruct(&a.dataset, &frontend, &a.out, &p, &|s, d, t| {
         bars.report(s, d, t)
