@@ -732,6 +732,72 @@ fn ramp(t: f32) -> [u8; 3] {
 mod tests {
     use super::*;
 
+    /// N = 4 keyframes on a 1 × 2 grid; edge e has weight `w[e]` everywhere.
+    fn export(edges: &[(usize, usize)], w: &[f32]) -> FrontendExport {
+        let (n, h, wd) = (4, 1, 2);
+        let e = edges.len();
+        FrontendExport {
+            metadata: Default::default(),
+            n,
+            e,
+            h,
+            w: wd,
+            poses: vec![crate::geom::Se3::identity(); n],
+            disps: vec![1.0; n * h * wd],
+            intrinsics: [1.0, 1.0, 0.5, 0.5],
+            image_size: [8 * h, 8 * wd],
+            timestamps: (0..n as i64).collect(),
+            ii: edges.iter().map(|p| p.0).collect(),
+            jj: edges.iter().map(|p| p.1).collect(),
+            // Edge e's targets are all e, so that the kept ones can be recognised.
+            target: (0..e).flat_map(|k| vec![k as f32; 2 * h * wd]).collect(),
+            weight: w.iter().flat_map(|&x| vec![x; 2 * h * wd]).collect(),
+            damping: None,
+            upmask: None,
+        }
+    }
+
+    #[test]
+    fn zero_weight_edges_and_cut_off_components_are_dropped_and_reported() {
+        // 0–1 sound, 1→2 without weight (its removal cuts 2–3 off), 2–3 sound.
+        let x = export(
+            &[(0, 1), (1, 0), (1, 2), (2, 3), (3, 2)],
+            &[0.5, 0.5, 0.0, 1.0, 1.0],
+        );
+        let mut faults = Vec::new();
+        let mut ids: Vec<usize> = (0..x.e).collect();
+        let y = sound_export(x, &mut faults, &mut ids);
+        assert_eq!((y.ii.clone(), y.jj.clone()), (vec![0, 1], vec![1, 0]));
+        assert_eq!(ids, vec![0, 1]);
+        assert_eq!(y.target, vec![0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0]);
+        assert_eq!(y.weight.len(), 8);
+        let kinds: Vec<&str> = faults.iter().map(|f| f.kind.as_str()).collect();
+        assert_eq!(kinds, ["edge_without_weight", "disconnected"]);
+        assert_eq!(faults[0].edges, vec![2]);
+        assert_eq!(faults[1].frames, vec![2, 3]);
+        assert_eq!(faults[1].edges, vec![3, 4], "indices as read");
+        assert_eq!(y.isolated_keyframes(), vec![2, 3]);
+    }
+
+    #[test]
+    fn a_keyframe_whose_edges_all_lack_weight_is_reported() {
+        let x = export(&[(0, 1), (1, 2), (2, 1), (3, 1)], &[1.0, 1.0, 1.0, 0.0]);
+        let mut faults = Vec::new();
+        let mut ids: Vec<usize> = (0..x.e).collect();
+        let y = sound_export(x, &mut faults, &mut ids);
+        assert_eq!(y.e, 3);
+        assert_eq!(faults.len(), 2, "{faults:?}");
+        assert_eq!(faults[1].kind, "keyframe_without_weight");
+        assert_eq!(faults[1].frames, vec![3]);
+        // A sound export is returned unchanged, with no fault.
+        let x = export(&[(0, 1), (1, 2), (2, 3)], &[1.0, 0.5, 0.25]);
+        let mut faults = Vec::new();
+        let mut ids: Vec<usize> = (0..x.e).collect();
+        let y = sound_export(x.clone(), &mut faults, &mut ids);
+        assert!(faults.is_empty());
+        assert_eq!((y.ii, y.weight), (x.ii, x.weight));
+    }
+
     #[test]
     fn percentiles_by_nearest_rank() {
         let mut v = vec![5.0, 1.0, 3.0, 2.0, 4.0];
