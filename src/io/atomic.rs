@@ -50,23 +50,30 @@ where
     result
 }
 
-/// Removes the temporary files `.<name>.tmp-<pid>` of `path` left by processes that no
-/// longer run (a run killed mid-write leaves its temporary file behind). Liveness is read
-/// from `/proc/<pid>`; where `/proc` is absent nothing is removed. Best effort: errors are
-/// ignored.
+/// Removes, once per folder and process, the temporary files `.<name>.tmp-<pid>` of the
+/// folder of `path` left by processes that no longer run (a run killed mid-write leaves
+/// its temporary file behind). Liveness is read from `/proc/<pid>`; where `/proc` is absent
+/// nothing is removed. Best effort: errors are ignored. Sweeping each folder once keeps a
+/// writer of many files in one folder (synth's images) linear.
 pub fn remove_stale_temps(path: &Path) {
-    let proc_fs = Path::new("/proc/self");
-    if !proc_fs.exists() {
+    use std::collections::HashSet;
+    use std::sync::Mutex;
+    static SWEPT: Mutex<Option<HashSet<PathBuf>>> = Mutex::new(None);
+    if !Path::new("/proc/self").exists() {
         return;
     }
-    let Some(name) = path.file_name().map(|n| n.to_string_lossy().into_owned()) else {
-        return;
-    };
-    let prefix = format!(".{name}.tmp-");
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => PathBuf::from("."),
     };
+    {
+        let Ok(mut swept) = SWEPT.lock() else {
+            return;
+        };
+        if !swept.get_or_insert_with(HashSet::new).insert(dir.clone()) {
+            return;
+        }
+    }
     let Ok(entries) = std::fs::read_dir(&dir) else {
         return;
     };
@@ -74,8 +81,9 @@ pub fn remove_stale_temps(path: &Path) {
         let file = e.file_name();
         let Some(pid) = file
             .to_str()
-            .and_then(|f| f.strip_prefix(&prefix))
-            .and_then(|p| p.parse::<u32>().ok())
+            .filter(|f| f.starts_with('.'))
+            .and_then(|f| f.rsplit_once(".tmp-"))
+            .and_then(|(_, p)| p.parse::<u32>().ok())
         else {
             continue;
         };
@@ -121,14 +129,16 @@ mod tests {
         let dead = dir.path().join(".out.bin.tmp-0");
         let parent = std::os::unix::process::parent_id();
         let alive = dir.path().join(format!(".out.bin.tmp-{parent}"));
-        let other = dir.path().join(".other.bin.tmp-0");
-        for f in [&dead, &alive, &other] {
+        let unrelated = dir.path().join(".hidden-0");
+        let other_dead = dir.path().join(".other.bin.tmp-0");
+        for f in [&dead, &alive, &unrelated, &other_dead] {
             std::fs::write(f, b"partial").unwrap();
         }
         write_bytes_atomic(&p, b"complete").unwrap();
         assert_eq!(std::fs::read(&p).unwrap(), b"complete");
         assert!(!dead.exists(), "stale temp of a dead process kept");
         assert!(alive.exists(), "temp of a live process removed");
-        assert!(other.exists(), "temp of another file removed");
+        assert!(unrelated.exists(), "a file that is no temporary removed");
+        assert!(!other_dead.exists(), "the folder's other stale temp kept");
     }
 }
