@@ -141,6 +141,10 @@ pub struct FusionParams {
     pub bound: BoundRule,
     /// Colour the mesh from the cam0 images.
     pub colors: bool,
+    /// Bytes the TSDF may take (`None`: no limit). Checked after every keyframe: the volume
+    /// grows with the observed surface, which no estimate made before fusion knows.
+    #[serde(skip)]
+    pub memory_budget: Option<u64>,
 }
 
 fn ser_weighting<S: serde::Serializer>(
@@ -176,6 +180,7 @@ impl Default for FusionParams {
             weight_cap: None,
             bound: BoundRule::default(),
             colors: true,
+            memory_budget: None,
         }
     }
 }
@@ -193,6 +198,8 @@ pub struct FusionReport {
     pub keyframes: usize,
     /// Keyframes skipped (isolated, no optimised depth, nothing valid after filtering).
     pub skipped_keyframes: Vec<usize>,
+    /// Of which: keyframes whose depth map had no valid pixel left after the filters.
+    pub empty_keyframes: Vec<usize>,
     /// Keyframes coloured from a cam0 image.
     pub colored_keyframes: usize,
     /// Valid pixels integrated over all keyframes.
@@ -325,6 +332,7 @@ pub fn fuse(
         depth_range: range,
         keyframes: 0,
         skipped_keyframes: Vec::new(),
+        empty_keyframes: Vec::new(),
         colored_keyframes: 0,
         pixels: 0,
         filtered_pixels: 0,
@@ -369,6 +377,7 @@ pub fn fuse(
         report.filtered_pixels += dropped;
         if valid == 0 {
             report.skipped_keyframes.push(k);
+            report.empty_keyframes.push(k);
             continue;
         }
         let color = match (&remap, dataset) {
@@ -389,6 +398,19 @@ pub fn fuse(
         })?;
         report.keyframes += 1;
         report.pixels += valid;
+        if let Some(budget) = params.memory_budget {
+            let bytes = volume_bytes(&volume);
+            if bytes > budget {
+                return Err(Error::Invalid(format!(
+                    "fusion: after keyframe {k} the TSDF holds {} blocks ({}), beyond the {} \
+                     left of the memory budget (--max-memory); raise --max-memory or use a \
+                     larger --voxel-size",
+                    volume.blocks().len(),
+                    crate::pipeline::memory::human_bytes(bytes),
+                    crate::pipeline::memory::human_bytes(budget)
+                )));
+            }
+        }
     }
     progress("fusion", export.n as u64, export.n as u64);
     report.seconds_per_keyframe = t0.elapsed().as_secs_f64() / report.keyframes.max(1) as f64;
@@ -407,6 +429,14 @@ pub fn fuse(
     report.vertices = mesh.positions.len();
     report.triangles = mesh.faces.len();
     Ok((volume, mesh, report))
+}
+
+/// Heap bytes of a volume's blocks (the arrays of every block and its entry).
+pub fn volume_bytes(volume: &Volume) -> u64 {
+    let per_block = std::mem::size_of::<crate::tsdf::Block>()
+        + crate::tsdf::BLOCK_VOXELS * 6 * std::mem::size_of::<f32>()
+        + 32;
+    (volume.blocks().len() as u64).saturating_mul(per_block as u64)
 }
 
 /// The keyframe's colour image as the front end saw it: the cam0 image with the keyframe's
