@@ -27,9 +27,11 @@ use pvfusion::io::safetensors::SafeTensorsFile;
 use pvfusion::mesh::marching_cubes::{extract_mesh, MeshBound};
 use pvfusion::pipeline::fusion::{resolve_bound, BoundRule};
 use pvfusion::tsdf::{DepthFrame, Volume, VolumeParams, Weighting};
-use std::io::Write;
 use std::path::Path;
 use std::time::Instant;
+
+mod common;
+use common::{cpu_seconds, f32_bytes, f64_bytes, json_num, vm_hwm_kib, vm_rss_kib, write_npy};
 
 const W: usize = 512;
 const H: usize = 384;
@@ -159,37 +161,6 @@ fn mesh_score(pos: &[[f32; 3]]) -> (f64, f64) {
     (mean, d.iter().copied().fold(0.0, f64::max))
 }
 
-/// Writes a little-endian `.npy` (format 1.0) with the given dtype descriptor and shape.
-fn write_npy(path: &Path, descr: &str, shape: &[usize], data: &[u8]) -> std::io::Result<()> {
-    let dims: Vec<String> = shape.iter().map(|d| d.to_string()).collect();
-    let shape_s = if dims.len() == 1 {
-        format!("({},)", dims[0])
-    } else {
-        format!("({})", dims.join(", "))
-    };
-    let mut header =
-        format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {shape_s}, }}");
-    // Magic (6) + version (2) + length (2) + header + '\n', padded to a multiple of 64.
-    while (10 + header.len() + 1) % 64 != 0 {
-        header.push(' ');
-    }
-    header.push('\n');
-    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
-    f.write_all(b"\x93NUMPY\x01\x00")?;
-    f.write_all(&(header.len() as u16).to_le_bytes())?;
-    f.write_all(header.as_bytes())?;
-    f.write_all(data)?;
-    f.flush()
-}
-
-fn f32_bytes(v: &[f32]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
-
-fn f64_bytes(v: &[f64]) -> Vec<u8> {
-    v.iter().flat_map(|x| x.to_le_bytes()).collect()
-}
-
 fn dump_inputs(dir: &Path, kf: &Keyframes) {
     std::fs::create_dir_all(dir).expect("create dump dir");
     let n = kf.poses.len();
@@ -222,30 +193,6 @@ fn dump_inputs(dir: &Path, kf: &Keyframes) {
     let [fx, fy, cx, cy] = kf.intrinsics;
     let k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0];
     write_npy(&dir.join("intrinsics.npy"), "<f8", &[3, 3], &f64_bytes(&k)).expect("intrinsics");
-}
-
-fn vm_hwm_kib() -> Option<u64> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    line.split_whitespace().nth(1)?.parse().ok()
-}
-
-/// User + system CPU time of the process in seconds (from /proc/self/stat, 10 ms ticks).
-fn cpu_seconds() -> f64 {
-    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
-        return f64::NAN;
-    };
-    // Fields after the parenthesised command name; utime and stime are fields 14 and 15.
-    let Some(rest) = s.rfind(')').map(|i| &s[i + 2..]) else {
-        return f64::NAN;
-    };
-    let f: Vec<&str> = rest.split_whitespace().collect();
-    let tick = |i: usize| {
-        f.get(i)
-            .and_then(|v| v.parse::<f64>().ok())
-            .unwrap_or(f64::NAN)
-    };
-    (tick(11) + tick(12)) / 100.0
 }
 
 fn median(v: &mut [f64]) -> f64 {
@@ -338,6 +285,7 @@ fn main() {
         let mut params = VolumeParams::new(voxel, 4.0 * voxel);
         params.weighting = weighting;
         let mut vol = Volume::new(params).expect("params");
+        let rss_before = vm_rss_kib().unwrap_or(0) as f64 / 1024.0;
         let mut times = Vec::new();
         let cpu0 = cpu_seconds();
         for (k, pose) in kf.poses.iter().enumerate() {
@@ -393,15 +341,9 @@ fn main() {
             err_max * 1e3,
         );
         // NaN is not JSON: unscored runs write null.
-        let js = |x: f64| {
-            if x.is_finite() {
-                x.to_string()
-            } else {
-                "null".into()
-            }
-        };
+        let js = json_num;
         json.push(format!(
-            "{{\"voxel\": {voxel}, \"blocks\": {}, \"integrate_ms_median\": {med}, \"integrate_ms_mean\": {mean}, \"integrate_cpu_ms\": {cpu_ms}, \"mesh_ms\": {mesh_ms}, \"mesh_cpu_ms\": {mesh_cpu_ms}, \"triangles\": {}, \"vertices\": {}, \"err_mean_m\": {}, \"err_max_m\": {}, \"peak_rss_mib\": {hwm}}}",
+            "{{\"voxel\": {voxel}, \"blocks\": {}, \"integrate_ms_median\": {med}, \"integrate_ms_mean\": {mean}, \"integrate_cpu_ms\": {cpu_ms}, \"mesh_ms\": {mesh_ms}, \"mesh_cpu_ms\": {mesh_cpu_ms}, \"triangles\": {}, \"vertices\": {}, \"err_mean_m\": {}, \"err_max_m\": {}, \"rss_before_mib\": {rss_before}, \"peak_rss_mib\": {hwm}}}",
             vol.blocks().len(),
             mesh.faces.len(),
             mesh.positions.len(),
