@@ -31,7 +31,7 @@ use std::time::Instant;
 
 use serde::Serialize;
 
-use crate::ba::{self, BaParams};
+use crate::ba::BaParams;
 use crate::error::{Error, Result};
 use crate::eval::{EvalReport, TrajectoryReport};
 use crate::filter::DroidFilterOptions;
@@ -47,7 +47,7 @@ use crate::pipeline::evaluate::{
 use crate::pipeline::fusion::{
     self, resolve_bound, BoundRule, DepthFilter, FusionParams, FusionReport, MeshFormat,
 };
-use crate::pipeline::reconstruct::{write_trajectory, StageTime};
+use crate::pipeline::reconstruct::{solve_sound, sound_export, write_trajectory, Fault, StageTime};
 use crate::synth::{self, SynthOptions};
 use crate::tsdf::Weighting;
 
@@ -140,6 +140,8 @@ pub struct DemoResult {
     pub fusion: Vec<FusionReport>,
     /// The sweep of the weighted volume.
     pub sweep: SweepResult,
+    /// Faults found in the export and how they were handled (see `reconstruct`).
+    pub faults: Vec<Fault>,
     /// `1 − acc_rmse(weighted) / acc_rmse(baseline)`: the accuracy gain of the default.
     pub accuracy_gain: Option<f64>,
     /// Per-stage wall times.
@@ -176,18 +178,15 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
     let export = read_export(&frontend)?;
     let ds = EurocDataset::open(&dataset)?;
 
-    // 2. BA and covariance, once.
+    // 2. BA and covariance, once, on the sound part of the export (as `reconstruct`: edges
+    //    without weight and keyframes that make the system indefinite are left out and
+    //    listed in `faults`).
     let t = Instant::now();
-    let iters = p.ba.max_iters as u64;
-    progress("ba", 0, iters);
-    let (state, _ba_report, cov) = ba::solve_with_covariance(&export, &p.ba, &mut |i, _| {
-        progress("ba", (i as u64 + 1).min(iters), iters)
-    })
-    .map_err(|source| Error::Ba {
-        path: frontend.clone(),
-        source,
-    })?;
-    progress("ba", iters, iters);
+    let mut faults = Vec::new();
+    let mut ids: Vec<usize> = (0..export.e).collect();
+    let export = sound_export(export, &mut faults, &mut ids);
+    let (export, state, _ba_report, cov) =
+        solve_sound(export, &p.ba, &frontend, progress, &mut faults, &mut ids)?;
     stage("ba+covariance", t);
     let isolated = export.isolated_keyframes();
     let traj_path = p.out.join("trajectory.txt");
@@ -376,6 +375,7 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         methods,
         fusion: fusion_reports,
         sweep,
+        faults,
         accuracy_gain,
         stages,
     };
