@@ -1,24 +1,11 @@
 //! `pvfusion reconstruct` through the binary on synth `tiny`.
 
-use std::path::Path;
-
 use pvfusion::ba::{BaParams, BaState};
 use pvfusion::geom::Se3;
 use pvfusion::io::frontend::read_export;
 use pvfusion::io::safetensors::SafeTensorsFile;
 
-use crate::util::{pvfusion, stderr, stdout};
-
-fn synth_tiny(dir: &Path) -> std::path::PathBuf {
-    let seq = dir.join("seq");
-    let o = pvfusion()
-        .args(["-q", "synth", "--preset", "tiny", "--seed", "5", "--out"])
-        .arg(&seq)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    seq
-}
+use crate::util::{pvfusion, stderr, stdout, synth_tiny};
 
 #[test]
 fn writes_trajectory_report_and_depths_with_consistent_covariance() {

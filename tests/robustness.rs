@@ -24,7 +24,9 @@ use pvfusion::io::safetensors::{Dtype, SafeTensorsWriter, TensorSpec};
 use pvfusion::io::trajectory::write_tum_ns_file;
 use pvfusion::mesh::TriMesh;
 
-use crate::util::{mini_dataset, pvfusion, small_export, stderr, MINI_STAMPS};
+use crate::util::{
+    copy_dir, mini_dataset, pvfusion, small_export, stderr, synth_tiny, MINI_STAMPS,
+};
 
 // ---------------------------------------------------------------------------------------
 // The scene
@@ -119,19 +121,6 @@ impl Scene {
     /// A path inside the scene.
     pub fn p(&self, rel: &str) -> PathBuf {
         self.dir.path().join(rel)
-    }
-}
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let target = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &target);
-        } else {
-            std::fs::copy(e.path(), target).unwrap();
-        }
     }
 }
 
@@ -1550,18 +1539,6 @@ fn memory_budget_refuses_before_allocating() {
 // ---------------------------------------------------------------------------------------
 // Interrupted runs and determinism (synth `tiny`)
 // ---------------------------------------------------------------------------------------
-
-/// Writes synth `tiny` (seed 5) into `dir/seq` through the binary.
-fn synth_tiny(dir: &Path) -> PathBuf {
-    let seq = dir.join("seq");
-    let o = pvfusion()
-        .args(["-q", "synth", "--preset", "tiny", "--seed", "5", "--out"])
-        .arg(&seq)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    seq
-}
 
 /// `report.json` without its wall times (every key starting with `seconds`).
 fn report_without_timings(bytes: &[u8]) -> serde_json::Value {

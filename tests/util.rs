@@ -45,7 +45,8 @@ pub fn mini_dataset() -> tempfile::TempDir {
     dir
 }
 
-fn copy_dir(from: &Path, to: &Path) {
+/// Copies a folder tree (files and sub-folders) into `to`, creating it.
+pub fn copy_dir(from: &Path, to: &Path) {
     std::fs::create_dir_all(to).unwrap();
     for e in std::fs::read_dir(from).unwrap() {
         let e = e.unwrap();
@@ -99,4 +100,16 @@ pub fn small_export() -> FrontendExport {
 /// Writes `export` to `path` with the default options for its extension.
 pub fn write(path: &Path, export: &FrontendExport) {
     write_export(path, export, &WriteOptions::for_path(path)).unwrap();
+}
+
+/// Writes synth `tiny` (seed 5) into `dir/seq` through the binary and returns that folder.
+pub fn synth_tiny(dir: &Path) -> PathBuf {
+    let seq = dir.join("seq");
+    let o = pvfusion()
+        .args(["-q", "synth", "--preset", "tiny", "--seed", "5", "--out"])
+        .arg(&seq)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    seq
 }
