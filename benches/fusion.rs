@@ -13,6 +13,8 @@
 //! `--frames N` keeps the first N keyframes, `--voxels` must then be given; there is no analytic
 //! surface to score the mesh against).
 //!
+//! `--no-simd` forces the portable integration kernel (the AVX2 one gives the same bits).
+//!
 //! `--bound-rel K` meshes at `reconstruct`'s relative std bound (`--max-std-rel K`; its default
 //! is K = 1) instead of everything observed.
 //!
@@ -210,6 +212,7 @@ fn main() {
     };
     let frames: Option<usize> = opt("--frames").and_then(|s| s.parse().ok());
     let skip_mesh = args.iter().any(|a| a == "--skip-mesh");
+    let no_simd = args.iter().any(|a| a == "--no-simd");
     let voxels: Option<Vec<f64>> =
         opt("--voxels").map(|s| s.split(',').filter_map(|v| v.parse().ok()).collect());
     let weighting = opt("--weighting")
@@ -285,6 +288,7 @@ fn main() {
         let mut params = VolumeParams::new(voxel, 4.0 * voxel);
         params.weighting = weighting;
         let mut vol = Volume::new(params).expect("params");
+        vol.set_simd(!no_simd);
         let rss_before = vm_rss_kib().unwrap_or(0) as f64 / 1024.0;
         let mut times = Vec::new();
         let cpu0 = cpu_seconds();

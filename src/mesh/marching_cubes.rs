@@ -33,10 +33,9 @@
 
 use super::tables::{corner_offset, edge_axis, tables, EDGES};
 use super::TriMesh;
-use crate::tsdf::{inv_weight, std_voxels, Block, Volume, BLOCK};
+use crate::tsdf::{inv_weight, std_voxels, Block, Volume, BLOCK, BLOCK_VOXELS};
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
-use std::cell::Cell;
 
 /// Which voxels may be meshed.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -72,146 +71,256 @@ impl MeshBound {
     }
 }
 
-type EdgeKey = ([i64; 3], u8);
+/// A vertex's edge: `(storage index of the block owning the edge's lower voxel) << 11 |
+/// (that voxel's linear index in the block) << 2 | axis`. Unique per voxel edge, whatever the
+/// block storage order (the vertex order does not depend on it: ids are given by first use).
+type EdgeKey = u64;
 
-/// Voxel lookup with a one-block cache (consecutive lookups are mostly in the same block).
-/// Results never depend on the cache.
+#[inline]
+fn edge_key(block: u32, local: usize, axis: usize) -> EdgeKey {
+    ((block as u64) << 11) | ((local as u64) << 2) | axis as u64
+}
+
+/// The voxel edge of a key, as (global index of its lower voxel, axis).
+#[inline]
+fn decode_key(blocks: &[Block], key: EdgeKey) -> Option<([i64; 3], usize)> {
+    let blk = blocks.get((key >> 11) as usize)?;
+    let l = ((key >> 2) & 511) as usize;
+    let local = [l % BLOCK, (l / BLOCK) % BLOCK, l / (BLOCK * BLOCK)];
+    let g = std::array::from_fn(|a| blk.coord[a] as i64 * BLOCK as i64 + local[a] as i64);
+    Some((g, (key & 3) as usize))
+}
+
+/// No block (in a neighbour table).
+const NO_BLOCK: u32 = u32::MAX;
+
+/// Index of the offset `o ∈ {−1, 0, 1}³` in a 3×3×3 neighbour table.
+#[inline]
+fn nb_slot(o: [i64; 3]) -> usize {
+    ((o[0] + 1) + 3 * (o[1] + 1) + 9 * (o[2] + 1)) as usize
+}
+
+/// Storage indices of the 3×3×3 blocks around every block (`NO_BLOCK` where absent), one hash
+/// lookup per neighbour, done once.
+fn neighbour_tables(volume: &Volume) -> Vec<[u32; 27]> {
+    volume
+        .blocks()
+        .par_iter()
+        .map(|blk| {
+            let c = blk.coord;
+            std::array::from_fn(|k| {
+                let o = [
+                    (k % 3) as i32 - 1,
+                    ((k / 3) % 3) as i32 - 1,
+                    (k / 9) as i32 - 1,
+                ];
+                match (
+                    c[0].checked_add(o[0]),
+                    c[1].checked_add(o[1]),
+                    c[2].checked_add(o[2]),
+                ) {
+                    (Some(x), Some(y), Some(z)) => {
+                        volume.block_index([x, y, z]).map_or(NO_BLOCK, |i| i as u32)
+                    }
+                    _ => NO_BLOCK,
+                }
+            })
+        })
+        .collect()
+}
+
+/// The 3×3×3 blocks around a centre block (from the neighbour tables), so that the voxels
+/// near a vertex (all within one voxel of its owner block) are found without hashing.
 struct Lookup<'a> {
     volume: &'a Volume,
-    last: Cell<Option<([i32; 3], Option<&'a Block>)>>,
+    tables: &'a [[u32; 27]],
+    centre: Option<u32>,
+    /// Global index of the centre block's first voxel.
+    origin: [i64; 3],
+    /// `around[nb_slot(o)]`: the block at `centre + o`.
+    around: [Option<&'a Block>; 27],
 }
 
 impl<'a> Lookup<'a> {
-    fn new(volume: &'a Volume) -> Self {
+    fn new(volume: &'a Volume, tables: &'a [[u32; 27]]) -> Self {
         Lookup {
             volume,
-            last: Cell::new(None),
+            tables,
+            centre: None,
+            origin: [0; 3],
+            around: [None; 27],
         }
     }
 
-    /// Finds the voxel with global index `g`.
-    #[inline]
-    fn voxel(&self, g: [i64; 3]) -> Option<(&'a Block, usize)> {
-        let b = BLOCK as i64;
-        let bc = [g[0].div_euclid(b), g[1].div_euclid(b), g[2].div_euclid(b)];
-        let coord = [
-            i32::try_from(bc[0]).ok()?,
-            i32::try_from(bc[1]).ok()?,
-            i32::try_from(bc[2]).ok()?,
-        ];
-        let blk = match self.last.get() {
-            Some((c, blk)) if c == coord => blk,
-            _ => {
-                let blk = self.volume.block(coord);
-                self.last.set(Some((coord, blk)));
-                blk
-            }
-        }?;
-        let l = [g[0] - bc[0] * b, g[1] - bc[1] * b, g[2] - bc[2] * b];
-        Some((
-            blk,
-            Block::index(l[0] as usize, l[1] as usize, l[2] as usize),
-        ))
-    }
-
-    /// SDF of voxel `g` if it is observed.
-    #[inline]
-    fn observed_sdf(&self, g: [i64; 3]) -> Option<f32> {
-        let (b, i) = self.voxel(g)?;
-        (b.weight[i] > 0.0).then_some(b.sdf[i])
+    /// Centres the cache on the block with storage index `bi`.
+    fn centre_on(&mut self, bi: u32) {
+        if self.centre == Some(bi) {
+            return;
+        }
+        let blocks = self.volume.blocks();
+        let (Some(blk), Some(t)) = (blocks.get(bi as usize), self.tables.get(bi as usize)) else {
+            self.centre = None;
+            return;
+        };
+        self.centre = Some(bi);
+        self.origin = blk.coord.map(|x| x as i64 * BLOCK as i64);
+        for (slot, &i) in self.around.iter_mut().zip(t) {
+            *slot = blocks.get(i as usize);
+        }
     }
 }
 
-/// Triangles (as edge keys) of one block's cubes, in cube order.
-fn block_triangles(volume: &Volume, blk: &Block, bound: &MeshBound) -> Vec<[EdgeKey; 3]> {
-    let s = volume.params().voxel_size;
-    let c = blk.coord;
-    // nb[ox + 2 oy + 4 oz]: the block at coord + (ox, oy, oz).
-    let mut nb: [Option<&Block>; 8] = [None; 8];
-    for (k, slot) in nb.iter_mut().enumerate() {
-        let o = corner_offset(k);
-        *slot = if k == 0 {
-            Some(blk)
+/// Per-voxel bits of one block: voxel `i` passes the bound (observed and within it), voxel
+/// `i` has `sdf < 0`.
+#[derive(Clone, Copy, Default)]
+struct Masks {
+    pass: [u64; 8],
+    neg: [u64; 8],
+}
+
+fn block_masks(blk: &Block, bound: &MeshBound, s: f64) -> Masks {
+    let mut m = Masks::default();
+    for i in 0..BLOCK_VOXELS {
+        if bound.passes(blk.weight[i], blk.q[i], s) {
+            m.pass[i / 64] |= 1 << (i % 64);
+        }
+        if blk.sdf[i] < 0.0 {
+            m.neg[i / 64] |= 1 << (i % 64);
+        }
+    }
+    m
+}
+
+/// Side of the extended grid of a block's cubes: the block's 8³ voxels plus one layer from
+/// the +x, +y, +z neighbours, linear index `x + 9 (y + 9 z)`.
+const G9: usize = BLOCK + 1;
+const G9_LEN: usize = G9 * G9 * G9;
+const G9_WORDS: usize = G9_LEN.div_ceil(64);
+
+/// A bit set over the extended grid.
+type Bits9 = [u64; G9_WORDS];
+
+/// `b >> k` (bit i of the result is bit i + k of `b`).
+#[inline]
+fn shr(b: &Bits9, k: usize) -> Bits9 {
+    let (w, r) = (k / 64, k % 64);
+    std::array::from_fn(|i| {
+        let lo = b.get(i + w).copied().unwrap_or(0);
+        if r == 0 {
+            lo
         } else {
-            volume.block([
-                c[0].saturating_add(o[0] as i32),
-                c[1].saturating_add(o[1] as i32),
-                c[2].saturating_add(o[2] as i32),
-            ])
-        };
+            let hi = b.get(i + w + 1).copied().unwrap_or(0);
+            (lo >> r) | (hi << (64 - r))
+        }
+    })
+}
+
+/// Triangles (as edge keys) of one block's cubes, in cube order (`z, y, x`), triangles in
+/// table order. `nb[ox + 2 oy + 4 oz]` is the storage index of the block at `coord + o`.
+fn block_triangles(masks: &[Masks], nb: &[Option<u32>; 8]) -> Vec<[EdgeKey; 3]> {
+    // Pass and sign bits over the extended grid, one row of 9 (x = 0..8 from the block at
+    // (0, by, bz), x = 8 from the one at (1, by, bz)) at a time.
+    let mut pass: Bits9 = [0; G9_WORDS];
+    let mut neg: Bits9 = [0; G9_WORDS];
+    let row8 = |bits: &[u64; 8], ly: usize, lz: usize| -> u64 {
+        let i = BLOCK * (ly + BLOCK * lz); // a multiple of 8: the row is inside one word
+        (bits[i / 64] >> (i % 64)) & 0xFF
+    };
+    for z in 0..G9 {
+        for y in 0..G9 {
+            let (sel, ly, lz) = (2 * (y / BLOCK) + 4 * (z / BLOCK), y % BLOCK, z % BLOCK);
+            let mut rp = 0u64;
+            let mut rn = 0u64;
+            if let Some(bi) = nb[sel] {
+                let m = &masks[bi as usize];
+                rp = row8(&m.pass, ly, lz);
+                rn = row8(&m.neg, ly, lz);
+            }
+            if let Some(bi) = nb[sel + 1] {
+                let m = &masks[bi as usize];
+                rp |= (row8(&m.pass, ly, lz) & 1) << BLOCK;
+                rn |= (row8(&m.neg, ly, lz) & 1) << BLOCK;
+            }
+            let p = G9 * (y + G9 * z);
+            let (w, r) = (p / 64, p % 64);
+            pass[w] |= rp << r;
+            neg[w] |= rn << r;
+            if r > 64 - G9 {
+                pass[w + 1] |= rp >> (64 - r);
+                neg[w + 1] |= rn >> (64 - r);
+            }
+        }
+    }
+    // Corner k of the cube at p is at p + off[k].
+    const OFF: [usize; 8] = [
+        0,
+        1,
+        G9,
+        G9 + 1,
+        G9 * G9,
+        G9 * G9 + 1,
+        G9 * G9 + G9,
+        G9 * G9 + G9 + 1,
+    ];
+    // A cube is meshed if all 8 corners pass and the signs are mixed.
+    let mut all_pass = pass;
+    let mut any_neg = neg;
+    let mut all_neg = neg;
+    for &o in &OFF[1..] {
+        let (ps, ns) = (shr(&pass, o), shr(&neg, o));
+        for i in 0..G9_WORDS {
+            all_pass[i] &= ps[i];
+            any_neg[i] |= ns[i];
+            all_neg[i] &= ns[i];
+        }
     }
     let tabs = tables();
-    let base = [
-        c[0] as i64 * BLOCK as i64,
-        c[1] as i64 * BLOCK as i64,
-        c[2] as i64 * BLOCK as i64,
-    ];
     let mut out = Vec::new();
-    // Case index of the cube at local (lx, ly, lz); None if a corner is missing or fails.
-    let case_of = |lx: usize, ly: usize, lz: usize| -> Option<usize> {
-        let mut case = 0usize;
-        for corner in 0..8 {
-            let o = corner_offset(corner);
-            let p = [lx + o[0], ly + o[1], lz + o[2]];
-            let bi = (p[0] / BLOCK) + 2 * (p[1] / BLOCK) + 4 * (p[2] / BLOCK);
-            let b = nb[bi]?;
-            let i = Block::index(p[0] % BLOCK, p[1] % BLOCK, p[2] % BLOCK);
-            if !bound.passes(b.weight[i], b.q[i], s) {
-                return None;
+    for wi in 0..G9_WORDS {
+        let mut bits = all_pass[wi] & any_neg[wi] & !all_neg[wi];
+        while bits != 0 {
+            let p = wi * 64 + bits.trailing_zeros() as usize;
+            bits &= bits - 1;
+            let (x, y, z) = (p % G9, (p / G9) % G9, p / (G9 * G9));
+            if x == BLOCK || y == BLOCK || z == BLOCK {
+                continue; // a cube of a neighbour block
             }
-            if b.sdf[i] < 0.0 {
-                case |= 1 << corner;
+            let mut case = 0usize;
+            for (k, &o) in OFF.iter().enumerate() {
+                let q = p + o;
+                case |= (((neg[q / 64] >> (q % 64)) & 1) as usize) << k;
             }
-        }
-        Some(case)
-    };
-    for lz in 0..BLOCK {
-        for ly in 0..BLOCK {
-            for lx in 0..BLOCK {
-                let Some(case) = case_of(lx, ly, lz) else {
-                    continue;
+            for tri in &tabs.tris[case] {
+                let key = |e: u8| -> EdgeKey {
+                    let o = corner_offset(EDGES[e as usize].0 as usize);
+                    let (cx, cy, cz) = (x + o[0], y + o[1], z + o[2]);
+                    let sel = (cx / BLOCK) + 2 * (cy / BLOCK) + 4 * (cz / BLOCK);
+                    // The corner passed the bound, so its block exists.
+                    let bi = nb[sel].unwrap_or(u32::MAX);
+                    edge_key(
+                        bi,
+                        Block::index(cx % BLOCK, cy % BLOCK, cz % BLOCK),
+                        edge_axis(e as usize),
+                    )
                 };
-                if case == 0 || case == 255 {
-                    continue;
-                }
-                let g = [
-                    base[0] + lx as i64,
-                    base[1] + ly as i64,
-                    base[2] + lz as i64,
-                ];
-                for tri in &tabs.tris[case] {
-                    let key = |e: u8| -> EdgeKey {
-                        let o = corner_offset(EDGES[e as usize].0 as usize);
-                        (
-                            [g[0] + o[0] as i64, g[1] + o[1] as i64, g[2] + o[2] as i64],
-                            edge_axis(e as usize) as u8,
-                        )
-                    };
-                    out.push([key(tri[0]), key(tri[1]), key(tri[2])]);
-                }
+                out.push([key(tri[0]), key(tri[1]), key(tri[2])]);
             }
         }
     }
     out
 }
 
-/// SDF gradient at voxel `g` (per voxel, central differences; one-sided where a neighbour is
-/// unobserved; 0 along an axis with no observed neighbour).
-fn gradient(lk: &Lookup<'_>, g: [i64; 3], d0: f32) -> [f64; 3] {
-    let mut out = [0.0; 3];
-    for (a, o) in out.iter_mut().enumerate() {
-        let mut gp = g;
-        gp[a] += 1;
-        let mut gm = g;
-        gm[a] -= 1;
-        *o = match (lk.observed_sdf(gp), lk.observed_sdf(gm)) {
-            (Some(p), Some(m)) => (p as f64 - m as f64) * 0.5,
-            (Some(p), None) => p as f64 - d0 as f64,
-            (None, Some(m)) => d0 as f64 - m as f64,
-            (None, None) => 0.0,
-        };
+/// One axis of the SDF gradient at a voxel with SDF `d0` from its two neighbours along the
+/// axis (`None` = unobserved): central difference, one-sided where one neighbour is
+/// unobserved, 0 when both are.
+#[inline(always)]
+fn grad_axis(p: Option<f32>, m: Option<f32>, d0: f32) -> f64 {
+    match (p, m) {
+        (Some(p), Some(m)) => (p as f64 - m as f64) * 0.5,
+        (Some(p), None) => p as f64 - d0 as f64,
+        (None, Some(m)) => d0 as f64 - m as f64,
+        (None, None) => 0.0,
     }
-    out
 }
 
 struct VertexOut {
@@ -221,21 +330,48 @@ struct VertexOut {
     uncertainty: f32,
 }
 
-fn vertex(lk: &Lookup<'_>, key: &EdgeKey, bound: &MeshBound) -> VertexOut {
+fn vertex(lk: &mut Lookup<'_>, key: &EdgeKey, bound: &MeshBound) -> VertexOut {
+    lk.centre_on((key >> 11) as u32);
+    let lk = &*lk;
     let s = lk.volume.params().voxel_size;
-    let (g0, axis) = (key.0, key.1 as usize);
-    let mut g1 = g0;
-    g1[axis] += 1;
+    let degenerate = VertexOut {
+        position: [0.0; 3],
+        normal: [0.0; 3],
+        color: [0; 3],
+        uncertainty: f32::INFINITY,
+    };
+    let Some((g0, axis)) = decode_key(lk.volume.blocks(), *key) else {
+        return degenerate; // unreachable: keys are made from existing blocks
+    };
+    if lk.centre.is_none() {
+        return degenerate;
+    }
+    // Voxels near the edge, by their index relative to the owner block's first voxel (each
+    // component in −1..=9, always inside the 3×3×3 neighbourhood).
+    let l0 = [
+        g0[0] - lk.origin[0],
+        g0[1] - lk.origin[1],
+        g0[2] - lk.origin[2],
+    ];
+    let at = |l: [i64; 3]| -> Option<(&Block, usize)> {
+        let o = [l[0] >> 3, l[1] >> 3, l[2] >> 3];
+        let blk = lk.around[nb_slot(o)]?;
+        Some((
+            blk,
+            ((l[0] & 7) + 8 * (l[1] & 7) + 64 * (l[2] & 7)) as usize,
+        ))
+    };
+    let obs = |l: [i64; 3]| -> Option<f32> {
+        let (b, i) = at(l)?;
+        (b.weight[i] > 0.0).then_some(b.sdf[i])
+    };
+    let mut l1 = l0;
+    l1[axis] += 1;
     // Both endpoints belong to a meshed cube, hence are allocated and observed.
-    let v0 = lk.voxel(g0);
-    let v1 = lk.voxel(g1);
-    let (Some((b0, i0)), Some((b1, i1))) = (v0, v1) else {
-        // Unreachable by construction; a degenerate vertex rather than a panic.
+    let (Some((b0, i0)), Some((b1, i1))) = (at(l0), at(l1)) else {
         return VertexOut {
             position: g0.map(|x| (x as f64 * s) as f32),
-            normal: [0.0; 3],
-            color: [0; 3],
-            uncertainty: f32::INFINITY,
+            ..degenerate
         };
     };
     let (d0, d1) = (b0.sdf[i0], b1.sdf[i1]);
@@ -247,8 +383,24 @@ fn vertex(lk: &Lookup<'_>, key: &EdgeKey, bound: &MeshBound) -> VertexOut {
     };
     let mut pos = [g0[0] as f64, g0[1] as f64, g0[2] as f64];
     pos[axis] += t;
-    let n0 = gradient(lk, g0, d0);
-    let n1 = gradient(lk, g1, d1);
+    // Gradients at both endpoints (per voxel, central differences over observed neighbours).
+    // Along the edge's axis the inner neighbours are the endpoints themselves.
+    let step = |l: [i64; 3], a: usize, d: i64| {
+        let mut l = l;
+        l[a] += d;
+        l
+    };
+    let mut n0 = [0.0f64; 3];
+    let mut n1 = [0.0f64; 3];
+    for a in 0..3 {
+        if a == axis {
+            n0[a] = grad_axis(Some(d1), obs(step(l0, a, -1)), d0);
+            n1[a] = grad_axis(obs(step(l1, a, 1)), Some(d0), d1);
+        } else {
+            n0[a] = grad_axis(obs(step(l0, a, 1)), obs(step(l0, a, -1)), d0);
+            n1[a] = grad_axis(obs(step(l1, a, 1)), obs(step(l1, a, -1)), d1);
+        }
+    }
     let mut n = [0.0; 3];
     for k in 0..3 {
         n[k] = n0[k] + t * (n1[k] - n0[k]);
@@ -263,7 +415,8 @@ fn vertex(lk: &Lookup<'_>, key: &EdgeKey, bound: &MeshBound) -> VertexOut {
     };
     let mut color = [0u8; 3];
     for (k, c) in color.iter_mut().enumerate() {
-        let v = b0.color[i0][k] as f64 + t * (b1.color[i1][k] as f64 - b0.color[i0][k] as f64);
+        let (c0, c1) = (b0.color_at(i0)[k] as f64, b1.color_at(i1)[k] as f64);
+        let v = c0 + t * (c1 - c0);
         *c = v.round().clamp(0.0, 255.0) as u8;
     }
     let q0 = bound.quantity(b0.weight[i0], b0.q[i0], s);
@@ -283,10 +436,24 @@ fn vertex(lk: &Lookup<'_>, key: &EdgeKey, bound: &MeshBound) -> VertexOut {
 pub fn extract_mesh(volume: &Volume, bound: MeshBound) -> TriMesh {
     let order = volume.sorted_block_indices();
     let blocks = volume.blocks();
+    let s = volume.params().voxel_size;
+    let masks: Vec<Masks> = blocks
+        .par_iter()
+        .map(|b| block_masks(b, &bound, s))
+        .collect();
+    let tables = neighbour_tables(volume);
     let per_block: Vec<Vec<[EdgeKey; 3]>> = order
         .par_iter()
-        .map(|&bi| block_triangles(volume, &blocks[bi], &bound))
+        .map(|&bi| {
+            let t = &tables[bi];
+            let nb: [Option<u32>; 8] = std::array::from_fn(|k| {
+                let o = corner_offset(k).map(|x| x as i64);
+                Some(t[nb_slot(o)]).filter(|&i| i != NO_BLOCK)
+            });
+            block_triangles(&masks, &nb)
+        })
         .collect();
+    drop(masks);
     let n_tris: usize = per_block.iter().map(Vec::len).sum();
     // A closed triangulated surface has about half as many vertices as triangles; reserving
     // that avoids rehashing the weld map while it grows.
@@ -308,7 +475,10 @@ pub fn extract_mesh(volume: &Volume, bound: MeshBound) -> TriMesh {
     }
     let verts: Vec<VertexOut> = keys
         .par_iter()
-        .map_init(|| Lookup::new(volume), |lk, k| vertex(lk, k, &bound))
+        .map_init(
+            || Lookup::new(volume, &tables),
+            |lk, k| vertex(lk, k, &bound),
+        )
         .collect();
     let mut mesh = TriMesh {
         positions: verts.iter().map(|v| v.position).collect(),
@@ -360,7 +530,7 @@ mod tests {
                             b.sdf[v] = d;
                             b.weight[v] = w;
                             b.q[v] = q;
-                            b.color[v] = [p[0].abs() as f32 * 100.0, 50.0, 200.0];
+                            b.color_mut()[v] = [p[0].abs() as f32 * 100.0, 50.0, 200.0];
                         }
                     }
                 }

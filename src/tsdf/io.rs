@@ -92,7 +92,10 @@ impl Volume {
                     1 => sink.write_f32s(&blk.sdf[..])?,
                     2 => sink.write_f32s(&blk.weight[..])?,
                     3 => sink.write_f32s(&blk.q[..])?,
-                    _ => sink.write_f32s(blk.color.as_flattened())?,
+                    _ => match &blk.color {
+                        Some(c) => sink.write_f32s(c.as_flattened())?,
+                        None => sink.write_f32s(&[0.0; 3 * BLOCK_VOXELS])?,
+                    },
                 }
             }
             Ok(())
@@ -260,7 +263,12 @@ impl Volume {
                     if !v.is_finite() {
                         return Err(bad("color", v));
                     }
-                    blk.color[i][ch] = v;
+                }
+            }
+            // An all-zero colour block is held as `None` (the same colours, no allocation).
+            if vc.iter().any(|&v| v != 0.0) {
+                for (dst, src) in blk.color_mut().iter_mut().zip(vc.chunks_exact(3)) {
+                    dst.copy_from_slice(src);
                 }
             }
             vol.map.insert(coord, vol.blocks.len() as u32);
@@ -301,7 +309,7 @@ mod tests {
                     2.0 + ((v.wrapping_mul(2_654_435_761) >> 13) % 5) as f32
                 };
                 b.q[v] = 0.01 * (v % 7) as f32;
-                b.color[v] = [v as f32 % 255.0, 10.5, 200.25];
+                b.color_mut()[v] = [v as f32 % 255.0, 10.5, 200.25];
             }
         }
         vol

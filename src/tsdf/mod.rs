@@ -42,6 +42,7 @@ use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 pub mod io;
+mod simd;
 
 /// Voxels per block side.
 pub const BLOCK: usize = 8;
@@ -176,21 +177,34 @@ pub struct Block {
     pub weight: Box<[f32; BLOCK_VOXELS]>,
     /// `Q = Σ w² σ_z²`.
     pub q: Box<[f32; BLOCK_VOXELS]>,
-    /// Fused colour, RGB in `[0, 255]`.
-    pub color: Box<[[f32; 3]; BLOCK_VOXELS]>,
+    /// Fused colour, RGB in `[0, 255]`; `None` until a coloured frame updates the block
+    /// (every voxel's colour is 0 before its first coloured update, so `None` means all
+    /// zeros). Volumes fused without colour never allocate it (6 KiB per block).
+    pub color: Option<Box<[[f32; 3]; BLOCK_VOXELS]>>,
 }
 
 impl Block {
     /// An empty (unobserved) block. The arrays are allocated zeroed on the heap directly
-    /// (no 12 KiB stack temporary).
+    /// (no 6 KiB stack temporary); the colour array is not allocated.
     pub fn new(coord: [i32; 3]) -> Self {
         Block {
             coord,
             sdf: zeroed(),
             weight: zeroed(),
             q: zeroed(),
-            color: zeroed(),
+            color: None,
         }
+    }
+
+    /// Colour of voxel `i` (linear index), `[0, 0, 0]` when the block has no colour array.
+    #[inline]
+    pub fn color_at(&self, i: usize) -> [f32; 3] {
+        self.color.as_ref().map_or([0.0; 3], |c| c[i])
+    }
+
+    /// The colour array, allocated (zeroed) on first use.
+    pub fn color_mut(&mut self) -> &mut [[f32; 3]; BLOCK_VOXELS] {
+        self.color.get_or_insert_with(zeroed)
     }
 
     /// Linear index of local voxel `(lx, ly, lz)`, each in `0..8`.
@@ -306,9 +320,11 @@ pub struct Volume {
     map: FxHashMap<[i32; 3], u32>,
     blocks: Vec<Block>,
     has_color: bool,
-    /// Per-pixel measurement buffer of the last frame, reused so that every frame does not
-    /// fault in fresh pages (contents are meaningless between calls).
-    scratch: Vec<[f32; 3]>,
+    /// Per-pixel measurement buffer of the last frame (`[z | w | w²σ²]`), reused so that
+    /// every frame does not fault in fresh pages (contents are meaningless between calls).
+    scratch: Vec<f32>,
+    /// Use the AVX2 kernels when the CPU has them (see [`Volume::set_simd`]).
+    simd: bool,
 }
 
 impl Volume {
@@ -321,7 +337,16 @@ impl Volume {
             blocks: Vec::new(),
             has_color: false,
             scratch: Vec::new(),
+            simd: true,
         })
+    }
+
+    /// Whether [`Volume::integrate`] may use its AVX2 code path when the CPU supports it
+    /// (default `true`); `false` forces the portable code. The results are bit-identical either
+    /// way (the two paths perform the same IEEE operations in the same order); this exists to
+    /// benchmark and test the two against each other.
+    pub fn set_simd(&mut self, enabled: bool) {
+        self.simd = enabled;
     }
 
     /// The parameters.
@@ -421,33 +446,41 @@ impl Volume {
         let p = self.params;
         let max_depth = p.max_depth;
         let weighting = p.weighting;
-        // Per-pixel measurement [z, w, w² σ²]; z = 0 marks an invalid pixel. Rows in parallel
-        // into the reused buffer.
+        // The AVX2 paths (bit-identical to the portable ones) gather with 32-bit pixel indices.
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = self.simd && n <= i32::MAX as usize && simd::available();
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx2 = false;
+        // Per-pixel measurement, structure of arrays `[z | w | w² σ²]` (n values each); z = 0
+        // marks an invalid pixel. Rows in parallel into the reused buffer.
         let mut meas = std::mem::take(&mut self.scratch);
-        meas.clear();
-        meas.resize(n, [0.0; 3]);
-        meas.par_chunks_mut(wd.max(1))
-            .zip(frame.depth.par_chunks(wd.max(1)))
-            .zip(frame.depth_sigma.par_chunks(wd.max(1)))
-            .for_each(|((m_row, z_row), s_row)| {
-                for ((m, &z), &s) in m_row.iter_mut().zip(z_row).zip(s_row) {
-                    // `&` rather than `&&`: straight-line code. `!(x < ∞)`-style tests below
-                    // also reject NaN.
-                    let ok = (z > 0.0)
-                        & (z < f32::INFINITY)
-                        & ((z as f64) <= max_depth)
-                        & (s > 0.0)
-                        & (s < f32::INFINITY);
-                    let w = weighting.weight(s as f64);
-                    let ws = w * s as f64;
-                    let ok = ok & (w > 0.0) & (w < f64::INFINITY);
-                    *m = if ok {
-                        [z, w as f32, (ws * ws) as f32]
-                    } else {
-                        [0.0; 3]
-                    };
-                }
-            });
+        // Every entry is overwritten below: only resize (no per-frame memset of 12 B/pixel).
+        if meas.len() != 3 * n {
+            meas.clear();
+            meas.resize(3 * n, 0.0);
+        }
+        {
+            let (mz, rest) = meas.split_at_mut(n);
+            let (mw, mq) = rest.split_at_mut(n);
+            let row = wd.max(1);
+            mz.par_chunks_mut(row)
+                .zip(mw.par_chunks_mut(row))
+                .zip(mq.par_chunks_mut(row))
+                .zip(frame.depth.par_chunks(row))
+                .zip(frame.depth_sigma.par_chunks(row))
+                .for_each(|((((oz, ow), oq), z_row), s_row)| {
+                    #[cfg(target_arch = "x86_64")]
+                    if avx2 {
+                        // SAFETY: AVX2 was detected; all five rows have the same length.
+                        unsafe {
+                            simd::measure_row_avx2(z_row, s_row, max_depth, weighting, oz, ow, oq)
+                        };
+                        return;
+                    }
+                    measure_row(z_row, s_row, max_depth, weighting, oz, ow, oq);
+                });
+        }
+        let mz = &meas[..n];
 
         // (a) Blocks touched by the truncation band [z − τ, z + τ] of the valid pixels.
         let world_from_cam = frame.cam_from_world.inverse();
@@ -459,49 +492,43 @@ impl Volume {
         let samples = ((2.0 * p.truncation) / (0.5 * block_len)).ceil() as usize + 1;
         let stride = p.alloc_stride;
         let rows: Vec<usize> = (0..ht).step_by(stride).collect();
-        // Sample fractions along the band, k / (samples − 1).
-        let fracs: Vec<f64> = (0..samples)
-            .map(|k| k as f64 / (samples - 1).max(1) as f64)
-            .collect();
         // World ray of pixel (x, y) at unit camera depth, in block units, is affine in x:
         // dir(x, y) = R_wc ((x − cx)/fx, (y − cy)/fy, 1) / L = d_row(y) + x d_x.
         let d_x = rw.column(0) * (inv_block_len / fx);
+        let disc = Discovery {
+            // Sample fractions along the band, k / (samples − 1).
+            fracs: (0..samples)
+                .map(|k| k as f64 / (samples - 1).max(1) as f64)
+                .collect(),
+            tau: p.truncation,
+            stride,
+            d_x: [d_x.x, d_x.y, d_x.z],
+            origin_b: [origin_b.x, origin_b.y, origin_b.z],
+        };
         let per_row: Vec<Vec<[i32; 3]>> = rows
             .par_chunks(8)
             .map(|ys| {
+                let mut seen = SeenCache::new();
                 let mut out: Vec<[i32; 3]> = Vec::new();
-                // Neighbouring pixels mostly hit the same blocks at the same sample.
-                let mut last: Vec<Option<[i32; 3]>> = vec![None; samples];
                 for &y in ys {
-                    last.iter_mut().for_each(|l| *l = None);
                     let d_row = (rw * nalgebra::Vector3::new(-cx / fx, (y as f64 - cy) / fy, 1.0))
                         * inv_block_len;
                     let (Some(z_row), Some(m_row)) = (
                         frame.depth.get(y * wd..(y + 1) * wd),
-                        meas.get(y * wd..(y + 1) * wd),
+                        mz.get(y * wd..(y + 1) * wd),
                     ) else {
                         continue;
                     };
-                    for x in (0..wd).step_by(stride) {
-                        if !(m_row[x][0] > 0.0) {
-                            continue;
-                        }
-                        let z = z_row[x] as f64;
-                        let dir = d_row + d_x * x as f64;
-                        let z0 = (z - p.truncation).max(0.0);
-                        let dz = z + p.truncation - z0;
-                        for (&f, last_k) in fracs.iter().zip(last.iter_mut()) {
-                            let pb = origin_b + dir * (z0 + dz * f); // world position / L
-                            let b = (block_coord(pb.x), block_coord(pb.y), block_coord(pb.z));
-                            if let (Some(bx), Some(by), Some(bz)) = b {
-                                let b = [bx, by, bz];
-                                if *last_k != Some(b) {
-                                    *last_k = Some(b);
-                                    out.push(b);
-                                }
-                            }
-                        }
+                    let d_row = [d_row.x, d_row.y, d_row.z];
+                    #[cfg(target_arch = "x86_64")]
+                    if avx2 {
+                        // SAFETY: AVX2 was detected; the rows have the same length.
+                        unsafe {
+                            simd::discover_row_avx2(&disc, z_row, m_row, d_row, &mut seen, &mut out)
+                        };
+                        continue;
                     }
+                    disc.row(z_row, m_row, d_row, 0, &mut seen, &mut out);
                 }
                 out.sort_unstable();
                 out.dedup();
@@ -558,7 +585,9 @@ impl Volume {
             wd_f: wd as f32,
             ht_f: ht as f32,
             wd,
-            meas: &meas,
+            meas_z: &meas[..n],
+            meas_w: &meas[n..2 * n],
+            meas_q: &meas[2 * n..],
             color: frame.color,
         };
         let updated: u64 = self
@@ -570,6 +599,17 @@ impl Volume {
                 let g0 = blk.coord.map(|c| c as f64 * BLOCK as f64 * s);
                 // p_c(g) = R (g s) + t at the block's first voxel.
                 let hb = kmul(r * nalgebra::Vector3::new(g0[0], g0[1], g0[2]) + t);
+                #[cfg(target_arch = "x86_64")]
+                if avx2 {
+                    // SAFETY: AVX2 was detected and n fits in i32 (checked above).
+                    return unsafe {
+                        if ctx.cap.is_some() {
+                            simd::update_block_avx2::<true>(blk, hb, &ctx)
+                        } else {
+                            simd::update_block_avx2::<false>(blk, hb, &ctx)
+                        }
+                    };
+                }
                 if ctx.cap.is_some() {
                     update_block::<true>(blk, hb, &ctx)
                 } else {
@@ -633,6 +673,124 @@ impl Volume {
     }
 }
 
+/// One image row of the measurement pass (portable code): `[z, w, w² σ²]` of every pixel, or
+/// zeros where the pixel is invalid (`z` not in `(0, max_depth]`, `σ` not finite and > 0, or
+/// the weight not finite and > 0). The weight and `w²σ²` are computed in f64 and rounded.
+#[inline]
+pub(crate) fn measure_row(
+    z_row: &[f32],
+    s_row: &[f32],
+    max_depth: f64,
+    weighting: Weighting,
+    oz: &mut [f32],
+    ow: &mut [f32],
+    oq: &mut [f32],
+) {
+    for ((((&z, &s), oz), ow), oq) in z_row.iter().zip(s_row).zip(oz).zip(ow).zip(oq) {
+        // `&` rather than `&&`: straight-line code. `!(x < ∞)`-style tests below also
+        // reject NaN.
+        let ok = (z > 0.0)
+            & (z < f32::INFINITY)
+            & ((z as f64) <= max_depth)
+            & (s > 0.0)
+            & (s < f32::INFINITY);
+        let w = weighting.weight(s as f64);
+        let ws = w * s as f64;
+        let ok = ok & (w > 0.0) & (w < f64::INFINITY);
+        (*oz, *ow, *oq) = if ok {
+            (z, w as f32, (ws * ws) as f32)
+        } else {
+            (0.0, 0.0, 0.0)
+        };
+    }
+}
+
+/// Frame-constant inputs of the block discovery: the band `[z − τ, z + τ]` of every
+/// `stride`-th pixel of every `stride`-th row is sampled at `z0 + (z + τ − z0) f_k`
+/// (`z0 = max(z − τ, 0)`, fractions `f_k`), in block units `p / L = o + dir · t` with
+/// `dir = d_row + x d_x`.
+pub(crate) struct Discovery {
+    pub(crate) fracs: Vec<f64>,
+    pub(crate) tau: f64,
+    pub(crate) stride: usize,
+    pub(crate) d_x: [f64; 3],
+    pub(crate) origin_b: [f64; 3],
+}
+
+impl Discovery {
+    /// Pushes the blocks of the samples of row pixels `x = x_start, x_start + stride, …`
+    /// (portable code; `m_row` is the row's measured `z`, 0 = invalid). The pushed list may
+    /// hold duplicates; the set is what matters.
+    pub(crate) fn row(
+        &self,
+        z_row: &[f32],
+        m_row: &[f32],
+        d_row: [f64; 3],
+        x_start: usize,
+        seen: &mut SeenCache,
+        out: &mut Vec<[i32; 3]>,
+    ) {
+        let (o, dx) = (self.origin_b, self.d_x);
+        for x in (x_start..z_row.len().min(m_row.len())).step_by(self.stride) {
+            if !(m_row[x] > 0.0) {
+                continue;
+            }
+            let z = z_row[x] as f64;
+            let xf = x as f64;
+            let dir = [
+                d_row[0] + dx[0] * xf,
+                d_row[1] + dx[1] * xf,
+                d_row[2] + dx[2] * xf,
+            ];
+            let z0 = (z - self.tau).max(0.0);
+            let dz = z + self.tau - z0;
+            for &f in &self.fracs {
+                let t = z0 + dz * f;
+                // World position / L.
+                let b = (
+                    block_coord(o[0] + dir[0] * t),
+                    block_coord(o[1] + dir[1] * t),
+                    block_coord(o[2] + dir[2] * t),
+                );
+                if let (Some(bx), Some(by), Some(bz)) = b {
+                    seen.push([bx, by, bz], out);
+                }
+            }
+        }
+    }
+}
+
+/// A direct-mapped cache of recently pushed block coordinates: most samples of neighbouring
+/// pixels fall in blocks already pushed, and skipping them keeps the list to sort short.
+/// Results never depend on it (it only drops exact repeats).
+pub(crate) struct SeenCache {
+    slots: Vec<[i32; 3]>,
+}
+
+impl SeenCache {
+    const BITS: u32 = 10;
+
+    pub(crate) fn new() -> Self {
+        SeenCache {
+            // A coordinate no sample produces (block_coord is within ±1e9).
+            slots: vec![[i32::MIN; 3]; 1 << Self::BITS],
+        }
+    }
+
+    #[inline]
+    pub(crate) fn push(&mut self, b: [i32; 3], out: &mut Vec<[i32; 3]>) {
+        let h = (b[0] as u32)
+            .wrapping_mul(0x9E37_79B1)
+            .wrapping_add((b[1] as u32).wrapping_mul(0x85EB_CA77))
+            .wrapping_add((b[2] as u32).wrapping_mul(0xC2B2_AE3D));
+        let slot = &mut self.slots[(h >> (32 - Self::BITS)) as usize];
+        if *slot != b {
+            *slot = b;
+            out.push(b);
+        }
+    }
+}
+
 /// Frame-constant inputs of [`update_block`].
 struct UpdateCtx<'a> {
     /// `K R e_a s` (premultiplied camera-frame step per voxel along world axis a).
@@ -647,8 +805,10 @@ struct UpdateCtx<'a> {
     wd_f: f32,
     ht_f: f32,
     wd: usize,
-    /// Per-pixel `[z, w, w² σ²]`, `z = 0` = invalid.
-    meas: &'a [[f32; 3]],
+    /// Per-pixel `z`, `w` and `w² σ²` (`z = 0` = invalid), each `[H, W]`.
+    meas_z: &'a [f32],
+    meas_w: &'a [f32],
+    meas_q: &'a [f32],
     color: Option<&'a image::RgbImage>,
 }
 
@@ -665,6 +825,9 @@ struct UpdateCtx<'a> {
 #[inline]
 fn update_block<const CAP: bool>(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -> u64 {
     const NONE: u32 = u32::MAX;
+    if c.color.is_some() {
+        blk.color_mut();
+    }
     let Block {
         sdf: b_sdf,
         weight: b_weight,
@@ -672,8 +835,8 @@ fn update_block<const CAP: bool>(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -
         color: b_color,
         ..
     } = blk;
-    let (b_sdf, b_weight, b_q, b_color) =
-        (&mut **b_sdf, &mut **b_weight, &mut **b_q, &mut **b_color);
+    let (b_sdf, b_weight, b_q) = (&mut **b_sdf, &mut **b_weight, &mut **b_q);
+    let mut b_color = b_color.as_deref_mut();
     let lanes: [f32; BLOCK] = std::array::from_fn(|l| l as f32);
     let (umax, vmax) = (c.wd_f, c.ht_f);
     let wd = c.wd as i32;
@@ -723,7 +886,10 @@ fn update_block<const CAP: bool>(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -
         let mut qm = [0f32; BLOCK];
         for l in 0..BLOCK {
             if pix[l] != NONE {
-                if let Some(&[z, w, q]) = c.meas.get(pix[l] as usize) {
+                let i = pix[l] as usize;
+                if let (Some(&z), Some(&w), Some(&q)) =
+                    (c.meas_z.get(i), c.meas_w.get(i), c.meas_q.get(i))
+                {
                     zm[l] = z;
                     wm[l] = w;
                     qm[l] = q;
@@ -757,7 +923,7 @@ fn update_block<const CAP: bool>(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -
             inv_ws[l] = inv_w;
             count += ok as u64;
         }
-        if let Some(img) = c.color {
+        if let (Some(img), Some(b_color)) = (c.color, b_color.as_deref_mut()) {
             for l in 0..BLOCK {
                 if !upd[l] {
                     continue;
@@ -880,7 +1046,7 @@ pub(crate) mod tests {
         }
         assert!(vol.has_color());
         let b = vol.block([0, 0, 2]).unwrap();
-        let c = b.color[Block::index(0, 0, 4)];
+        let c = b.color_at(Block::index(0, 0, 4));
         // (10·10 + 2.5·110) / 12.5 = 30, (10·20 + 2.5·220)/12.5 = 60, (300 + 325)/12.5 = 50
         for (got, want) in c.iter().zip([30.0f32, 60.0, 50.0]) {
             assert!((got - want).abs() < 1e-3, "{c:?}");
@@ -1107,6 +1273,87 @@ pub(crate) mod tests {
             );
         }
         assert!(checked > 20_000, "{checked}");
+    }
+
+    /// Integrates the oracle test's scene with colour, a cap and every weighting, once with
+    /// the AVX2 kernel (when the CPU has it) and once with the portable one.
+    fn fuse_test_scene(simd: bool, weighting: Weighting, cap: Option<f64>) -> Volume {
+        let (w, h) = (96, 72);
+        let k = [80.0, 80.0, 47.5, 35.5];
+        let mut params = VolumeParams::new(0.03, 0.12);
+        params.weighting = weighting;
+        params.weight_cap = cap;
+        params.max_depth = 3.5;
+        let mut vol = Volume::new(params).unwrap();
+        vol.set_simd(simd);
+        for f in 0..4 {
+            let a = f as f64 * 0.4;
+            let pose = look_at(
+                Vector3::new(0.3 * a.cos(), -0.2 + 0.1 * f as f64, 0.3 * a.sin() - 0.3),
+                Vector3::new(0.3, 0.25, 2.5),
+            );
+            let depth: Vec<f32> = (0..w * h)
+                .map(|i| {
+                    let (x, y) = ((i % w) as f32, (i / w) as f32);
+                    let bump = 0.2 * (-((x - 50.0).powi(2) + (y - 30.0).powi(2)) / 200.0).exp();
+                    match i % 89 {
+                        0 => 0.0,
+                        1 => f32::NAN,
+                        _ => 2.0 + 0.01 * x - 0.005 * y - bump + 0.2 * f as f32,
+                    }
+                })
+                .collect();
+            let sigma: Vec<f32> = depth.iter().map(|z| 0.02 + 0.01 * z * z).collect();
+            let img = image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+                image::Rgb([(x * 2) as u8, (y * 3) as u8, (x + y + 40 * f) as u8])
+            });
+            vol.integrate(&DepthFrame {
+                width: w,
+                height: h,
+                depth: &depth,
+                depth_sigma: &sigma,
+                color: Some(&img),
+                intrinsics: k,
+                cam_from_world: pose,
+            })
+            .unwrap();
+        }
+        vol
+    }
+
+    #[test]
+    fn avx2_and_portable_kernels_are_bit_identical() {
+        for (weighting, cap) in [
+            (Weighting::InvSigma, None),
+            (Weighting::InvVar, Some(500.0)),
+            (Weighting::Uniform, Some(2.5)),
+        ] {
+            let a = fuse_test_scene(true, weighting, cap);
+            let b = fuse_test_scene(false, weighting, cap);
+            assert_eq!(a.blocks().len(), b.blocks().len());
+            let mut observed = 0;
+            for (x, y) in a.blocks().iter().zip(b.blocks()) {
+                assert_eq!(x.coord, y.coord);
+                let bits = |v: &[f32]| v.iter().map(|f| f.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&x.sdf[..]), bits(&y.sdf[..]));
+                assert_eq!(bits(&x.weight[..]), bits(&y.weight[..]));
+                assert_eq!(bits(&x.q[..]), bits(&y.q[..]));
+                let col = |b: &Block| {
+                    (0..BLOCK_VOXELS)
+                        .flat_map(|i| b.color_at(i))
+                        .collect::<Vec<_>>()
+                };
+                assert_eq!(bits(&col(x)), bits(&col(y)));
+                assert!(x.color.is_some() && y.color.is_some());
+                observed += x.weight.iter().filter(|&&w| w > 0.0).count();
+            }
+            assert!(observed > 20_000, "{observed}");
+            if let Some(c) = cap {
+                // The cap was reached somewhere, so its branch ran.
+                let c = c as f32;
+                assert!(a.blocks().iter().any(|b| b.weight.contains(&c)));
+            }
+        }
     }
 
     #[test]
