@@ -15,8 +15,10 @@
 
 use rayon::prelude::*;
 
-/// Maximum number of points in a leaf.
-pub const LEAF_SIZE: usize = 16;
+/// Maximum number of points in a leaf. 32 measured fastest on 1 M surface samples (8, 16, 24,
+/// 32, 64 tried: 16 was 7–10 % slower per query, 8 and 64 slower still); the answers do not
+/// depend on it.
+pub const LEAF_SIZE: usize = 32;
 
 /// Queries per rayon task (a fixed grain; results are collected in query order).
 const QUERY_GRAIN: usize = 2048;
