@@ -13,6 +13,11 @@
 //! `--frames N` keeps the first N keyframes, `--voxels` must then be given; there is no analytic
 //! surface to score the mesh against).
 //!
+//! `--upsample` (with `--depths`) first times the ×8 convex upsampling of every keyframe as
+//! `reconstruct` does it (`disps`, `disps_var` of the `depths.safetensors` — the BA's final
+//! state — and the export's `upmask`, default options), per keyframe, and checks that the
+//! result equals the stored `depth` where that is valid.
+//!
 //! `--no-simd` forces the portable integration kernel (the AVX2 one gives the same bits).
 //!
 //! `--bound-rel K` meshes at `reconstruct`'s relative std bound (`--max-std-rel K`; its default
@@ -29,6 +34,7 @@ use pvfusion::io::safetensors::SafeTensorsFile;
 use pvfusion::mesh::marching_cubes::{extract_mesh, MeshBound};
 use pvfusion::pipeline::fusion::{resolve_bound, BoundRule};
 use pvfusion::tsdf::{DepthFrame, Volume, VolumeParams, Weighting};
+use pvfusion::upsample::{upsample, UpsampleOptions};
 use std::path::Path;
 use std::time::Instant;
 
@@ -197,6 +203,59 @@ fn dump_inputs(dir: &Path, kf: &Keyframes) {
     write_npy(&dir.join("intrinsics.npy"), "<f8", &[3, 3], &f64_bytes(&k)).expect("intrinsics");
 }
 
+/// Times the upsampling of the first `frames` keyframes (see the module docs).
+fn time_upsampling(depths: &Path, export: &Path, frames: Option<usize>) {
+    let t = Instant::now();
+    let ex = pvfusion::io::frontend::read_export(export).expect("read export");
+    let f = SafeTensorsFile::open(depths).expect("open depths.safetensors");
+    let disps = f.tensor("disps").expect("tensor disps");
+    let var = f.tensor("disps_var").expect("tensor disps_var");
+    let stored = f.tensor("depth").expect("tensor depth");
+    println!(
+        "upsampling: export read in {:.2} s",
+        t.elapsed().as_secs_f64()
+    );
+    let n = frames.map_or(ex.n, |k| k.min(ex.n));
+    let opts = UpsampleOptions::default();
+    let (mut times, mut decode) = (Vec::new(), 0.0);
+    let mut checked = 0usize;
+    let cpu0 = cpu_seconds();
+    for k in 0..n {
+        let d = disps.row(k).expect("disps row").to_f64_vec();
+        let v = var.row(k).expect("var row").to_f64_vec();
+        let t = Instant::now();
+        let mask = ex.upmask_frame(k).expect("upmask");
+        decode += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let up = upsample(&d, &v, ex.h, ex.w, mask.as_deref(), &opts).expect("upsample");
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+        // reconstruct stores the upsampled depth after its depth range: compare where valid.
+        let want = stored.slice_first_axis(k).expect("depth row");
+        for (a, b) in up.depth.iter().zip(&want) {
+            if *b > 0.0 {
+                assert_eq!(
+                    a.to_bits(),
+                    b.to_bits(),
+                    "keyframe {k}: upsampled depth differs"
+                );
+                checked += 1;
+            }
+        }
+    }
+    let cpu_ms = (cpu_seconds() - cpu0) * 1e3 / n.max(1) as f64;
+    let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
+    let med = median(&mut times);
+    println!(
+        "upsampling {n} keyframes {}x{} -> {}x{}: {med:.1} ms/kf median wall, {mean:.1} mean, CPU {cpu_ms:.1} ms/kf (incl. the f16 upmask decode, {:.1} ms/kf wall); {checked} pixels equal to the stored depth; VmHWM {:.0} MiB",
+        ex.h,
+        ex.w,
+        8 * ex.h,
+        8 * ex.w,
+        decode * 1e3 / n.max(1) as f64,
+        vm_hwm_kib().unwrap_or(0) as f64 / 1024.0
+    );
+}
+
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -221,6 +280,13 @@ fn main() {
     let dump = opt("--dump").map(std::path::PathBuf::from);
     let bound_rel: Option<f64> = opt("--bound-rel").map(|s| s.parse().expect("--bound-rel K"));
     let t0 = Instant::now();
+    if let (true, Some(d), Some(e)) = (
+        args.iter().any(|a| a == "--upsample"),
+        opt("--depths"),
+        opt("--export"),
+    ) {
+        time_upsampling(Path::new(&d), Path::new(&e), frames);
+    }
     let kf = match (opt("--depths"), opt("--export")) {
         (Some(d), Some(e)) => load_keyframes(Path::new(&d), Path::new(&e), frames),
         (None, None) => {

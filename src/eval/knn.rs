@@ -137,7 +137,7 @@ impl KdTree {
         level: u32,
         lo: usize,
         hi: usize,
-        off: &mut [f64; 3],
+        off: [f64; 3],
         best: &mut Best,
     ) {
         if level == self.depth {
@@ -157,13 +157,17 @@ impl KdTree {
             ((right, mid, hi), (left, lo, mid))
         };
         self.search(q, near, level + 1, nlo, nhi, off, best);
-        let old = off[dim];
-        off[dim] = diff;
-        let rd = off[0] * off[0] + off[1] * off[1] + off[2] * off[2];
+        // The far cell's offsets, built by selects (no store to a computed index followed by a
+        // wider load: that stalled on store-to-load forwarding at every level).
+        let far_off = [
+            if dim == 0 { diff } else { off[0] },
+            if dim == 1 { diff } else { off[1] },
+            if dim == 2 { diff } else { off[2] },
+        ];
+        let rd = far_off[0] * far_off[0] + far_off[1] * far_off[1] + far_off[2] * far_off[2];
         if rd <= best.d2 {
-            self.search(q, far, level + 1, flo, fhi, off, best);
+            self.search(q, far, level + 1, flo, fhi, far_off, best);
         }
-        off[dim] = old;
     }
 
     /// The nearest point to `q`: `(original index, squared distance)`; `None` when empty.
@@ -172,7 +176,7 @@ impl KdTree {
             d2: f64::INFINITY,
             index: usize::MAX,
         };
-        self.search(q, 0, 0, 0, self.entries.len(), &mut [0.0; 3], &mut best);
+        self.search(q, 0, 0, 0, self.entries.len(), [0.0; 3], &mut best);
         (best.index != usize::MAX).then_some((best.index, best.d2))
     }
 
@@ -187,7 +191,7 @@ impl KdTree {
             d2: radius * radius,
             index: usize::MAX,
         };
-        self.search(q, 0, 0, 0, self.entries.len(), &mut [0.0; 3], &mut best);
+        self.search(q, 0, 0, 0, self.entries.len(), [0.0; 3], &mut best);
         (best.index != usize::MAX).then_some((best.index, best.d2))
     }
 
@@ -266,10 +270,13 @@ fn build(entries: &mut [Entry], dims: &mut [u8], vals: &mut [f64], depth: u32) {
     // Axis of largest extent.
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
+    // Comparisons rather than f64::min/max (whose NaN handling costs more than the rest):
+    // both skip NaN; the box only chooses the split axis, which never changes an answer.
     for e in entries.iter() {
         for a in 0..3 {
-            lo[a] = lo[a].min(e.p[a]);
-            hi[a] = hi[a].max(e.p[a]);
+            let v = e.p[a];
+            lo[a] = if v < lo[a] { v } else { lo[a] };
+            hi[a] = if v > hi[a] { v } else { hi[a] };
         }
     }
     let mut dim = 0;
