@@ -357,6 +357,7 @@ fn main() {
         vol.set_simd(!no_simd);
         let rss_before = vm_rss_kib().unwrap_or(0) as f64 / 1024.0;
         let mut times = Vec::new();
+        let (mut touched, mut updated) = (0u64, 0u64);
         let cpu0 = cpu_seconds();
         for (k, pose) in kf.poses.iter().enumerate() {
             let frame = DepthFrame {
@@ -369,9 +370,17 @@ fn main() {
                 cam_from_world: *pose,
             };
             let t = Instant::now();
-            vol.integrate(&frame).expect("integrate");
+            let st = vol.integrate(&frame).expect("integrate");
             times.push(t.elapsed().as_secs_f64() * 1e3);
+            touched += st.touched_blocks as u64;
+            updated += st.updated_voxels;
         }
+        println!(
+            "  {:.0} touched blocks ({:.0} voxels) and {:.0} voxel updates per keyframe",
+            touched as f64 / frames as f64,
+            touched as f64 * 512.0 / frames as f64,
+            updated as f64 / frames as f64
+        );
         let cpu_ms = (cpu_seconds() - cpu0) * 1e3 / frames as f64;
         let mean = times.iter().sum::<f64>() / times.len() as f64;
         let med = median(&mut times);
