@@ -13,6 +13,13 @@
 //! `--frames N` keeps the first N keyframes, `--voxels` must then be given; there is no analytic
 //! surface to score the mesh against).
 //!
+//! `--upsample` (with `--depths`) first times the ×8 convex upsampling of every keyframe as
+//! `reconstruct` does it (`disps`, `disps_var` of the `depths.safetensors` — the BA's final
+//! state — and the export's `upmask`, default options), per keyframe, and checks that the
+//! result equals the stored `depth` where that is valid.
+//!
+//! `--no-simd` forces the portable integration kernel (the AVX2 one gives the same bits).
+//!
 //! `--bound-rel K` meshes at `reconstruct`'s relative std bound (`--max-std-rel K`; its default
 //! is K = 1) instead of everything observed.
 //!
@@ -27,6 +34,7 @@ use pvfusion::io::safetensors::SafeTensorsFile;
 use pvfusion::mesh::marching_cubes::{extract_mesh, MeshBound};
 use pvfusion::pipeline::fusion::{resolve_bound, BoundRule};
 use pvfusion::tsdf::{DepthFrame, Volume, VolumeParams, Weighting};
+use pvfusion::upsample::{upsample, UpsampleOptions};
 use std::path::Path;
 use std::time::Instant;
 
@@ -195,6 +203,59 @@ fn dump_inputs(dir: &Path, kf: &Keyframes) {
     write_npy(&dir.join("intrinsics.npy"), "<f8", &[3, 3], &f64_bytes(&k)).expect("intrinsics");
 }
 
+/// Times the upsampling of the first `frames` keyframes (see the module docs).
+fn time_upsampling(depths: &Path, export: &Path, frames: Option<usize>) {
+    let t = Instant::now();
+    let ex = pvfusion::io::frontend::read_export(export).expect("read export");
+    let f = SafeTensorsFile::open(depths).expect("open depths.safetensors");
+    let disps = f.tensor("disps").expect("tensor disps");
+    let var = f.tensor("disps_var").expect("tensor disps_var");
+    let stored = f.tensor("depth").expect("tensor depth");
+    println!(
+        "upsampling: export read in {:.2} s",
+        t.elapsed().as_secs_f64()
+    );
+    let n = frames.map_or(ex.n, |k| k.min(ex.n));
+    let opts = UpsampleOptions::default();
+    let (mut times, mut decode) = (Vec::new(), 0.0);
+    let mut checked = 0usize;
+    let cpu0 = cpu_seconds();
+    for k in 0..n {
+        let d = disps.row(k).expect("disps row").to_f64_vec();
+        let v = var.row(k).expect("var row").to_f64_vec();
+        let t = Instant::now();
+        let mask = ex.upmask_frame(k).expect("upmask");
+        decode += t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let up = upsample(&d, &v, ex.h, ex.w, mask.as_deref(), &opts).expect("upsample");
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+        // reconstruct stores the upsampled depth after its depth range: compare where valid.
+        let want = stored.slice_first_axis(k).expect("depth row");
+        for (a, b) in up.depth.iter().zip(&want) {
+            if *b > 0.0 {
+                assert_eq!(
+                    a.to_bits(),
+                    b.to_bits(),
+                    "keyframe {k}: upsampled depth differs"
+                );
+                checked += 1;
+            }
+        }
+    }
+    let cpu_ms = (cpu_seconds() - cpu0) * 1e3 / n.max(1) as f64;
+    let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
+    let med = median(&mut times);
+    println!(
+        "upsampling {n} keyframes {}x{} -> {}x{}: {med:.1} ms/kf median wall, {mean:.1} mean, CPU {cpu_ms:.1} ms/kf (incl. the f16 upmask decode, {:.1} ms/kf wall); {checked} pixels equal to the stored depth; VmHWM {:.0} MiB",
+        ex.h,
+        ex.w,
+        8 * ex.h,
+        8 * ex.w,
+        decode * 1e3 / n.max(1) as f64,
+        vm_hwm_kib().unwrap_or(0) as f64 / 1024.0
+    );
+}
+
 fn median(v: &mut [f64]) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -210,6 +271,7 @@ fn main() {
     };
     let frames: Option<usize> = opt("--frames").and_then(|s| s.parse().ok());
     let skip_mesh = args.iter().any(|a| a == "--skip-mesh");
+    let no_simd = args.iter().any(|a| a == "--no-simd");
     let voxels: Option<Vec<f64>> =
         opt("--voxels").map(|s| s.split(',').filter_map(|v| v.parse().ok()).collect());
     let weighting = opt("--weighting")
@@ -218,6 +280,13 @@ fn main() {
     let dump = opt("--dump").map(std::path::PathBuf::from);
     let bound_rel: Option<f64> = opt("--bound-rel").map(|s| s.parse().expect("--bound-rel K"));
     let t0 = Instant::now();
+    if let (true, Some(d), Some(e)) = (
+        args.iter().any(|a| a == "--upsample"),
+        opt("--depths"),
+        opt("--export"),
+    ) {
+        time_upsampling(Path::new(&d), Path::new(&e), frames);
+    }
     let kf = match (opt("--depths"), opt("--export")) {
         (Some(d), Some(e)) => load_keyframes(Path::new(&d), Path::new(&e), frames),
         (None, None) => {
@@ -285,8 +354,10 @@ fn main() {
         let mut params = VolumeParams::new(voxel, 4.0 * voxel);
         params.weighting = weighting;
         let mut vol = Volume::new(params).expect("params");
+        vol.set_simd(!no_simd);
         let rss_before = vm_rss_kib().unwrap_or(0) as f64 / 1024.0;
         let mut times = Vec::new();
+        let (mut touched, mut updated) = (0u64, 0u64);
         let cpu0 = cpu_seconds();
         for (k, pose) in kf.poses.iter().enumerate() {
             let frame = DepthFrame {
@@ -299,9 +370,17 @@ fn main() {
                 cam_from_world: *pose,
             };
             let t = Instant::now();
-            vol.integrate(&frame).expect("integrate");
+            let st = vol.integrate(&frame).expect("integrate");
             times.push(t.elapsed().as_secs_f64() * 1e3);
+            touched += st.touched_blocks as u64;
+            updated += st.updated_voxels;
         }
+        println!(
+            "  {:.0} touched blocks ({:.0} voxels) and {:.0} voxel updates per keyframe",
+            touched as f64 / frames as f64,
+            touched as f64 * 512.0 / frames as f64,
+            updated as f64 / frames as f64
+        );
         let cpu_ms = (cpu_seconds() - cpu0) * 1e3 / frames as f64;
         let mean = times.iter().sum::<f64>() / times.len() as f64;
         let med = median(&mut times);
