@@ -14,24 +14,12 @@ clouds are converted to Open3D point clouds before the clock starts.
 import argparse
 import json
 import os
-import resource
 import sys
 import time
 
 import numpy as np
 
-
-def cpu_seconds():
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
-def rss_mib():
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
+from proc_stats import cpu_seconds, peak_rss_mib, rss_mib
 
 
 def main():
@@ -68,7 +56,7 @@ def main():
         "max_abs_diff_acc_m": float(np.abs(acc - pv_acc).max()),
         "max_abs_diff_comp_m": float(np.abs(comp - pv_comp).max()),
         "rss_before_mib": rss_before,
-        "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "peak_rss_mib": peak_rss_mib(),
     }
     print(json.dumps(res))
     return 0

@@ -32,11 +32,12 @@ plus the peak RSS and the RSS after loading the inputs.
 import argparse
 import json
 import os
-import resource
 import sys
 import time
 
 import numpy as np
+
+from proc_stats import cpu_seconds, peak_rss_mib, rss_mib
 
 # Scene of benches/fusion.rs: box |x|, |z| <= 3, |y| <= 1.5 (m) and a sphere.
 HALF = np.array([3.0, 1.5, 3.0])
@@ -50,23 +51,6 @@ def surface_distance(p):
     wall = np.abs(HALF[None, :] - np.abs(p)).min(axis=1)
     sph = np.abs(np.linalg.norm(p - SPHERE_C[None, :], axis=1) - SPHERE_R)
     return np.minimum(wall, sph)
-
-
-def cpu_seconds():
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
-def rss_mib():
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
-
-
-def peak_rss_mib():
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 class WeightedVbg:
@@ -85,8 +69,9 @@ class WeightedVbg:
             device=dev,
         )
 
-    def integrate(self, depth_img, depth_flat, weight_flat, intr, extr, rot, trans, k, w, h):
-        o3c = self.o3c
+    def active_voxels(self, depth_img, intr, extr):
+        """Activate the blocks the frame touches; their voxels' world coordinates and flat
+        attribute indices (Open3D tensors)."""
         vbg = self.vbg
         coords = vbg.compute_unique_block_coordinates(
             depth_img, intr, extr, depth_scale=1.0, depth_max=self.depth_max,
@@ -94,8 +79,13 @@ class WeightedVbg:
         hm = vbg.hashmap()
         hm.activate(coords)
         buf, found = hm.find(coords)
-        buf = buf[found].to(o3c.int32)
-        xyz_w, vidx = vbg.voxel_coordinates_and_flattened_indices(buf)
+        buf = buf[found].to(self.o3c.int32)
+        return vbg.voxel_coordinates_and_flattened_indices(buf)
+
+    def integrate(self, depth_img, depth_flat, weight_flat, intr, extr, rot, trans, k, w, h):
+        o3c = self.o3c
+        vbg = self.vbg
+        xyz_w, vidx = self.active_voxels(depth_img, intr, extr)
         vidx = vidx.reshape((-1,))
         # Camera coordinates p_c = R p_w + t, then pixel (u, v) = round(K p_c / z).
         xyz_c = xyz_w @ rot.T() + trans
@@ -123,16 +113,8 @@ class WeightedVbg:
 
     def integrate_np(self, depth_img, depth_np, weight_np, intr, extr, rot, trans, k, w, h):
         """The same update, the per-voxel arithmetic in NumPy on zero-copy views."""
-        o3c = self.o3c
         vbg = self.vbg
-        coords = vbg.compute_unique_block_coordinates(
-            depth_img, intr, extr, depth_scale=1.0, depth_max=self.depth_max,
-            trunc_voxel_multiplier=self.trunc / self.voxel)
-        hm = vbg.hashmap()
-        hm.activate(coords)
-        buf, found = hm.find(coords)
-        buf = buf[found].to(o3c.int32)
-        xyz_w, vidx = vbg.voxel_coordinates_and_flattened_indices(buf)
+        xyz_w, vidx = self.active_voxels(depth_img, intr, extr)
         xyz_w = xyz_w.numpy()
         vidx = vidx.numpy().reshape(-1)
         xyz_c = xyz_w @ rot.T + trans
