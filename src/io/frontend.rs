@@ -164,23 +164,29 @@ impl MappedUpmask {
         self.dtype
     }
 
-    /// Decodes keyframe `k` (`[576, h, w]`) without reading the other keyframes.
+    /// Decodes keyframe `k` (`[576, h, w]`) without reading the other keyframes, then
+    /// releases the keyframe's mapped pages ([`TensorSource::release`]): each keyframe is
+    /// decoded once per pass, and without the release the clean file pages of every keyframe
+    /// read so far would stay in the resident set (1.1 GB for synth `euroc`) until the
+    /// export is dropped.
     fn frame(&self, k: usize) -> Result<Vec<f32>, FrontendError> {
         let path = self.source.path().to_path_buf();
-        let view = self
-            .source
-            .view("upmask")?
-            .ok_or_else(|| FrontendError::MissingTensor {
-                path: path.clone(),
-                tensor: "upmask".into(),
-            })?;
-        let frame = view
-            .slice_first_axis(k)
-            .ok_or(FrontendError::FrameOutOfRange {
-                path: path.clone(),
-                keyframe: k,
-                n: self.n,
-            })?;
+        let frame = {
+            let view = self
+                .source
+                .view("upmask")?
+                .ok_or_else(|| FrontendError::MissingTensor {
+                    path: path.clone(),
+                    tensor: "upmask".into(),
+                })?;
+            view.slice_first_axis(k)
+                .ok_or(FrontendError::FrameOutOfRange {
+                    path: path.clone(),
+                    keyframe: k,
+                    n: self.n,
+                })?
+        };
+        self.source.release("upmask", Some(k));
         if frame.len() != self.frame_len {
             return Err(FrontendError::Invalid {
                 path,
@@ -1007,6 +1013,13 @@ pub fn from_source(source: Arc<dyn TensorSource>) -> Result<FrontendExport, Fron
     } else {
         None
     };
+    // Everything but `upmask` is decoded into memory now: let the map's pages of those
+    // tensors go (about 0.1 GB of `target` and `weight` for synth `euroc`).
+    for name in source.names() {
+        if name != "upmask" {
+            source.release(name, None);
+        }
+    }
     let upmask = upmask_dtype.map(|dtype| {
         Upmask::Mapped(MappedUpmask {
             source: source.clone(),
@@ -1374,6 +1387,124 @@ mod tests {
             }
             assert!(x.isolated_keyframes().is_empty());
         }
+    }
+
+    /// `tiny` on a larger coarse grid `h × w` (same keyframes and edges), so that one
+    /// keyframe of `upmask` spans many pages (16 × 16 in F16: 288 KiB).
+    fn tiny_sized(h: usize, w: usize) -> FrontendExport {
+        let mut x = tiny();
+        x.h = h;
+        x.w = w;
+        x.image_size = [8 * h, 8 * w];
+        x.disps = (0..N * h * w).map(|i| 1.0 + (i % 7) as f32 / 8.0).collect();
+        x.damping = Some((0..N * h * w).map(|i| (i % 5) as f32 / 1024.0).collect());
+        x.target = (0..E * h * w * 2).map(|i| (i % 11) as f32 * 0.5).collect();
+        x.weight = (0..E * h * w * 2).map(|i| (i % 5) as f32 / 4.0).collect();
+        let mut upmask = Vec::with_capacity(N * UPMASK_CHANNELS * h * w);
+        for k in 0..N {
+            for c in 0..UPMASK_CHANNELS {
+                for v in 0..h {
+                    for u in 0..w {
+                        upmask.push(upmask_value(k, c, v % 4, u % 4));
+                    }
+                }
+            }
+        }
+        x.upmask = Some(Upmask::InMemory(Arc::new(upmask)));
+        x
+    }
+
+    /// Resident KiB of this process's mappings of `path` (the `Rss:` lines of
+    /// `/proc/self/smaps` under the mapping headers that name the file); `None` when smaps
+    /// cannot be read.
+    #[cfg(target_os = "linux")]
+    fn mapped_rss_kib(path: &Path) -> Option<u64> {
+        let text = std::fs::read_to_string("/proc/self/smaps").ok()?;
+        let want = std::fs::canonicalize(path).ok()?;
+        let want = format!(" {}", want.to_str()?);
+        let mut inside = false;
+        let mut total = 0;
+        for line in text.lines() {
+            let first = line.split_whitespace().next().unwrap_or("");
+            if first.contains('-') && first.chars().all(|c| c.is_ascii_hexdigit() || c == '-') {
+                inside = line.ends_with(&want);
+            } else if inside {
+                if let Some(v) = line.strip_prefix("Rss:") {
+                    total += v.trim().trim_end_matches("kB").trim().parse::<u64>().ok()?;
+                }
+            }
+        }
+        Some(total)
+    }
+
+    #[test]
+    fn mapped_upmask_pages_are_released_after_decoding() {
+        let dir = tempfile::tempdir().unwrap();
+        let (h, w) = (16, 16);
+        let x = tiny_sized(h, w);
+        let expected = frames(&x);
+        let frame_kib = (UPMASK_CHANNELS * h * w * 2 / 1024) as u64;
+        for (name, container) in [
+            ("r.safetensors", Container::SafeTensors),
+            ("r.npz", Container::Npz),
+        ] {
+            let p = dir.path().join(name);
+            let opts = WriteOptions {
+                container,
+                ..WriteOptions::default()
+            };
+            write_export(&p, &x, &opts).unwrap();
+            let y = read_export(&p).unwrap();
+            let Some(Upmask::Mapped(m)) = &y.upmask else {
+                panic!("{name}: not mapped")
+            };
+            // Decoding a keyframe again after its pages were released gives the same values.
+            for (k, want) in expected.iter().enumerate() {
+                let first = bits(&y.upmask_frame(k).unwrap().unwrap());
+                let again = bits(&y.upmask_frame(k).unwrap().unwrap());
+                assert_eq!(&first, want, "{name}: keyframe {k}");
+                assert_eq!(first, again, "{name}: keyframe {k} after the release");
+            }
+            assert_same(&x, &y, 0.0);
+            assert!(m.source.release("upmask", Some(0)), "{name}");
+            assert!(!m.source.release("upmask", Some(N)), "{name}");
+            assert!(!m.source.release("missing", None), "{name}");
+            #[cfg(target_os = "linux")]
+            if let Some(after) = mapped_rss_kib(&p) {
+                // Every keyframe was decoded (twice): without the release all N would be
+                // resident. What may remain is the kernel's fault-around of a few pages.
+                assert!(
+                    after < frame_kib,
+                    "{name}: {after} KiB of the map resident after decoding, one keyframe is {frame_kib} KiB"
+                );
+                // The measurement sees pages that are touched and not released...
+                let view = m.source.view("upmask").unwrap().unwrap();
+                let sum: u64 = view
+                    .bytes()
+                    .iter()
+                    .step_by(512)
+                    .map(|&b| u64::from(b))
+                    .sum();
+                std::hint::black_box(sum);
+                drop(view);
+                let touched = mapped_rss_kib(&p).unwrap();
+                assert!(
+                    touched >= N as u64 * frame_kib * 9 / 10,
+                    "{name}: only {touched} KiB resident after touching every page"
+                );
+                // ...and their release.
+                assert!(m.source.release("upmask", None));
+                let released = mapped_rss_kib(&p).unwrap();
+                assert!(released < frame_kib, "{name}: {released} KiB left");
+            }
+        }
+        // DEFLATE entries are inflated into memory: nothing to release, values unchanged.
+        let c = read_export(fixture("tiny_compressed.npz")).unwrap();
+        let Some(Upmask::Mapped(m)) = &c.upmask else {
+            panic!("not mapped")
+        };
+        assert_eq!(frames(&c), frames(&tiny()));
+        assert!(!m.source.release("upmask", Some(0)));
     }
 
     #[test]

@@ -46,8 +46,8 @@ use std::sync::OnceLock;
 use memmap2::Mmap;
 
 use crate::io::safetensors::{
-    checked_nbytes, file_len, map_file, write_atomic_typed, ByteOrder, ContainerError, Dtype,
-    TensorSink, TensorSource, TensorSpec, TensorView,
+    checked_nbytes, file_len, map_file, release_map_range, row_range, write_atomic_typed,
+    ByteOrder, ContainerError, Dtype, TensorSink, TensorSource, TensorSpec, TensorView,
 };
 
 /// `.npy` magic string.
@@ -642,6 +642,20 @@ impl TensorSource for NpzFile {
     }
     fn view(&self, name: &str) -> Result<Option<TensorView<'_>>, ContainerError> {
         self.tensor(name)
+    }
+    /// STORED entries are released from the map; DEFLATE entries live in their inflated
+    /// cache, which is not released (`false`).
+    fn release(&self, name: &str, row: Option<usize>) -> bool {
+        let Some(e) = self.entries.get(name) else {
+            return false;
+        };
+        match &e.storage {
+            Storage::Mapped { begin, end } => match row_range(*begin, *end, &e.shape, row) {
+                Some((b, end)) => release_map_range(&self.map, b, end),
+                None => false,
+            },
+            Storage::Deflated { .. } => false,
+        }
     }
 }
 

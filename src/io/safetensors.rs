@@ -445,6 +445,67 @@ pub trait TensorSource: Send + Sync {
     /// A view of a tensor's bytes (`Ok(None)` if absent). May fail for containers that
     /// decompress on first access.
     fn view(&self, name: &str) -> Result<Option<TensorView<'_>>, ContainerError>;
+    /// Lets the OS drop this process's resident pages of tensor `name` — of slice `row` along
+    /// the first axis, or of the whole tensor for `None` — when the tensor is read in place
+    /// from a memory map. Advisory: the data stays readable (a later [`Self::view`] faults it
+    /// back in from the file, with the same bytes), so callers use it after decoding what
+    /// they need, to keep a large mapped tensor from accumulating in the resident set.
+    /// Returns whether pages were released (`false` for absent tensors, rows out of range,
+    /// in-memory data such as inflated DEFLATE entries, and platforms without `madvise`).
+    fn release(&self, _name: &str, _row: Option<usize>) -> bool {
+        false
+    }
+}
+
+/// Absolute byte range of `row` along the first axis (`None`: the whole tensor) of a tensor
+/// stored at `begin..end` with `shape`; `None` when `row` is out of range or the tensor is
+/// 0-d.
+pub(crate) fn row_range(
+    begin: usize,
+    end: usize,
+    shape: &[usize],
+    row: Option<usize>,
+) -> Option<(usize, usize)> {
+    let Some(k) = row else {
+        return Some((begin, end));
+    };
+    let first = *shape.first()?;
+    if k >= first {
+        return None;
+    }
+    let len = (end - begin) / first;
+    let b = begin.checked_add(k.checked_mul(len)?)?;
+    Some((b, b.checked_add(len)?))
+}
+
+/// Drops this process's page-table entries for bytes `begin..end` of a read-only file map
+/// (`madvise(MADV_DONTNEED)`, rounded out to whole pages), so that those pages no longer count
+/// in the resident set. Returns whether the call succeeded; always `false` off Unix.
+pub(crate) fn release_map_range(map: &Mmap, begin: usize, end: usize) -> bool {
+    if begin >= end || end > map.len() {
+        return false;
+    }
+    #[cfg(unix)]
+    {
+        // SAFETY: `map` comes from `map_file`, i.e. `Mmap::map` of a file opened read-only:
+        // a `PROT_READ`, `MAP_SHARED` file mapping, never written through. On such a mapping
+        // MADV_DONTNEED only removes this process's page-table entries; the pages stay in the
+        // page cache and the next access faults them back in from the file (madvise(2)), so
+        // every byte of the map — including those of neighbouring tensors that share the
+        // rounded-out first and last pages, and any slice of the map borrowed elsewhere —
+        // reads the same value before and after. The contents could only differ if the file
+        // were modified while mapped, which the module note (and `map_file`) already
+        // excludes for the map as a whole. The range is inside the map (checked above);
+        // memmap2 rounds its start down to the page boundary inside the same mapping.
+        unsafe {
+            map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, begin, end - begin)
+        }
+        .is_ok()
+    }
+    #[cfg(not(unix))]
+    {
+        false
+    }
 }
 
 /// One tensor entry of an opened safetensors file.
@@ -590,6 +651,15 @@ impl TensorSource for SafeTensorsFile {
     }
     fn view(&self, name: &str) -> Result<Option<TensorView<'_>>, ContainerError> {
         Ok(self.tensor(name))
+    }
+    fn release(&self, name: &str, row: Option<usize>) -> bool {
+        let Some(e) = self.tensors.get(name) else {
+            return false;
+        };
+        match row_range(e.begin, e.end, &e.shape, row) {
+            Some((b, end)) => release_map_range(&self.map, b, end),
+            None => false,
+        }
     }
 }
 

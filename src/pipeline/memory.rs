@@ -4,7 +4,11 @@
 //!
 //! * the export held in memory: `target` and `weight` (`E·h·w·2` values each, as f32),
 //!   `disps` and `damping` (`N·h·w` f32 each); `upmask` is memory-mapped and decoded one
-//!   keyframe at a time, so it counts for one keyframe only;
+//!   keyframe at a time, and each keyframe's mapped pages are released after decoding
+//!   ([`crate::io::safetensors::TensorSource::release`]), so it counts for one keyframe only
+//!   (the mapped pages of the other tensors are released once they are decoded). The
+//!   exception is an `np.savez_compressed` export, whose DEFLATE `upmask` is inflated whole
+//!   on first use (`N·576·h·w` values in its dtype), which this estimate does not count;
 //! * the BA linearisation: per edge and coarse pixel a 6-vector `E_j` plus `C` and `b_d`
 //!   (8 f64 = 64 bytes), and per keyframe the inverse depths and their steps (f64);
 //! * the reduced camera system with `P` free poses: with the dense solver `(6P)²` f64 for

@@ -422,7 +422,7 @@ pub fn reconstruct(
     let mut faults = Vec::new();
     let mut ids: Vec<usize> = (0..export.e).collect();
     let export = sound_export(export, &mut faults, &mut ids);
-    let (export, state, ba_report, cov) = solve_sound(
+    let (mut export, state, ba_report, cov) = solve_sound(
         export,
         &params.ba,
         frontend,
@@ -430,6 +430,11 @@ pub fn reconstruct(
         &mut faults,
         &mut ids,
     )?;
+    // The edges' per-pixel flow targets and weights are only read by the BA and the
+    // covariance, both done: free them (`E·h·w·2` f32 each, 150 MB for synth `euroc`) before
+    // the TSDF grows. `export.e` keeps the edge count; nothing below reads the two tensors.
+    export.target = Vec::new();
+    export.weight = Vec::new();
     progress("ba", iters, iters);
     push_dead_edges(&mut faults, &ba_report.dead_edges, &ids);
     if let Some(it) = ba_report.indefinite_iteration {
