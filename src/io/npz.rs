@@ -657,6 +657,12 @@ impl TensorSource for NpzFile {
             Storage::Deflated { .. } => false,
         }
     }
+    fn inflated_on_read(&self, name: &str) -> bool {
+        matches!(
+            self.entries.get(name).map(|e| &e.storage),
+            Some(Storage::Deflated { .. })
+        )
+    }
 }
 
 /// Decodes the UTF-32 JSON metadata string.

@@ -455,6 +455,12 @@ pub trait TensorSource: Send + Sync {
     fn release(&self, _name: &str, _row: Option<usize>) -> bool {
         false
     }
+    /// Whether the first read of tensor `name` materialises it whole in memory (a DEFLATE
+    /// `.npz` entry, inflated and cached) instead of reading it in place from a map. The
+    /// memory estimate counts such a tensor at its full decoded size.
+    fn inflated_on_read(&self, _name: &str) -> bool {
+        false
+    }
 }
 
 /// Absolute byte range of `row` along the first axis (`None`: the whole tensor) of a tensor

@@ -238,7 +238,12 @@ pub fn check(dataset: &Path, frontend: Option<&Path>) -> CheckReport {
 
     if let Some(x) = &export {
         report.export = Some(summarize(x));
-        report.memory = Some(memory::estimate(x.n, x.e, x.h, x.w));
+        // DEFLATE `.npz` entries are held whole once read: the header says which.
+        let inflated = memory::export_dims(&frontend)
+            .ok()
+            .flatten()
+            .map_or(0, |d| d.inflated);
+        report.memory = Some(memory::estimate(x.n, x.e, x.h, x.w).with_inflated(inflated));
         if let Some(s) = &report.export {
             if !s.isolated_keyframes.is_empty() {
                 report.warnings.push(format!(

@@ -7,8 +7,10 @@
 //!   keyframe at a time, and each keyframe's mapped pages are released after decoding
 //!   ([`crate::io::safetensors::TensorSource::release`]), so it counts for one keyframe only
 //!   (the mapped pages of the other tensors are released once they are decoded). The
-//!   exception is an `np.savez_compressed` export, whose DEFLATE `upmask` is inflated whole
-//!   on first use (`N·576·h·w` values in its dtype), which this estimate does not count;
+//!   exception is an `np.savez_compressed` export: its DEFLATE entries are inflated whole on
+//!   first use and cached for the life of the reader, so every such tensor (the `upmask`
+//!   above all, `N·576·h·w` values in its dtype) is added at its full stored size
+//!   ([`ExportDims::inflated`], [`MemoryEstimate::with_inflated`]);
 //! * the BA linearisation: per edge and coarse pixel a 6-vector `E_j` plus `C` and `b_d`
 //!   (8 f64 = 64 bytes), and per keyframe the inverse depths and their steps (f64);
 //! * the reduced camera system with `P` free poses: with the dense solver `(6P)²` f64 for
@@ -162,12 +164,62 @@ pub fn budget_from_option(opt: Option<&str>) -> Result<Budget, String> {
     }
 }
 
-/// The export's dimensions `(N, E, h, w)` read from its header alone (tensor shapes of
-/// `poses`, `ii` and `disps`; nothing is decoded or allocated in proportion to the data).
-/// `None` when a shape is missing or unusual: the full reader then reports the fault.
+/// What the estimate needs to know of an export, read from its header alone.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ExportDims {
+    /// Keyframes N (`poses`).
+    pub n: usize,
+    /// Edges E (`ii`).
+    pub e: usize,
+    /// Coarse grid height h (`disps`).
+    pub h: usize,
+    /// Coarse grid width w (`disps`).
+    pub w: usize,
+    /// Bytes of the tensors that are inflated whole into memory on first read (DEFLATE
+    /// `.npz` entries), at their stored dtype; 0 for safetensors and `np.savez` exports.
+    pub inflated: u64,
+}
+
+impl ExportDims {
+    /// The estimate for these dimensions, inflated tensors included.
+    pub fn estimate(&self) -> MemoryEstimate {
+        estimate(self.n, self.e, self.h, self.w).with_inflated(self.inflated)
+    }
+}
+
+impl MemoryEstimate {
+    /// Adds `bytes` of inflated container entries to the export's share and the total.
+    pub fn with_inflated(mut self, bytes: u64) -> Self {
+        self.export = self.export.saturating_add(bytes);
+        self.total = self.total.saturating_add(bytes);
+        self
+    }
+}
+
+/// Bytes of the tensors of `src` that [`TensorSource::inflated_on_read`] materialises whole
+/// (shape product × dtype size, saturating).
+///
+/// [`TensorSource::inflated_on_read`]: crate::io::safetensors::TensorSource::inflated_on_read
+pub fn inflated_bytes(src: &dyn crate::io::safetensors::TensorSource) -> u64 {
+    src.names()
+        .into_iter()
+        .filter(|name| src.inflated_on_read(name))
+        .filter_map(|name| src.info(name))
+        .map(|(dtype, shape)| {
+            shape
+                .iter()
+                .fold(dtype.size() as u64, |acc, &d| acc.saturating_mul(d as u64))
+        })
+        .fold(0u64, u64::saturating_add)
+}
+
+/// The export's dimensions read from its header alone (tensor shapes of `poses`, `ii` and
+/// `disps`, and which entries are compressed; nothing is decoded or allocated in proportion
+/// to the data). `None` when a shape is missing or unusual: the full reader then reports the
+/// fault.
 pub fn export_dims(
     path: &std::path::Path,
-) -> Result<Option<(usize, usize, usize, usize)>, crate::io::frontend::FrontendError> {
+) -> Result<Option<ExportDims>, crate::io::frontend::FrontendError> {
     let src = crate::io::frontend::open_source(path)?;
     let n = src.info("poses").and_then(|(_, s)| s.first().copied());
     let e = src.info("ii").and_then(|(_, s)| s.first().copied());
@@ -175,7 +227,13 @@ pub fn export_dims(
         .info("disps")
         .and_then(|(_, s)| (s.len() == 3).then(|| (s[1], s[2])));
     Ok(match (n, e, hw) {
-        (Some(n), Some(e), Some((h, w))) => Some((n, e, h, w)),
+        (Some(n), Some(e), Some((h, w))) => Some(ExportDims {
+            n,
+            e,
+            h,
+            w,
+            inflated: inflated_bytes(src.as_ref()),
+        }),
         _ => None,
     })
 }
@@ -244,6 +302,38 @@ mod tests {
         assert!((a.linearization as f64 - 3000.0 * 3072.0 * 64.0).abs() < 1e8);
         let huge = estimate(usize::MAX, usize::MAX, usize::MAX, usize::MAX);
         assert_eq!(huge.total, u64::MAX);
+    }
+
+    #[test]
+    fn compressed_npz_entries_count_whole() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/frontend");
+        let mapped = export_dims(&dir.join("tiny.safetensors")).unwrap().unwrap();
+        let stored = export_dims(&dir.join("tiny.npz")).unwrap().unwrap();
+        let deflated = export_dims(&dir.join("tiny_compressed.npz"))
+            .unwrap()
+            .unwrap();
+        assert_eq!((mapped.inflated, stored.inflated), (0, 0));
+        assert_eq!(
+            (deflated.n, deflated.e, deflated.h, deflated.w),
+            (stored.n, stored.e, stored.h, stored.w)
+        );
+        // Every entry of the compressed fixture is DEFLATE: the sum of all tensor sizes.
+        let src = crate::io::frontend::open_source(dir.join("tiny_compressed.npz")).unwrap();
+        let (dtype, shape) = src.info("upmask").unwrap();
+        let upmask = (dtype.size() * shape.iter().product::<usize>()) as u64;
+        assert!(deflated.inflated >= upmask && upmask > 0);
+        let total: u64 = src
+            .names()
+            .into_iter()
+            .map(|n| {
+                let (d, s) = src.info(n).unwrap();
+                (d.size() * s.iter().product::<usize>()) as u64
+            })
+            .sum();
+        assert_eq!(deflated.inflated, total);
+        let (a, b) = (stored.estimate(), deflated.estimate());
+        assert_eq!(b.total - a.total, total);
+        assert_eq!(b.export - a.export, total);
     }
 
     #[test]

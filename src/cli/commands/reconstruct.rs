@@ -154,8 +154,8 @@ pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
     // only the tensor shapes of the header (a malformed header is reported by the reader).
     // What the estimate leaves is the TSDF's share, checked as it grows.
     let mut left = budget.bytes;
-    if let Ok(Some((n, e, h, w))) = memory::export_dims(&frontend) {
-        let est = memory::estimate(n, e, h, w);
+    if let Ok(Some(dims)) = memory::export_dims(&frontend) {
+        let est = dims.estimate();
         memory::check_budget(&frontend, &est, &budget).map_err(anyhow::Error::msg)?;
         left = budget.bytes.saturating_sub(est.total);
     }
