@@ -338,6 +338,10 @@ pub struct SynthArgs {
     /// Multiplier of the emulated gross-outlier rate.
     #[arg(long, default_value_t = 1.0, value_name = "S")]
     pub outliers: f64,
+    /// Multiplier of the emulated shared (world-anchored) flow error; 0 gives independent
+    /// per-edge errors only (the targets of earlier versions).
+    #[arg(long, default_value_t = 1.0, value_name = "S")]
+    pub shared_error: f64,
 }
 
 /// `pvfusion demo`.

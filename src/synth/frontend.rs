@@ -55,6 +55,18 @@ pub struct EmulationParams {
     /// DROID's guard: a projection is invalid when the homogeneous depth `z_j / z_i` is
     /// below this.
     pub min_depth: f64,
+    /// Shared (world-anchored) error: standard deviation (metres) of the displacement
+    /// along the surface normal of a flat patch (`c = 1`); a pixel of lowness `c` gets
+    /// `a(c) = shared_amp · c`. Every edge's inlier target is the projection of the
+    /// displaced point `X̃ = X + a(c) g(X) N(X)`, so every keyframe that sees `X` agrees
+    /// on the same wrong surface. 0 turns the component off (the old targets, bit for bit).
+    pub shared_amp: f64,
+    /// Number of random plane waves of the unit-variance field `g`.
+    pub shared_waves: usize,
+    /// Wavelength range (metres) of the field's plane waves.
+    pub shared_wavelength: [f64; 2],
+    /// Multiplier of `shared_amp` (the CLI's `--shared-error`).
+    pub shared_scale: f64,
 }
 
 impl Default for EmulationParams {
@@ -75,6 +87,10 @@ impl Default for EmulationParams {
             repeat_penalty: 1.0,
             w_invalid: 0.02,
             min_depth: 0.25,
+            shared_amp: 0.12,
+            shared_waves: 8,
+            shared_wavelength: [0.5, 1.5],
+            shared_scale: 1.0,
         }
     }
 }
@@ -91,6 +107,12 @@ impl EmulationParams {
         self.noise_scale * (self.sigma_floor + self.sigma_amp * self.lowness(t))
     }
 
+    /// Standard deviation (metres) of the shared displacement of a pixel with texture
+    /// measure `t`: `a(c) = shared_scale · shared_amp · c`.
+    pub fn shared_sigma(&self, t: f32) -> f64 {
+        self.shared_scale * self.shared_amp * self.lowness(t)
+    }
+
     /// Outlier probability of a pixel: `outlier_scale · (p_b + p_t c³ + p_r [repeating])`,
     /// capped at 0.95.
     pub fn p_outlier(&self, t: f32, label: u8) -> f64 {
@@ -104,12 +126,68 @@ impl EmulationParams {
     }
 }
 
+/// The smooth, unit-variance pseudo-random field `g` over the world (metres) of the shared
+/// error: `g(X) = √(2/M) Σ_m cos(k_m · X + φ_m)`, M plane waves with uniformly random
+/// directions, wavelengths uniform in [`EmulationParams::shared_wavelength`] and phases
+/// uniform, from ChaCha8 stream `(seed, "shrd")`. It depends only on the seed and the world
+/// point, so every edge and keyframe sees the same value at the same point.
+#[derive(Clone, Debug)]
+pub struct SharedField {
+    waves: Vec<(Vector3<f64>, f64)>,
+}
+
+impl SharedField {
+    /// The field of a sequence seed.
+    pub fn new(prm: &EmulationParams, seed: u64) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(seed, 0x7368_7264, 0, 0));
+        let [l0, l1] = prm.shared_wavelength;
+        let waves = (0..prm.shared_waves)
+            .map(|_| {
+                let dir = loop {
+                    let d = Vector3::new(gauss(&mut rng), gauss(&mut rng), gauss(&mut rng));
+                    if d.norm() > 1e-6 {
+                        break d.normalize();
+                    }
+                };
+                let lambda = l0 + (l1 - l0) * rng.random::<f64>();
+                let phase = rng.random::<f64>() * std::f64::consts::TAU;
+                (dir * (std::f64::consts::TAU / lambda), phase)
+            })
+            .collect();
+        SharedField { waves }
+    }
+
+    /// `g(X)`, zero mean and unit variance over the world.
+    pub fn value(&self, x: &Vector3<f64>) -> f64 {
+        if self.waves.is_empty() {
+            return 0.0;
+        }
+        let sum: f64 = self.waves.iter().map(|(k, ph)| (k.dot(x) + ph).cos()).sum();
+        sum * (2.0 / self.waves.len() as f64).sqrt()
+    }
+
+    /// The shared displacement of world point `x` with unit normal `normal` seen by a pixel
+    /// of texture measure `t`: `a(c) g(X) N(X)` (metres).
+    pub fn displacement(
+        &self,
+        prm: &EmulationParams,
+        x: &Vector3<f64>,
+        normal: &Vector3<f64>,
+        t: f32,
+    ) -> Vector3<f64> {
+        normal * (prm.shared_sigma(t) * self.value(x))
+    }
+}
+
 /// Per-keyframe inputs of the flow emulation (coarse grid, `h × w`).
 pub struct KeyframeGeom {
     /// `world_from_cam` (metres).
     pub world_from_cam: Se3,
     /// World point seen by each coarse pixel (metres); `None` when nothing is hit.
     pub points: Vec<Option<Vector3<f64>>>,
+    /// Unit surface normal (facing the camera) of each coarse pixel's hit; zero when
+    /// nothing is hit.
+    pub normals: Vec<Vector3<f64>>,
     /// Surface index of each coarse pixel (for the repeating pattern).
     pub surface: Vec<usize>,
     /// Label per coarse pixel.
@@ -140,13 +218,17 @@ fn sigmoid(x: f64) -> f64 {
 /// * visibility: in view if `p*` lies in `[0, w−1] × [0, h−1]` and the homogeneous depth
 ///   `z_j · d_i = z_j / z_i` is at least `min_depth` (the BA's scale-free guard); occluded if the segment
 ///   from camera j to `X_p` hits something more than 5 mm before `X_p`;
-/// * visible pixels: `target = p* + σ n` (n ~ N(0, I₂)), or with probability
+/// * visible pixels: `target = π(K, T_j⁻¹ X̃_p) + σ n` (n ~ N(0, I₂)), where
+///   `X̃_p = X_p + a(c) g(X_p) N(X_p)` is the world-anchored shared error ([`SharedField`];
+///   `X̃_p = X_p` and the target `p* + σ n` when `a = 0`), or with probability
 ///   [`EmulationParams::p_outlier`] an outlier: on a repeating pattern the projection of
 ///   `X_p ± P·u` or `X_p ± P·v` (one period along a pattern direction), elsewhere
 ///   `p* + ρ (cos α, sin α)` with ρ ~ U(2, 6) coarse pixels;
 /// * weight per component `σ(b + 0.8 n₁ + 0.4 n_c)` with
-///   `b = 2.8 − 3 ln(σ̄/σ₀) − 0.5 [|i−j| > radius] − 1 [repeating]` (`σ̄` the pixel's flow
-///   noise without the noise multiplier), minus 6 for an outlier the front end notices
+///   `b = 2.8 − 3 ln(σ̄/σ₀) − 0.5 [|i−j| > radius] − 1 [repeating]`, with
+///   `σ̄ = √(σ_ind² + s²)` the pixel's expected flow error: `σ_ind` its independent flow
+///   noise without the noise multiplier, `s = |π_j(X_p + a(c) N) − p*|` the flow error of a
+///   one-standard-deviation shared displacement (`σ̄ = σ_ind` when `a = 0`), minus 6 for an outlier the front end notices
 ///   (probability `p_detect`), so some
 ///   outliers stay confident and some inliers are timid;
 /// * invalid pixels: weight uniform in `[0, w_invalid)`, target finite (clamped projection,
@@ -160,6 +242,7 @@ pub fn emulate_edge(
     dst: &KeyframeGeom,
     long_range: bool,
     prm: &EmulationParams,
+    field: &SharedField,
     seed: u64,
     e: usize,
 ) -> EdgeFlow {
@@ -231,7 +314,22 @@ pub fn emulate_edge(
             }
             let Some(pstar) = truth else { continue };
             let label = src.label[p];
+            // The shared error: the projection of the displaced surface point, the same for
+            // every edge that sees X. Its expected flow size `s_exp` (the flow error of a
+            // one-std displacement) enters the confidence.
+            let nrm = src.normals[p];
+            let a_exp = prm.shared_sigma(src.texture[p]);
             let mut tgt = pstar;
+            let mut s_exp = 0.0;
+            if a_exp > 0.0 {
+                if let Some(q1) = project(&(x + nrm * a_exp), zi) {
+                    s_exp = (q1 - pstar).norm();
+                }
+                let xd = x + field.displacement(prm, &x, &nrm, src.texture[p]);
+                if let Some(q) = project(&xd, zi) {
+                    tgt = q;
+                }
+            }
             let mut is_out = false;
             if u_out < prm.p_outlier(src.texture[p], label) {
                 let mut shifted = None;
@@ -264,7 +362,13 @@ pub fn emulate_edge(
             // inverse noise variance over most of its range (a trained network's
             // calibration), with some saturation at the top.
             let c = prm.lowness(src.texture[p]);
-            let rel_sigma = (prm.sigma_floor + prm.sigma_amp * c) / prm.sigma_floor;
+            let sigma_ind = prm.sigma_floor + prm.sigma_amp * c;
+            let sigma_exp = if s_exp > 0.0 {
+                (sigma_ind * sigma_ind + s_exp * s_exp).sqrt()
+            } else {
+                sigma_ind
+            };
+            let rel_sigma = sigma_exp / prm.sigma_floor;
             let mut b = prm.conf_bias
                 - prm.conf_slope * rel_sigma.ln()
                 - if long_range { 0.5 } else { 0.0 };

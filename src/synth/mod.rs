@@ -85,6 +85,9 @@ pub struct SynthOptions {
     pub noise_scale: f64,
     /// Multiplier of the outlier probabilities (1.0 default).
     pub outlier_scale: f64,
+    /// Multiplier of the shared (world-anchored) flow error (1.0 default; 0 gives the
+    /// independent-error-only targets of earlier versions).
+    pub shared_scale: f64,
 }
 
 impl SynthOptions {
@@ -97,6 +100,7 @@ impl SynthOptions {
             image_size: None,
             noise_scale: 1.0,
             outlier_scale: 1.0,
+            shared_scale: 1.0,
         }
     }
 }
@@ -170,6 +174,7 @@ impl Settings {
         for (name, v) in [
             ("noise scale", opts.noise_scale),
             ("outlier scale", opts.outlier_scale),
+            ("shared-error scale", opts.shared_scale),
         ] {
             if !v.is_finite() || !(0.0..=100.0).contains(&v) {
                 return Err(Error::Invalid(format!(
@@ -180,6 +185,7 @@ impl Settings {
         let emulation = EmulationParams {
             noise_scale: opts.noise_scale,
             outlier_scale: opts.outlier_scale,
+            shared_scale: opts.shared_scale,
             ..EmulationParams::default()
         };
         Ok(Settings {
@@ -315,23 +321,30 @@ fn build(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Result<Synth
         let f = render::render_frontend(&scene, &k_full, hw_full, pose);
         let texture = render::texture_measure(&f.intensity, hw_full);
         depth_metric.extend_from_slice(&f.depth);
-        let cells: Vec<(Option<Vector3<f64>>, usize, u8)> = (0..h * w)
+        #[allow(clippy::type_complexity)]
+        let cells: Vec<(Option<Vector3<f64>>, Vector3<f64>, usize, u8)> = (0..h * w)
             .into_par_iter()
             .map(|p| {
                 let (u, v) = (p % w, p / w);
                 let nrm = k_full.normalize((8 * u) as f64, (8 * v) as f64);
                 let dir = pose.transform_vector(&Vector3::new(nrm.x, nrm.y, 1.0));
                 match scene.cast(&pose.translation, &dir, 1e-9) {
-                    Some(hit) => (Some(hit.point), hit.surface, scene.label(hit.surface)),
-                    None => (None, usize::MAX, world::LABEL_NONE),
+                    Some(hit) => (
+                        Some(hit.point),
+                        hit.normal,
+                        hit.surface,
+                        scene.label(hit.surface),
+                    ),
+                    None => (None, Vector3::zeros(), usize::MAX, world::LABEL_NONE),
                 }
             })
             .collect();
         geoms.push(KeyframeGeom {
             world_from_cam: *pose,
             points: cells.iter().map(|c| c.0).collect(),
-            surface: cells.iter().map(|c| c.1).collect(),
-            label: cells.iter().map(|c| c.2).collect(),
+            normals: cells.iter().map(|c| c.1).collect(),
+            surface: cells.iter().map(|c| c.2).collect(),
+            label: cells.iter().map(|c| c.3).collect(),
             texture,
         });
         progress("render front-end images", k as u64 + 1, total);
@@ -398,6 +411,7 @@ fn build(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Result<Synth
     let e_count = edges.len();
     // The progress callback is not `Sync`: run the edges in chunks and report between them.
     let radius = st.edge_params().radius;
+    let field = frontend::SharedField::new(&st.emulation, st.seed);
     let mut flows: Vec<frontend::EdgeFlow> = Vec::with_capacity(e_count);
     for (c, chunk) in edges.chunks(64).enumerate() {
         let part: Vec<frontend::EdgeFlow> = chunk
@@ -412,6 +426,7 @@ fn build(opts: &SynthOptions, progress: &dyn Fn(&str, u64, u64)) -> Result<Synth
                     &geoms[j],
                     i.abs_diff(j) > radius,
                     &st.emulation,
+                    &field,
                     st.seed,
                     c * 64 + o,
                 )

@@ -29,11 +29,12 @@ pub fn run(a: &SynthArgs, quiet: bool) -> Result<ExitCode> {
     opts.keyframes = a.keyframes;
     opts.image_size = a.resolution.as_deref().map(parse_hw).transpose()?;
     let ok = |x: f64| x.is_finite() && x >= 0.0;
-    if !ok(a.noise) || !ok(a.outliers) {
-        bail!("--noise and --outliers must be finite and non-negative");
+    if !ok(a.noise) || !ok(a.outliers) || !ok(a.shared_error) {
+        bail!("--noise, --outliers and --shared-error must be finite and non-negative");
     }
     opts.noise_scale = a.noise;
     opts.outlier_scale = a.outliers;
+    opts.shared_scale = a.shared_error;
     let bars = StageBars::new(quiet);
     let s = synth::generate(&opts, &a.out, &|stage, done, total| {
         bars.report(stage, done, total)
