@@ -27,6 +27,12 @@ from safetensors.numpy import load_file
 from scipy.spatial import cKDTree
 
 
+def ranks(x):
+    r = np.empty(len(x))
+    r[np.argsort(x, kind="stable")] = np.arange(len(x))
+    return r
+
+
 def read_ply_vertices(path):
     with open(path, "rb") as f:
         n = None
@@ -157,7 +163,9 @@ def depth_stats(demo):
         a = np.concatenate(pairs[k][0])
         b = np.concatenate(pairs[k][1])
         if len(a) > 10:
+            rho = np.corrcoef(ranks(a), ranks(b))[0, 1]
             print(f"{LABELS[k]:14s} pairs {len(a):8d}  Pearson {np.corrcoef(a, b)[0, 1]:.3f}  "
+                  f"Spearman {rho:.3f}  "
                   f"median |e_i − e_j| / median |e_i| = "
                   f"{np.median(np.abs(a - b)) / np.median(np.abs(a)):.2f}")
 

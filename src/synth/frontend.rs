@@ -57,9 +57,10 @@ pub struct EmulationParams {
     pub min_depth: f64,
     /// Shared (world-anchored) error: standard deviation (metres) of the displacement
     /// along the surface normal of a flat patch (`c = 1`); a pixel of lowness `c` gets
-    /// `a(c) = shared_amp · c`. Every edge's inlier target is the projection of the
-    /// displaced point `X̃ = X + a(c) g(X) N(X)`, so every keyframe that sees `X` agrees
-    /// on the same wrong surface. 0 turns the component off (the old targets, bit for bit).
+    /// `a(c) = shared_amp · c`. The surface is displaced by `a(c) g(X) N(X)`, and every
+    /// edge's inlier target is the projection of the point where the source pixel's ray
+    /// meets the displaced surface, so every keyframe that sees `X` agrees on the same
+    /// wrong surface. 0 turns the component off (the old targets, bit for bit).
     pub shared_amp: f64,
     /// Number of random plane waves of the unit-variance field `g`.
     pub shared_waves: usize,
@@ -166,17 +167,40 @@ impl SharedField {
         sum * (2.0 / self.waves.len() as f64).sqrt()
     }
 
-    /// The shared displacement of world point `x` with unit normal `normal` seen by a pixel
-    /// of texture measure `t`: `a(c) g(X) N(X)` (metres).
-    pub fn displacement(
+    /// Where the ray of a pixel meets the displaced surface: the pixel's camera centre
+    /// `centre` sees the true point `x` (unit normal `normal`, facing the camera) and the
+    /// surface is displaced by `δ = a(c) g(x)` along the normal; the ray meets the displaced
+    /// (locally planar) surface at `x + δ / (r̂·N) r̂` (`r̂` the ray direction, `|r̂·N|`
+    /// clamped at 0.2 at grazing incidence). Two keyframes that see the same `x` get points
+    /// on the same displaced surface: `(X̂ − x)·N = δ` for both.
+    pub fn displaced(
         &self,
         prm: &EmulationParams,
+        centre: &Vector3<f64>,
         x: &Vector3<f64>,
         normal: &Vector3<f64>,
         t: f32,
     ) -> Vector3<f64> {
-        normal * (prm.shared_sigma(t) * self.value(x))
+        ray_shift(centre, x, normal, prm.shared_sigma(t) * self.value(x))
     }
+}
+
+/// `x + δ / (r̂·N) r̂`: the point of the ray from `centre` through `x` at normal offset `δ`
+/// from the plane through `x` with unit normal `normal` (`|r̂·N|` clamped at 0.2).
+fn ray_shift(
+    centre: &Vector3<f64>,
+    x: &Vector3<f64>,
+    normal: &Vector3<f64>,
+    delta: f64,
+) -> Vector3<f64> {
+    let r = (x - centre).normalize();
+    let cos = r.dot(normal);
+    let cos = if cos.abs() < 0.2 {
+        0.2f64.copysign(cos)
+    } else {
+        cos
+    };
+    x + r * (delta / cos)
 }
 
 /// Per-keyframe inputs of the flow emulation (coarse grid, `h × w`).
@@ -218,16 +242,17 @@ fn sigmoid(x: f64) -> f64 {
 /// * visibility: in view if `p*` lies in `[0, w−1] × [0, h−1]` and the homogeneous depth
 ///   `z_j · d_i = z_j / z_i` is at least `min_depth` (the BA's scale-free guard); occluded if the segment
 ///   from camera j to `X_p` hits something more than 5 mm before `X_p`;
-/// * visible pixels: `target = π(K, T_j⁻¹ X̃_p) + σ n` (n ~ N(0, I₂)), where
-///   `X̃_p = X_p + a(c) g(X_p) N(X_p)` is the world-anchored shared error ([`SharedField`];
-///   `X̃_p = X_p` and the target `p* + σ n` when `a = 0`), or with probability
+/// * visible pixels: `target = π(K, T_j⁻¹ X̃_p) + σ n` (n ~ N(0, I₂)), where `X̃_p` is
+///   where the ray of `p` meets the surface displaced by `a(c) g(X_p) N(X_p)`, the
+///   world-anchored shared error ([`SharedField::displaced`]; `X̃_p = X_p` and the target
+///   `p* + σ n` when `a = 0`), or with probability
 ///   [`EmulationParams::p_outlier`] an outlier: on a repeating pattern the projection of
 ///   `X_p ± P·u` or `X_p ± P·v` (one period along a pattern direction), elsewhere
 ///   `p* + ρ (cos α, sin α)` with ρ ~ U(2, 6) coarse pixels;
 /// * weight per component `σ(b + 0.8 n₁ + 0.4 n_c)` with
 ///   `b = 2.8 − 3 ln(σ̄/σ₀) − 0.5 [|i−j| > radius] − 1 [repeating]`, with
 ///   `σ̄ = √(σ_ind² + s²)` the pixel's expected flow error: `σ_ind` its independent flow
-///   noise without the noise multiplier, `s = |π_j(X_p + a(c) N) − p*|` the flow error of a
+///   noise without the noise multiplier, `s` the flow error (the parallax) of a
 ///   one-standard-deviation shared displacement (`σ̄ = σ_ind` when `a = 0`), minus 6 for an outlier the front end notices
 ///   (probability `p_detect`), so some
 ///   outliers stay confident and some inliers are timid;
@@ -318,14 +343,15 @@ pub fn emulate_edge(
             // every edge that sees X. Its expected flow size `s_exp` (the flow error of a
             // one-std displacement) enters the confidence.
             let nrm = src.normals[p];
+            let ci = &src.world_from_cam.translation;
             let a_exp = prm.shared_sigma(src.texture[p]);
             let mut tgt = pstar;
             let mut s_exp = 0.0;
             if a_exp > 0.0 {
-                if let Some(q1) = project(&(x + nrm * a_exp), zi) {
+                if let Some(q1) = project(&ray_shift(ci, &x, &nrm, a_exp), zi) {
                     s_exp = (q1 - pstar).norm();
                 }
-                let xd = x + field.displacement(prm, &x, &nrm, src.texture[p]);
+                let xd = field.displaced(prm, ci, &x, &nrm, src.texture[p]);
                 if let Some(q) = project(&xd, zi) {
                     tgt = q;
                 }

@@ -13,6 +13,16 @@ fn tiny() -> &'static SynthScene {
     S.get_or_init(|| generate_in_memory(&SynthOptions::new(Preset::Tiny, 7)).unwrap())
 }
 
+/// The tiny preset with the shared error off (independent per-edge errors only), built once.
+fn tiny_unshared() -> &'static SynthScene {
+    static S: OnceLock<SynthScene> = OnceLock::new();
+    S.get_or_init(|| {
+        let mut o = SynthOptions::new(Preset::Tiny, 7);
+        o.shared_scale = 0.0;
+        generate_in_memory(&o).unwrap()
+    })
+}
+
 /// The contract's reprojection of coarse pixel `(u, v)` of frame i with inverse depth `d`
 /// into frame j: `X_j = T_j T_i⁻¹ ((u−cx)/fx, (v−cy)/fy, 1, d)`, `π(X_j)`. Returns the
 /// projection and the third homogeneous component.
@@ -71,7 +81,8 @@ fn preset_parses_and_displays() {
 
 #[test]
 fn residual_of_the_truth_has_the_stated_noise_level() {
-    let sc = tiny();
+    // σ is the independent part; the shared part is tested separately.
+    let sc = tiny_unshared();
     let hw = sc.export.h * sc.export.w;
     let (mut sum, mut cnt) = ([0.0f64; 2], 0usize);
     residuals(sc, |e, p, r, w, _| {
@@ -640,6 +651,8 @@ fn custom_size_and_zero_noise_give_exact_targets() {
     o.image_size = Some([48, 64]);
     o.noise_scale = 0.0;
     o.outlier_scale = 0.0;
+    // No shared error either: it moves every inlier target off the true reprojection.
+    o.shared_scale = 0.0;
     let sc = generate_in_memory(&o).unwrap();
     let ex = &sc.export;
     assert_eq!((ex.n, ex.h, ex.w, ex.image_size), (5, 6, 8, [48, 64]));
@@ -658,4 +671,111 @@ fn custom_size_and_zero_noise_give_exact_targets() {
         }
     });
     assert!(visible > ex.e * hw / 2, "{visible}");
+}
+
+#[test]
+fn shared_field_is_smooth_unit_variance_and_seeded() {
+    let prm = frontend::EmulationParams::default();
+    let f = frontend::SharedField::new(&prm, 3);
+    let g = frontend::SharedField::new(&prm, 3);
+    let other = frontend::SharedField::new(&prm, 4);
+    let (mut m1, mut m2, mut diff) = (0.0, 0.0, 0.0);
+    let n = 20_000;
+    for k in 0..n {
+        let h = |s: u64| (world::splitmix(k as u64 * 3 + s) >> 11) as f64 / (1u64 << 53) as f64;
+        let x = Vector3::new(6.0 * h(0) - 3.0, 5.0 * h(1) - 2.5, 2.8 * h(2));
+        let v = f.value(&x);
+        assert_eq!(v, g.value(&x), "same seed, same field");
+        diff += (v - other.value(&x)).abs();
+        m1 += v;
+        m2 += v * v;
+        // Smooth: 1 cm away the field barely changes (wavelengths ≥ 0.5 m).
+        let dx = Vector3::new(0.01, 0.0, 0.0);
+        assert!((f.value(&(x + dx)) - v).abs() < 0.5, "not smooth at {x:?}");
+    }
+    let (mean, var) = (m1 / n as f64, m2 / n as f64 - (m1 / n as f64).powi(2));
+    assert!(
+        mean.abs() < 0.3 && (0.5..1.6).contains(&var),
+        "mean {mean} var {var}"
+    );
+    assert!(diff / n as f64 > 0.3, "another seed gives another field");
+}
+
+#[test]
+fn shared_displacement_is_the_same_surface_for_every_keyframe() {
+    // A point on the textureless wall y = +2.5 (normal towards the room) seen from two
+    // camera centres: both rays meet the same displaced surface, at the same normal offset
+    // a(c) g(X), and stay on their own rays.
+    let prm = frontend::EmulationParams::default();
+    let f = frontend::SharedField::new(&prm, 1);
+    let x = Vector3::new(0.3, 2.5, 1.4);
+    let nrm = Vector3::new(0.0, -1.0, 0.0);
+    let t = 0.0f32; // flat patch: c = 1, a = shared_amp
+    let delta = prm.shared_sigma(t) * f.value(&x);
+    assert!(delta.abs() > 1e-4, "g(X) happens to vanish: {delta}");
+    for c in [Vector3::new(0.0, 0.0, 1.35), Vector3::new(1.0, 0.5, 1.2)] {
+        let xd = f.displaced(&prm, &c, &x, &nrm, t);
+        assert!(((xd - x).dot(&nrm) - delta).abs() < 1e-12);
+        let (r0, r1) = ((x - c).normalize(), (xd - c).normalize());
+        assert!((r0 - r1).norm() < 1e-12, "left the pixel's ray");
+    }
+    // Lower texture, larger amplitude; scale 0 switches it off.
+    assert!(prm.shared_sigma(0.0) > 5.0 * prm.shared_sigma(0.1));
+    let off = frontend::EmulationParams {
+        shared_scale: 0.0,
+        ..prm.clone()
+    };
+    assert_eq!(off.shared_sigma(0.0), 0.0);
+    assert_eq!(f.displaced(&off, &Vector3::zeros(), &x, &nrm, t), x);
+}
+
+#[test]
+fn shared_error_changes_only_inlier_targets_and_visible_weights() {
+    // On vs off (same seed): every random draw is the same, so only the visible inlier
+    // targets and the visible pixels' weights move; outlier targets, visibility, invalid
+    // pixels, damping, poses and depths are bit-identical. The shift is large on low texture and small on texture.
+    let (on, off) = (tiny(), tiny_unshared());
+    let (a, b) = (&on.export, &off.export);
+    assert_eq!(on.truth.outlier, off.truth.outlier);
+    assert_eq!(on.truth.visibility, off.truth.visibility);
+    assert_eq!(a.damping, b.damping);
+    assert_eq!(a.disps, b.disps);
+    assert_eq!(a.poses, b.poses);
+    let hw = a.h * a.w;
+    let mut shift = [Vec::new(), Vec::new()];
+    for e in 0..a.e {
+        let i = a.ii[e];
+        for p in 0..hw {
+            let q = e * hw + p;
+            let d = ((a.target[2 * q] - b.target[2 * q]) as f64)
+                .hypot((a.target[2 * q + 1] - b.target[2 * q + 1]) as f64);
+            if on.truth.visibility[q] != 2 {
+                assert_eq!(d, 0.0, "edge {e} pixel {p}");
+                assert_eq!(a.weight[2 * q], b.weight[2 * q]);
+            } else if on.truth.outlier[q] == 1 {
+                // A gross outlier's target is unchanged; its confidence, a function of the
+                // pixel's expected error, covers the shared part too.
+                assert_eq!(d, 0.0, "edge {e} pixel {p}");
+                assert!(a.weight[2 * q] <= b.weight[2 * q] + 1e-6);
+            } else {
+                let lab = on.truth.labels[i * hw + p];
+                if lab == world::LABEL_TEXTURED {
+                    shift[0].push(d);
+                } else if lab == world::LABEL_TEXTURELESS {
+                    shift[1].push(d);
+                }
+                // The confidence covers the shared part's expected size: never higher.
+                assert!(a.weight[2 * q] <= b.weight[2 * q] + 1e-6);
+            }
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let (mt, ml) = (median(&mut shift[0]), median(&mut shift[1]));
+    assert!(
+        ml > 0.02 && ml > 4.0 * mt,
+        "textureless {ml} vs textured {mt}"
+    );
 }
