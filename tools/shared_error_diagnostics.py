@@ -9,8 +9,9 @@ Usage (NumPy, SciPy and safetensors needed):
 
 Prints
 1. per ground-truth region (textured, textureless wall y = +2.5, ceiling, checker panels)
-   the recall at τ = 5 cm of each demo mesh (baseline, DROID filter, weighted): which
-   regions the filter keeps that the weighted bound drops;
+   the recall at τ = 5 cm of each demo mesh (baseline, DROID filter, weighted) and the
+   accuracy of the mesh there: which regions the filter keeps that the weighted bound drops,
+   and how good what it keeps is (the alignment is the true Sim(3), truth/sim3.json);
 2. per surface label, the BA's inverse-depth error (log, common scale removed) and its
    calibration against the BA's σ_d: the std of the z-score (error / (σ_d/d)), ≈ 1 when σ
    is calibrated;
@@ -83,15 +84,25 @@ def mesh_recall(demo):
     r, sc, t = quat_to_r(s["rotation_xyzw"]), s["scale"], np.array(s["translation"])
     gt = read_ply_vertices(f"{seq}/mav0/pointcloud0/data.ply")
     reg = gt_regions(gt)
-    print("1. recall at 5 cm per ground-truth region (fraction of the region's GT points)")
-    print(f"{'mesh':14s}" + "".join(f"{n:>18s}" for n in NAMES))
+    print("1. per ground-truth region: recall at 5 cm (fraction of the region's GT points "
+          "within 5 cm of a mesh vertex) / accuracy RMSE (m) of the mesh vertices whose "
+          "nearest GT point is in the region, distances over 0.5 m dropped / vertices")
+    print(f"{'mesh':14s}" + "".join(f"{n:>26s}" for n in NAMES))
+    gtree = cKDTree(gt)
     for m in ["baseline", "droid-filter", "weighted"]:
         v = read_ply_vertices(f"{demo}/{m}/mesh.ply")
         vw = sc * v @ r.T + t
         d, _ = cKDTree(vw).query(gt, distance_upper_bound=0.05)
         ok = np.isfinite(d)
-        print(f"{m:14s}" + "".join(f"{ok[reg == k].mean():18.3f}" for k in range(4)))
-    print(f"{'GT points':14s}" + "".join(f"{(reg == k).sum():18d}" for k in range(4)))
+        dv, iv = gtree.query(vw)
+        rv = reg[iv]
+        cells = []
+        for k in range(4):
+            mk = (rv == k) & (dv <= 0.5)
+            acc = np.sqrt(np.mean(dv[mk] ** 2)) if mk.any() else float("nan")
+            cells.append(f"{ok[reg == k].mean():.3f} / {acc:.4f} / {mk.sum():7d}")
+        print(f"{m:14s}" + "".join(f"{c:>26s}" for c in cells))
+    print(f"{'GT points':14s}" + "".join(f"{(reg == k).sum():26d}" for k in range(4)))
 
 
 def depth_stats(demo):
