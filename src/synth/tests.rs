@@ -779,3 +779,24 @@ fn shared_error_changes_only_inlier_targets_and_visible_weights() {
         "textureless {ml} vs textured {mt}"
     );
 }
+
+#[test]
+fn shared_error_off_gives_the_previous_generator_bit_for_bit() {
+    // FNV-1a 64 of the little-endian bytes of `target` then `weight` of the tiny seed-7
+    // export with the shared error off. The value was computed from the files written by
+    // the generator *before* the shared error existed (commit d62fd50), and
+    // `pvfusion synth --shared-error 0` was checked to write byte-identical files to that
+    // generator for tiny seeds 1 and 7, small seed 1 and euroc seed 1.
+    let ex = &tiny_unshared().export;
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for v in ex.target.iter().chain(&ex.weight) {
+        for b in v.to_le_bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    assert_eq!(
+        h, 0x3bb1_c4f1_5943_b086,
+        "shared-error-off export changed: {h:#x}"
+    );
+}
