@@ -183,6 +183,14 @@ pub struct Block {
     pub color: Option<Box<[[f32; 3]; BLOCK_VOXELS]>>,
 }
 
+/// [`Block::update_arrays`]: the SDF, weight, `Q` and (optional) colour arrays of a block.
+pub(crate) type UpdateArrays<'a> = (
+    &'a mut [f32; BLOCK_VOXELS],
+    &'a mut [f32; BLOCK_VOXELS],
+    &'a mut [f32; BLOCK_VOXELS],
+    Option<&'a mut [[f32; 3]; BLOCK_VOXELS]>,
+);
+
 impl Block {
     /// An empty (unobserved) block. The arrays are allocated zeroed on the heap directly
     /// (no 6 KiB stack temporary); the colour array is not allocated.
@@ -205,6 +213,23 @@ impl Block {
     /// The colour array, allocated (zeroed) on first use.
     pub fn color_mut(&mut self) -> &mut [[f32; 3]; BLOCK_VOXELS] {
         self.color.get_or_insert_with(zeroed)
+    }
+
+    /// The arrays a kernel updates, borrowed apart: `(sdf, weight, q, colour)`; the colour
+    /// array is allocated first when `coloured` (a coloured frame is about to update it).
+    #[inline]
+    pub(crate) fn update_arrays(&mut self, coloured: bool) -> UpdateArrays<'_> {
+        if coloured {
+            self.color_mut();
+        }
+        let Block {
+            sdf,
+            weight,
+            q,
+            color,
+            ..
+        } = self;
+        (&mut **sdf, &mut **weight, &mut **q, color.as_deref_mut())
     }
 
     /// Linear index of local voxel `(lx, ly, lz)`, each in `0..8`.
@@ -825,18 +850,7 @@ struct UpdateCtx<'a> {
 #[inline]
 fn update_block<const CAP: bool>(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -> u64 {
     const NONE: u32 = u32::MAX;
-    if c.color.is_some() {
-        blk.color_mut();
-    }
-    let Block {
-        sdf: b_sdf,
-        weight: b_weight,
-        q: b_q,
-        color: b_color,
-        ..
-    } = blk;
-    let (b_sdf, b_weight, b_q) = (&mut **b_sdf, &mut **b_weight, &mut **b_q);
-    let mut b_color = b_color.as_deref_mut();
+    let (b_sdf, b_weight, b_q, mut b_color) = blk.update_arrays(c.color.is_some());
     let lanes: [f32; BLOCK] = std::array::from_fn(|l| l as f32);
     let (umax, vmax) = (c.wd_f, c.ht_f);
     let wd = c.wd as i32;

@@ -35,18 +35,7 @@ pub(super) unsafe fn update_block_avx2<const CAP: bool>(
     hb: [f32; 3],
     c: &UpdateCtx,
 ) -> u64 {
-    if c.color.is_some() {
-        blk.color_mut();
-    }
-    let Block {
-        sdf: b_sdf,
-        weight: b_weight,
-        q: b_q,
-        color: b_color,
-        ..
-    } = blk;
-    let (b_sdf, b_weight, b_q) = (&mut **b_sdf, &mut **b_weight, &mut **b_q);
-    let mut b_color = b_color.as_deref_mut();
+    let (b_sdf, b_weight, b_q, mut b_color) = blk.update_arrays(c.color.is_some());
     let lanes = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
     let zero = _mm256_setzero_ps();
     let one = _mm256_set1_ps(1.0);
