@@ -154,12 +154,7 @@ pub const DEMO_SCHEMA: &str = "pvfusion-demo/1";
 /// Runs the demo; see the module docs. `progress(stage, done, total)` as elsewhere.
 pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Result<DemoResult> {
     let mut stages = Vec::new();
-    let mut stage = |name: &str, t: Instant| {
-        stages.push(StageTime {
-            stage: name.into(),
-            seconds: t.elapsed().as_secs_f64(),
-        })
-    };
+    let mut stage = |name: &str, t: Instant| stages.push(StageTime::since(name, t));
     std::fs::create_dir_all(&p.out).map_err(|e| Error::io(&p.out, e))?;
 
     // 1. The sequence.

@@ -55,6 +55,16 @@ pub struct StageTime {
     pub seconds: f64,
 }
 
+impl StageTime {
+    /// The stage `stage` that started at `start` and ends now.
+    pub fn since(stage: &str, start: Instant) -> Self {
+        StageTime {
+            stage: stage.into(),
+            seconds: start.elapsed().as_secs_f64(),
+        }
+    }
+}
+
 /// Summary statistics of the per-pixel inverse-depth standard deviation.
 #[derive(Clone, Debug, Serialize)]
 pub struct SigmaStats {
@@ -272,7 +282,9 @@ fn keep_first_component(
 
 /// The BA and the covariance on the sound part of `export`: a keyframe at which the reduced
 /// system is not positive definite (e.g. a pose that no residual constrains) is left out and
-/// the BA rerun, at most [`MAX_FAULT_RETRIES`] times. Returns the export actually solved.
+/// the BA rerun, at most [`MAX_FAULT_RETRIES`] times. Returns the export actually solved; the
+/// solved BA's edges without a weighted residual in front of the camera and a refused
+/// (indefinite) step are recorded in `faults`.
 pub fn solve_sound(
     mut export: FrontendExport,
     params: &BaParams,
@@ -289,7 +301,20 @@ pub fn solve_sound(
             progress("ba", (i as u64 + 1).min(iters), iters);
         });
         match r {
-            Ok((state, report, cov)) => return Ok((export, state, report, cov)),
+            Ok((state, report, cov)) => {
+                progress("ba", iters, iters);
+                push_dead_edges(faults, &report.dead_edges, ids);
+                if let Some(it) = report.indefinite_iteration {
+                    let mut f = Fault::new(
+                        "indefinite_system",
+                        report.stop_reason.clone(),
+                        "the step was refused and the previous state kept",
+                    );
+                    f.iteration = Some(it);
+                    faults.push(f);
+                }
+                return Ok((export, state, report, cov));
+            }
             Err(e @ ba::BaError::NotPositiveDefinite { .. })
                 if retries < MAX_FAULT_RETRIES && not_pd_frame(&e, &export).is_some() =>
             {
@@ -410,13 +435,9 @@ pub fn reconstruct(
     let ds = crate::io::euroc::EurocDataset::open(dataset)?;
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     progress("read", 1, 1);
-    stages.push(StageTime {
-        stage: "read".into(),
-        seconds: t.elapsed().as_secs_f64(),
-    });
+    stages.push(StageTime::since("read", t));
 
     let t = Instant::now();
-    let iters = params.ba.max_iters as u64;
     let edges_read = export.e;
     let isolated_read = export.isolated_keyframes();
     let mut faults = Vec::new();
@@ -435,17 +456,6 @@ pub fn reconstruct(
     // the TSDF grows. `export.e` keeps the edge count; nothing below reads the two tensors.
     export.target = Vec::new();
     export.weight = Vec::new();
-    progress("ba", iters, iters);
-    push_dead_edges(&mut faults, &ba_report.dead_edges, &ids);
-    if let Some(it) = ba_report.indefinite_iteration {
-        let mut f = Fault::new(
-            "indefinite_system",
-            ba_report.stop_reason.clone(),
-            "the step was refused and the previous state kept",
-        );
-        f.iteration = Some(it);
-        faults.push(f);
-    }
     let total = t.elapsed().as_secs_f64();
     stages.push(StageTime {
         stage: "ba".into(),
@@ -467,10 +477,7 @@ pub fn reconstruct(
         &params.fusion,
         progress,
     )?;
-    stages.push(StageTime {
-        stage: "fusion+mesh".into(),
-        seconds: t.elapsed().as_secs_f64(),
-    });
+    stages.push(StageTime::since("fusion+mesh", t));
     if !fusion_report.empty_keyframes.is_empty() {
         let mut f = Fault::new(
             "depth_map_filtered_out",
@@ -513,10 +520,7 @@ pub fn reconstruct(
             outputs.push("previews/".to_string());
         }
     }
-    stages.push(StageTime {
-        stage: "write".into(),
-        seconds: t.elapsed().as_secs_f64(),
-    });
+    stages.push(StageTime::since("write", t));
     outputs.push("report.json".to_string());
 
     let report = ReconstructReport {
