@@ -271,9 +271,8 @@ pub struct Evaluation {
     /// Their accuracy distances (m); `+∞` when farther than
     /// `max(max_distance, tau)` from every ground-truth point.
     pub accuracy_distances: Vec<f64>,
-    /// Ground-truth points (m).
-    pub gt_points: Vec<[f64; 3]>,
-    /// Their completeness distances (m), `+∞` likewise.
+    /// The completeness distances (m) of the ground-truth points, in the order of
+    /// [`PreparedGroundTruth::points`]; `+∞` likewise.
     pub completeness_distances: Vec<f64>,
 }
 
@@ -401,6 +400,11 @@ impl PreparedGroundTruth {
         })
     }
 
+    /// The ground-truth points (m): the cloud's, or the mesh's samples.
+    pub fn points(&self) -> &[[f64; 3]] {
+        &self.points
+    }
+
     /// Number of ground-truth points.
     pub fn len(&self) -> usize {
         self.points.len()
@@ -427,7 +431,7 @@ pub fn evaluate_against(
         });
     }
     validate(est, "estimated mesh")?;
-    check_positive("density", opts.density_per_m2)?;
+    // The density equals the prepared ground truth's, which was checked positive.
     check_positive("max distance", opts.metrics.max_distance)?;
     check_positive("tau", opts.metrics.tau)?;
     let g = &opts.gt_from_est;
@@ -518,7 +522,6 @@ pub fn evaluate_against(
         report,
         est_points,
         accuracy_distances,
-        gt_points: gt.points.clone(),
         completeness_distances,
     })
 }
