@@ -431,7 +431,9 @@ pub fn fuse(
     Ok((volume, mesh, report))
 }
 
-/// Heap bytes of a volume's blocks (the arrays of every block and its entry).
+/// Heap bytes of a volume's blocks (the arrays of every block and its entry), counting the
+/// colour array of every block whether or not it is allocated yet ([`crate::tsdf::Block`]
+/// allocates it on the first coloured update): an upper bound, in O(1).
 pub fn volume_bytes(volume: &Volume) -> u64 {
     let per_block = std::mem::size_of::<crate::tsdf::Block>()
         + crate::tsdf::BLOCK_VOXELS * 6 * std::mem::size_of::<f32>()

@@ -105,7 +105,13 @@ impl EmulationParams {
     /// Flow noise σ (coarse pixels) of a pixel with texture measure `t`:
     /// `σ = noise_scale · (σ₀ + σ₁ c)`.
     pub fn sigma(&self, t: f32) -> f64 {
-        self.noise_scale * (self.sigma_floor + self.sigma_amp * self.lowness(t))
+        self.noise_scale * self.sigma_nominal(t)
+    }
+
+    /// [`Self::sigma`] without the noise multiplier: `σ₀ + σ₁ c` (what the confidence
+    /// is calibrated to).
+    pub fn sigma_nominal(&self, t: f32) -> f64 {
+        self.sigma_floor + self.sigma_amp * self.lowness(t)
     }
 
     /// Standard deviation (metres) of the shared displacement of a pixel with texture
@@ -387,8 +393,7 @@ pub fn emulate_edge(
             // e-fold of σ/σ₀ (σ without the noise multiplier), so the weight tracks the
             // inverse noise variance over most of its range (a trained network's
             // calibration), with some saturation at the top.
-            let c = prm.lowness(src.texture[p]);
-            let sigma_ind = prm.sigma_floor + prm.sigma_amp * c;
+            let sigma_ind = prm.sigma_nominal(src.texture[p]);
             let sigma_exp = if s_exp > 0.0 {
                 (sigma_ind * sigma_ind + s_exp * s_exp).sqrt()
             } else {
