@@ -20,8 +20,9 @@
 //!
 //! `--no-simd` forces the portable integration kernel (the AVX2 one gives the same bits).
 //!
-//! `--bound-rel K` meshes at `reconstruct`'s relative std bound (`--max-std-rel K`; its default
-//! is K = 1) instead of everything observed.
+//! `--bound-unc-rel K` meshes at `reconstruct`'s default rule (`--max-uncertainty-rel K`; its
+//! default is K = 0.5), `--bound-rel K` at the relative std bound (`--max-std-rel K`), instead
+//! of everything observed.
 //!
 //! `--dump DIR` writes the keyframes as NumPy files (`depth.npy` [N, H, W] f32 metres,
 //! `depth_sigma.npy` [N, H, W] f32, `cam_from_world.npy` [N, 4, 4] f64, `intrinsics.npy`
@@ -278,7 +279,13 @@ fn main() {
         .map(|s| Weighting::from_name(&s).expect("--weighting inv-sigma|inv-var|uniform"))
         .unwrap_or_default();
     let dump = opt("--dump").map(std::path::PathBuf::from);
-    let bound_rel: Option<f64> = opt("--bound-rel").map(|s| s.parse().expect("--bound-rel K"));
+    let bound_rule: Option<BoundRule> = match (opt("--bound-unc-rel"), opt("--bound-rel")) {
+        (Some(k), _) => Some(BoundRule::MaxUncertaintyRel(
+            k.parse().expect("--bound-unc-rel K"),
+        )),
+        (None, Some(k)) => Some(BoundRule::MaxStdRel(k.parse().expect("--bound-rel K"))),
+        (None, None) => None,
+    };
     let t0 = Instant::now();
     if let (true, Some(d), Some(e)) = (
         args.iter().any(|a| a == "--upsample"),
@@ -341,9 +348,9 @@ fn main() {
     println!(
         "weighting {}, mesh bound {}",
         weighting.name(),
-        bound_rel.map_or("everything observed".to_string(), |k| format!(
-            "max-std-rel {k}"
-        ))
+        bound_rule.map_or("everything observed".to_string(), |b| {
+            pvfusion::pipeline::fusion::rule_desc(&b)
+        })
     );
     println!(
         "| voxel | blocks | integrate ms/kf (median wall) | mean wall | CPU ms/kf | mesh ms | triangles | mean / max vertex error (mm) | VmHWM MiB |"
@@ -399,8 +406,8 @@ fn main() {
         }
         let t = Instant::now();
         let cpu1 = cpu_seconds();
-        let bound = match bound_rel {
-            Some(k) => resolve_bound(&vol, BoundRule::MaxStdRel(k)),
+        let bound = match bound_rule {
+            Some(b) => resolve_bound(&vol, b).expect("the bound rule suits the volume's weighting"),
             None => MeshBound::MaxUncertainty(f64::INFINITY),
         };
         let mesh = extract_mesh(&vol, bound);

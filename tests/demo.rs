@@ -63,7 +63,7 @@ fn tiny_weighted_fusion_is_more_accurate_than_the_raw_baseline() {
         rmse(&d, "weighted", "accuracy"),
         rmse(&d, "baseline", "accuracy"),
     );
-    // The paper's claim, with margin: measured 0.071 vs 0.168 m (−58 %) on seed 1.
+    // The paper's claim, with margin: measured 0.063 vs 0.164 m (−62 %) on seed 1.
     assert!(w < 0.7 * b, "weighted accuracy RMSE {w} vs baseline {b}");
     // The weighted mesh keeps more of the surface than DROID's filter.
     let (cw, cd) = (

@@ -709,6 +709,26 @@ fn sweep_remeshes_evaluates_and_plots() {
         "inf keeps everything"
     );
 
+    // The default rule's quantity: the reference is the median over the surface voxels of
+    // Q/W (one observation's 1/w), 0.02 (upper median; the certain half has 0.0025). The
+    // certain half has 1/W = 0.01 = 0.5 × 0.02, the other 1/W = 0.5 = 25 × 0.02 (0.6 and 10
+    // sit between, clear of the f32 rounding of 0.02).
+    let (_, r) = run("uncertainty-rel", "0.6,10,inf");
+    assert_eq!(r["bound_kind"], "uncertainty-rel");
+    let n = f(&r["rows"][0]["report"], &["est_points"]);
+    assert!(
+        (n / f(full, &["est_points"]) - 0.75 / 1.55).abs() < 0.03,
+        "{n}"
+    );
+    assert_eq!(
+        r["rows"][1]["report"]["est_points"], r["rows"][0]["report"]["est_points"],
+        "10 × 0.02 = 0.2 < 0.5 adds nothing"
+    );
+    assert_eq!(
+        r["rows"][2]["report"]["est_points"], full["est_points"],
+        "inf keeps everything"
+    );
+
     // Bad bounds and a bad volume: one line, exit 2.
     let o = pvfusion()
         .arg("evaluate")

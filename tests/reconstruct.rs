@@ -157,6 +157,35 @@ fn outputs_are_byte_identical_across_threads_and_remesh_reproduces_the_mesh() {
         .unwrap();
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert!(std::fs::read(&again).unwrap() == std::fs::read(outs[0].join("mesh.ply")).unwrap());
+    // The default is `--max-uncertainty-rel 0.5`: the report says so, with the reference it
+    // resolved against, and remeshing at it explicitly gives the same bytes.
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(outs[0].join("report.json")).unwrap()).unwrap();
+    let fusion = &report["fusion"];
+    assert_eq!(fusion["bound_rule"], "max-uncertainty-rel 0.5", "{fusion}");
+    let reference = fusion["reference_uncertainty"].as_f64().unwrap();
+    assert!(reference > 0.0 && reference.is_finite(), "{reference}");
+    let resolved: f64 = fusion["bound"]
+        .as_str()
+        .unwrap()
+        .strip_prefix("max-uncertainty ")
+        .unwrap()
+        .parse()
+        .unwrap();
+    assert!(
+        (resolved - 0.5 * reference).abs() <= 1e-12 * reference,
+        "{resolved}"
+    );
+    let explicit = dir.path().join("explicit.ply");
+    let o = pvfusion()
+        .args(["-q", "remesh"])
+        .arg(outs[0].join("volume.safetensors"))
+        .args(["--max-uncertainty-rel", "0.5", "-o"])
+        .arg(&explicit)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(std::fs::read(&explicit).unwrap() == std::fs::read(&again).unwrap());
     // Raising the bound never removes a triangle.
     let sweep = dir.path().join("sweep");
     let o = pvfusion()
@@ -181,6 +210,35 @@ fn outputs_are_byte_identical_across_threads_and_remesh_reproduces_the_mesh() {
     // Previews exist for every keyframe.
     let previews = std::fs::read_dir(outs[0].join("previews")).unwrap().count();
     assert_eq!(previews, 16);
+}
+
+#[test]
+fn inv_var_weights_refuse_the_relative_uncertainty_bound_up_front() {
+    // The observation count that --max-uncertainty-rel needs is not kept for inv-var
+    // weights: refused before any work, naming both options.
+    let dir = tempfile::tempdir().unwrap();
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(dir.path().join("no-such-dataset"))
+        .args([
+            "--weighting",
+            "inv-var",
+            "--max-uncertainty-rel",
+            "0.5",
+            "--out",
+        ])
+        .arg(dir.path().join("rec"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = stderr(&o);
+    assert!(
+        err.contains("--max-uncertainty-rel")
+            && err.contains("inv-var")
+            && err.lines().count() == 1,
+        "{err}"
+    );
+    assert!(!dir.path().join("rec").exists());
 }
 
 #[test]

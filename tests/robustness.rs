@@ -1876,7 +1876,13 @@ fn fault_depth_map_entirely_filtered_out() {
         "no keyframe whose every depth lies beyond the others' nearest: {nearest:?}"
     );
     let max_depth = (0.5 * (others as f64 + 0.99 * zk as f64)).to_string();
-    let r = reconstruct_ok(&seq, &dir.path().join("rec1"), &["--max-depth", &max_depth]);
+    // What is left is mostly seen by one keyframe, which the default bound (two typical
+    // observations' weight) does not mesh; this test is about the fault, so mesh everything.
+    let r = reconstruct_ok(
+        &seq,
+        &dir.path().join("rec1"),
+        &["--max-depth", &max_depth, "--max-uncertainty", "inf"],
+    );
     let empty = faults_of(&r, "depth_map_filtered_out");
     assert_eq!(empty.len(), 1, "{}", r["faults"]);
     let frames = usizes(&empty[0]["frames"]);

@@ -147,15 +147,21 @@ pub struct ReconstructArgs {
 pub struct MeshArgs {
     /// The paper's bound: every corner's 1/W must be at most B (`inf` meshes everything
     /// observed). Not scale-free; see docs/fusion.md.
-    #[arg(long, value_name = "B", conflicts_with = "max_std")]
+    #[arg(long, value_name = "B", group = "bound")]
     pub max_uncertainty: Option<String>,
+    /// The default bound (K = 0.5): every corner's 1/W must be at most K × the 1/w of one
+    /// typical observation (the median over voxels at the surface), i.e. hold at least the
+    /// weight of 1/K typical observations. Scale-free. (Default for `--weighting inv-var`:
+    /// `--max-std-rel 1`.)
+    #[arg(long, value_name = "K", group = "bound")]
+    pub max_uncertainty_rel: Option<String>,
     /// Every corner's fused-SDF standard deviation √(Σwᵢ²σᵢ²)/Σwᵢ, in voxels, must be at
     /// most K (`inf` meshes everything observed).
-    #[arg(long, value_name = "K", conflicts_with = "max_std_rel")]
+    #[arg(long, value_name = "K", group = "bound")]
     pub max_std: Option<String>,
-    /// The default bound (K = 1): every corner's fused-SDF std must be at most K × the
-    /// volume's reference std (the median over voxels at the surface). Scale-free.
-    #[arg(long, value_name = "K", conflicts_with = "max_uncertainty")]
+    /// Every corner's fused-SDF std must be at most K × the volume's reference std (the
+    /// median over voxels at the surface). Scale-free.
+    #[arg(long, value_name = "K", group = "bound")]
     pub max_std_rel: Option<String>,
     /// Mesh file format(s).
     #[arg(long, default_value = "ply", value_parser = ["ply", "obj", "both"])]
@@ -172,14 +178,17 @@ pub struct RemeshArgs {
     pub volume: PathBuf,
     /// The paper's bound(s): every corner's 1/W at most B; several as a comma list
     /// (`inf,1,0.1`) write one mesh per bound.
-    #[arg(long, value_name = "B[,B...]", conflicts_with = "max_std")]
+    #[arg(long, value_name = "B[,B...]", group = "bound")]
     pub max_uncertainty: Option<String>,
+    /// The default rule (K = 0.5): 1/W at most K × the 1/w of one typical observation;
+    /// several as a comma list.
+    #[arg(long, value_name = "K[,K...]", group = "bound")]
+    pub max_uncertainty_rel: Option<String>,
     /// Bound(s) on the fused SDF's std in voxels; several as a comma list.
-    #[arg(long, value_name = "K[,K...]", conflicts_with = "max_std_rel")]
+    #[arg(long, value_name = "K[,K...]", group = "bound")]
     pub max_std: Option<String>,
-    /// The default rule (K = 1): std at most K × the volume's reference std; several as a
-    /// comma list.
-    #[arg(long, value_name = "K[,K...]", conflicts_with = "max_uncertainty")]
+    /// Std at most K × the volume's reference std; several as a comma list.
+    #[arg(long, value_name = "K[,K...]", group = "bound")]
     pub max_std_rel: Option<String>,
     /// Output mesh file (one bound), or output folder (several bounds; files are named
     /// mesh_<kind>_<bound>.<ext>). Default: mesh.<ext> beside the volume.
@@ -267,9 +276,10 @@ pub struct EvaluateSweepArgs {
     /// Sweep: the bounds, comma-separated (`inf` keeps everything observed).
     #[arg(long, value_name = "B,...", value_delimiter = ',', requires = "sweep")]
     pub bounds: Vec<String>,
-    /// Sweep: the bounded quantity, `uncertainty` (the paper's 1/W), `std` (the fused
-    /// SDF's standard deviation, voxels) or `std-rel` (that std over the volume's
-    /// reference std, as reconstruct's default bound).
+    /// Sweep: the bounded quantity, `uncertainty` (the paper's 1/W), `uncertainty-rel`
+    /// (1/W over the 1/w of one typical observation, reconstruct's default bound), `std`
+    /// (the fused SDF's standard deviation, voxels) or `std-rel` (that std over the
+    /// volume's reference std).
     #[arg(long, value_enum, default_value_t = BoundKindArg::Uncertainty)]
     pub bound_kind: BoundKindArg,
     /// Sweep: a baseline mesh (e.g. the raw, unweighted fusion) evaluated and marked.
@@ -307,10 +317,12 @@ pub enum CapArg {
 pub enum BoundKindArg {
     /// The paper's bound on 1/W.
     Uncertainty,
+    /// 1/W relative to the 1/w of one typical observation (reconstruct's default,
+    /// scale-free rule).
+    UncertaintyRel,
     /// The fused SDF's standard deviation, voxels.
     Std,
-    /// The fused SDF's standard deviation relative to the volume's reference std
-    /// (reconstruct's default, scale-free rule).
+    /// The fused SDF's standard deviation relative to the volume's reference std.
     StdRel,
 }
 
@@ -364,13 +376,13 @@ pub struct DemoArgs {
     /// The paper's bound on 1/W, meshed from the weighted volume for reference.
     #[arg(long, default_value_t = 0.1, value_name = "B")]
     pub paper_bound: f64,
-    /// Sweep bounds on the fused SDF std relative to the volume's reference std,
-    /// comma-separated (`inf` keeps everything observed).
+    /// Sweep bounds on 1/W relative to one typical observation's 1/w (the default bound's
+    /// quantity), comma-separated (`inf` keeps everything observed).
     #[arg(
         long,
         value_name = "K,...",
         value_delimiter = ',',
-        default_value = "inf,4,2,1.5,1,0.7,0.5,0.3"
+        default_value = "inf,2,1,0.75,0.6,0.5,0.4,0.3,0.2,0.1"
     )]
     pub sweep_bounds: Vec<String>,
 }

@@ -11,13 +11,14 @@
 //!      --max-uncertainty inf`);
 //!    * **DROID filter**: DROID-SLAM's multi-view consistency filter, then uniform weights
 //!      and no bound (`--filter droid --weighting uniform --max-uncertainty inf`);
-//!    * **uncertainty-weighted**: `w = 1/σ_z` with the default bound (`--max-std-rel 1`),
+//!    * **uncertainty-weighted**: `w = 1/σ_z` with the default bound
+//!      (`--max-uncertainty-rel 0.5`),
 //!      and the same volume meshed at the paper's `1/W ≤ 0.1` for reference.
 //! 4. The trajectory is aligned once to the dataset's ground truth (Sim(3) Umeyama on the
 //!    keyframe positions, exactly as `pvfusion evaluate --align trajectory`), and every mesh
 //!    is scored with the same options: accuracy and completeness RMSE (metres, distances
 //!    beyond the cap dropped), precision, recall and F-score at τ.
-//! 5. The weighted volume is swept over the std-rel bound (the sweep of
+//! 5. The weighted volume is swept over the default bound's quantity (the sweep of
 //!    `pvfusion evaluate --sweep`), with the two baselines as markers; the sweep's row at
 //!    the default bound is the weighted method's evaluation.
 //!
@@ -75,17 +76,18 @@ pub struct DemoParams {
     pub fusion: FusionParams,
     /// The paper's reference bound on `1/W` (0.1 in the paper).
     pub paper_bound: f64,
-    /// Sweep bounds on the fused std relative to the volume's reference std.
+    /// Sweep bounds on the quantity of the weighted method's bound (`fusion.bound`; the
+    /// default: `1/W` relative to one typical observation's `1/w`).
     pub sweep_bounds: Vec<f64>,
     /// Evaluation parameters (sampling density, seed, cap, τ); the alignment is computed
     /// by the demo.
     pub eval: EvaluateParams,
 }
 
-/// The sweep's default std-rel bounds: from everything observed to a quarter of the
-/// reference std, the default (1) included.
+/// The sweep's default uncertainty-rel bounds: from everything observed to a tenth of one
+/// typical observation's `1/w`, the default (0.5) included.
 pub const DEFAULT_SWEEP_BOUNDS: [f64; 10] =
-    [f64::INFINITY, 4.0, 2.0, 1.5, 1.25, 1.0, 0.8, 0.6, 0.45, 0.3];
+    [f64::INFINITY, 2.0, 1.0, 0.75, 0.6, 0.5, 0.4, 0.3, 0.2, 0.1];
 
 impl DemoParams {
     /// Defaults for a synthetic sequence.
@@ -238,7 +240,7 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
     };
     let paper_mesh = extract_mesh(
         &volume,
-        resolve_bound(&volume, BoundRule::MaxUncertainty(p.paper_bound)),
+        resolve_bound(&volume, BoundRule::MaxUncertainty(p.paper_bound))?,
     );
     let dir = p.out.join("weighted-paper");
     std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
@@ -260,18 +262,15 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         opts: &opts,
         trajectory: Some(trajectory.clone()),
     };
-    let mut sweep = sweep_volume(
-        &input,
-        &p.sweep_bounds,
-        BoundKind::StdRel,
-        Vec::new(),
-        progress,
-    )?;
-    stage("sweep", t);
-    let default_k = match p.fusion.bound {
-        BoundRule::MaxStdRel(k) => Some(k),
-        _ => None,
+    let (kind, default_k) = match p.fusion.bound {
+        BoundRule::MaxUncertaintyRel(k) => (BoundKind::UncertaintyRel, k),
+        BoundRule::MaxUncertainty(k) => (BoundKind::Uncertainty, k),
+        BoundRule::MaxStdRel(k) => (BoundKind::StdRel, k),
+        BoundRule::MaxStd(k) => (BoundKind::Std, k),
     };
+    let mut sweep = sweep_volume(&input, &p.sweep_bounds, kind, Vec::new(), progress)?;
+    stage("sweep", t);
+    let default_k = Some(default_k);
     let from_sweep = default_k.and_then(|k| {
         sweep
             .rows

@@ -769,10 +769,13 @@ pub const SWEEP_SCHEMA: &str = "pvfusion-sweep/1";
 pub enum BoundKind {
     /// The paper's `1/W` ([`MeshBound::MaxUncertainty`]).
     Uncertainty,
+    /// `1/W` relative to the `1/w` of one typical observation (`reconstruct`'s default,
+    /// scale-free rule, [`BoundRule::MaxUncertaintyRel`]).
+    UncertaintyRel,
     /// The fused SDF's standard deviation in voxels ([`MeshBound::MaxStd`]).
     Std,
     /// The fused SDF's standard deviation relative to the volume's reference std
-    /// (`reconstruct`'s default, scale-free rule, [`BoundRule::MaxStdRel`]).
+    /// ([`BoundRule::MaxStdRel`]).
     StdRel,
 }
 
@@ -781,14 +784,15 @@ impl BoundKind {
     pub fn rule(self, b: f64) -> BoundRule {
         match self {
             BoundKind::Uncertainty => BoundRule::MaxUncertainty(b),
+            BoundKind::UncertaintyRel => BoundRule::MaxUncertaintyRel(b),
             BoundKind::Std => BoundRule::MaxStd(b),
             BoundKind::StdRel => BoundRule::MaxStdRel(b),
         }
     }
 
     /// The mesh bound at `b` for `volume` (see [`resolve_bound`]).
-    pub fn mesh_bound(self, volume: &Volume, b: f64) -> MeshBound {
-        resolve_bound(volume, self.rule(b))
+    pub fn mesh_bound(self, volume: &Volume, b: f64) -> Result<MeshBound, EvaluateError> {
+        resolve_bound(volume, self.rule(b)).map_err(|e| EvaluateError::Invalid(e.to_string()))
     }
 }
 
@@ -988,7 +992,7 @@ pub fn sweep_volume(
     progress("sweep", 0, total);
     let mut rows = Vec::with_capacity(bounds.len());
     for (i, &b) in bounds.iter().enumerate() {
-        let mesh = extract_mesh(input.volume, kind.mesh_bound(input.volume, b));
+        let mesh = extract_mesh(input.volume, kind.mesh_bound(input.volume, b)?);
         let report = if mesh.faces.is_empty() {
             None
         } else {
@@ -1053,6 +1057,7 @@ pub fn sweep_text(r: &SweepResult) -> String {
     let mut s = String::new();
     let kind = match r.bound_kind {
         BoundKind::Uncertainty => "1/W",
+        BoundKind::UncertaintyRel => "1/W / one typical observation's 1/w",
         BoundKind::Std => "SDF std (voxels)",
         BoundKind::StdRel => "SDF std / reference std",
     };

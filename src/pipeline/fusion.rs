@@ -22,10 +22,12 @@ use crate::mesh::TriMesh;
 use crate::tsdf::{auto_params, DepthFrame, Volume, VolumeParams, Weighting};
 use crate::upsample::{upsample, UpsampleOptions, UpsampledDepth};
 
-/// The default bound: every corner of a meshed cube has a fused-SDF standard deviation
-/// `√(Σwᵢ²σᵢ²)/Σwᵢ` at most `DEFAULT_MAX_STD_REL` × the volume's reference std (the median
-/// over observed voxels within one voxel of the surface). See docs/fusion.md.
-pub const DEFAULT_MAX_STD_REL: f64 = 1.0;
+/// The default bound: every corner of a meshed cube has the paper's uncertainty `1/W` at
+/// most `DEFAULT_MAX_UNCERTAINTY_REL` × the volume's reference uncertainty, the `1/w` of one
+/// typical observation (the median over voxels within one voxel of the surface of the
+/// reciprocal mean weight of the observations fused there). K = 1/2: a voxel must hold at
+/// least the weight of two typical observations. See docs/fusion.md.
+pub const DEFAULT_MAX_UNCERTAINTY_REL: f64 = 0.5;
 
 /// Which voxels may be meshed: the rule as the user gives it. [`resolve_bound`] turns it
 /// into the [`MeshBound`] of a given volume.
@@ -33,39 +35,59 @@ pub const DEFAULT_MAX_STD_REL: f64 = 1.0;
 pub enum BoundRule {
     /// The paper's bound: every corner's `1/W ≤ B` (export units; not scale-free).
     MaxUncertainty(f64),
+    /// Every corner's `1/W ≤ K ×` the volume's reference uncertainty
+    /// ([`reference_uncertainty`]): the paper's quantity, scale-free in the scene scale and
+    /// in the calibration of σ (the default, K = 1/2).
+    MaxUncertaintyRel(f64),
     /// Every corner's fused std `≤ K` voxels (scale-free in the scene's scale, but the
     /// absolute σ of a DROID export carries its 0.001 information convention).
     MaxStd(f64),
-    /// Every corner's fused std `≤ K ×` the volume's reference std: scale-free in the scene
-    /// scale and in the calibration of σ (the default, K = 1).
+    /// Every corner's fused std `≤ K ×` the volume's reference std
+    /// ([`reference_std_voxels`]): scale-free in the scene scale and in the calibration of σ.
     MaxStdRel(f64),
 }
 
 impl Default for BoundRule {
+    /// The default rule of the default (`inv-sigma`) weighting.
     fn default() -> Self {
-        BoundRule::MaxStdRel(DEFAULT_MAX_STD_REL)
+        BoundRule::default_for(Weighting::InvSigma)
     }
 }
 
-/// Human-readable form: `max-std-rel 1`, `max-std 2`, `max-uncertainty inf`.
+impl BoundRule {
+    /// The default rule for a volume fused with `weighting`: `max-uncertainty-rel 0.5`, or
+    /// `max-std-rel 1` for `inv-var` weights (whose observation count the volume does not
+    /// keep, see [`reference_uncertainty`]).
+    pub fn default_for(weighting: Weighting) -> Self {
+        match weighting {
+            Weighting::InvVar => BoundRule::MaxStdRel(1.0),
+            Weighting::InvSigma | Weighting::Uniform => {
+                BoundRule::MaxUncertaintyRel(DEFAULT_MAX_UNCERTAINTY_REL)
+            }
+        }
+    }
+}
+
+/// Human-readable form: `max-uncertainty-rel 0.5`, `max-std-rel 1`, `max-std 2`,
+/// `max-uncertainty inf`.
 pub fn rule_desc(b: &BoundRule) -> String {
     match b {
+        BoundRule::MaxUncertaintyRel(k) => format!("max-uncertainty-rel {k}"),
         BoundRule::MaxStdRel(k) => format!("max-std-rel {k}"),
         BoundRule::MaxStd(k) => format!("max-std {k}"),
         BoundRule::MaxUncertainty(u) => format!("max-uncertainty {u}"),
     }
 }
 
-/// The reference std of a volume, in voxels: the median fused std over observed voxels
-/// whose fused SDF lies within one voxel of zero (the voxels that carry the surface).
-/// `+∞` when there are none. Derived from the volume alone, so `remesh` reproduces it.
-pub fn reference_std_voxels(volume: &Volume) -> f64 {
+/// Median of the values `f(q, weight)` over observed voxels whose fused SDF lies within one
+/// voxel of zero (the voxels that carry the surface); `+∞` when there are none.
+fn near_surface_median(volume: &Volume, f: impl Fn(f32, f32) -> f64) -> f64 {
     let s = volume.params().voxel_size;
     let mut v: Vec<f64> = Vec::new();
     for b in volume.blocks() {
         for i in 0..b.weight.len() {
             if b.weight[i] > 0.0 && (b.sdf[i] as f64).abs() <= s {
-                v.push(crate::tsdf::std_voxels(b.q[i], b.weight[i], s));
+                v.push(f(b.q[i], b.weight[i]));
             }
         }
     }
@@ -77,10 +99,65 @@ pub fn reference_std_voxels(volume: &Volume) -> f64 {
     *m
 }
 
-/// The [`MeshBound`] that `rule` means for `volume`.
-pub fn resolve_bound(volume: &Volume, rule: BoundRule) -> MeshBound {
-    match rule {
+/// The reference std of a volume, in voxels: the median fused std over observed voxels
+/// whose fused SDF lies within one voxel of zero (the voxels that carry the surface).
+/// `+∞` when there are none. Derived from the volume alone, so `remesh` reproduces it.
+pub fn reference_std_voxels(volume: &Volume) -> f64 {
+    let s = volume.params().voxel_size;
+    near_surface_median(volume, |q, w| crate::tsdf::std_voxels(q, w, s))
+}
+
+/// The `1/w̄` of one voxel — the reciprocal of the mean weight of the `n` observations
+/// fused into it, `n / W` (export units of `1/W`) — recovered from `Q = Σ wᵢ² σᵢ²` and
+/// `W = Σ wᵢ`: with `inv-sigma` weights `wᵢ σᵢ = 1`, so `Q = n` and `n / W = Q / W` (the
+/// harmonic mean of the σ_z that reached the voxel); with `uniform` weights it is 1. `None`
+/// for `inv-var` weights, where `Q = W` and `n` is not recoverable. With a weight cap, a
+/// capped voxel's `Q / W` is scaled by the cap factor like its `1/W`.
+pub fn single_observation_uncertainty(weighting: Weighting, q: f32, weight: f32) -> Option<f64> {
+    match weighting {
+        Weighting::InvSigma => Some(q.max(0.0) as f64 / weight as f64),
+        Weighting::Uniform => Some(1.0),
+        Weighting::InvVar => None,
+    }
+}
+
+/// The reference uncertainty of a volume (units of `1/W`): the median, over observed voxels
+/// whose fused SDF lies within one voxel of zero, of [`single_observation_uncertainty`] —
+/// the `1/W` that **one** typical observation gives. A bound `1/W ≤ K · reference` asks for
+/// at least `1/K` typical observations' weight. `+∞` when no voxel carries the surface.
+/// Derived from the volume alone, so `remesh` reproduces it.
+///
+/// Errors when the volume's weighting is `inv-var` (the observation count is not stored).
+pub fn reference_uncertainty(volume: &Volume) -> Result<f64> {
+    let weighting = volume.params().weighting;
+    if single_observation_uncertainty(weighting, 1.0, 1.0).is_none() {
+        return Err(Error::Invalid(format!(
+            "--max-uncertainty-rel needs `inv-sigma` or `uniform` weights (this volume has `{}`, \
+             whose observation count is not recoverable); use --max-uncertainty, --max-std or \
+             --max-std-rel",
+            weighting.name()
+        )));
+    }
+    Ok(near_surface_median(volume, |q, w| {
+        single_observation_uncertainty(weighting, q, w).unwrap_or(f64::INFINITY)
+    }))
+}
+
+/// The [`MeshBound`] that `rule` means for `volume`. Errors only for
+/// [`BoundRule::MaxUncertaintyRel`] on an `inv-var` volume ([`reference_uncertainty`]).
+pub fn resolve_bound(volume: &Volume, rule: BoundRule) -> Result<MeshBound> {
+    Ok(match rule {
         BoundRule::MaxUncertainty(b) => MeshBound::MaxUncertainty(b),
+        BoundRule::MaxUncertaintyRel(k) => {
+            // `inf` needs no reference, but an inv-var volume is refused either way so that
+            // the rule means the same for every K.
+            let reference = reference_uncertainty(volume)?;
+            if k.is_infinite() {
+                MeshBound::MaxUncertainty(f64::INFINITY)
+            } else {
+                MeshBound::MaxUncertainty(k * reference)
+            }
+        }
         BoundRule::MaxStd(k) => MeshBound::MaxStd(k),
         BoundRule::MaxStdRel(k) => {
             if k.is_infinite() {
@@ -89,7 +166,7 @@ pub fn resolve_bound(volume: &Volume, rule: BoundRule) -> MeshBound {
                 MeshBound::MaxStd(k * reference_std_voxels(volume))
             }
         }
-    }
+    })
 }
 
 /// Pre-fusion depth filter.
@@ -222,6 +299,9 @@ pub struct FusionReport {
     pub bound: String,
     /// The volume's reference std (voxels), see [`reference_std_voxels`].
     pub reference_std_voxels: f64,
+    /// The volume's reference uncertainty (units of `1/W`), see [`reference_uncertainty`];
+    /// `null` for `inv-var` weights.
+    pub reference_uncertainty: Option<f64>,
     /// Mesh vertices.
     pub vertices: usize,
     /// Mesh triangles.
@@ -344,6 +424,7 @@ pub fn fuse(
         bound_rule: rule_desc(&params.bound),
         bound: String::new(),
         reference_std_voxels: f64::NAN,
+        reference_uncertainty: None,
         vertices: 0,
         triangles: 0,
     };
@@ -421,9 +502,10 @@ pub fn fuse(
     report.std_voxels_percentiles = stats.std_voxels;
 
     progress("mesh", 0, 1);
-    let bound = resolve_bound(&volume, params.bound);
+    let bound = resolve_bound(&volume, params.bound)?;
     report.bound = bound_desc(&bound);
     report.reference_std_voxels = reference_std_voxels(&volume);
+    report.reference_uncertainty = reference_uncertainty(&volume).ok();
     let mesh = extract_mesh(&volume, bound);
     progress("mesh", 1, 1);
     report.vertices = mesh.positions.len();
@@ -525,4 +607,146 @@ pub fn read_volume(path: &Path) -> Result<Volume> {
         path: path.to_path_buf(),
         source,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::Se3;
+
+    /// A fronto-parallel plane at z = 2 seen from the origin by one frame per σ in `sigmas`
+    /// (constant over the frame), fused with `weighting`.
+    fn plane_volume(weighting: Weighting, sigmas: &[f32]) -> Volume {
+        let mut params = VolumeParams::new(0.05, 0.2);
+        params.alloc_stride = 1;
+        params.weighting = weighting;
+        let mut vol = Volume::new(params).unwrap();
+        let (w, h) = (64, 48);
+        let depth = vec![2.0f32; w * h];
+        for &s in sigmas {
+            let sigma = vec![s; w * h];
+            vol.integrate(&DepthFrame {
+                width: w,
+                height: h,
+                depth: &depth,
+                depth_sigma: &sigma,
+                color: None,
+                intrinsics: [50.0, 50.0, 31.5, 23.5],
+                cam_from_world: Se3::identity(),
+            })
+            .unwrap();
+        }
+        vol
+    }
+
+    /// Brute force: the median (upper, index n/2) of `f` over voxels with W > 0 and
+    /// |D| ≤ s, by a full sort.
+    fn brute_median(vol: &Volume, f: impl Fn(f32, f32) -> f64) -> f64 {
+        let s = vol.params().voxel_size;
+        let mut v: Vec<f64> = vol
+            .blocks()
+            .iter()
+            .flat_map(|b| (0..b.weight.len()).map(move |i| (b.sdf[i], b.weight[i], b.q[i])))
+            .filter(|&(d, w, _)| w > 0.0 && (d as f64).abs() <= s)
+            .map(|(_, w, q)| f(q, w))
+            .collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    }
+
+    #[test]
+    fn inv_sigma_reference_is_the_harmonic_mean_sigma_of_one_observation() {
+        let sigmas = [0.01f32, 0.02, 0.04];
+        let vol = plane_volume(Weighting::InvSigma, &sigmas);
+        // Every near-surface voxel saw all three frames: Q = 3, W = Σ 1/σ, and Q/W is the
+        // harmonic mean of the σ — the 1/w of one typical observation.
+        let harmonic = 3.0 / sigmas.iter().map(|s| 1.0 / *s as f64).sum::<f64>();
+        let r = reference_uncertainty(&vol).unwrap();
+        assert!((r - harmonic).abs() < 1e-6 * harmonic, "{r} vs {harmonic}");
+        assert_eq!(r, brute_median(&vol, |q, w| q as f64 / w as f64));
+        // The rule resolves to K × reference on 1/W.
+        match resolve_bound(&vol, BoundRule::MaxUncertaintyRel(0.5)).unwrap() {
+            MeshBound::MaxUncertainty(b) => assert!((b - 0.5 * r).abs() < 1e-12),
+            b => panic!("{b:?}"),
+        }
+        let keep = |k: f64| {
+            extract_mesh(
+                &vol,
+                resolve_bound(&vol, BoundRule::MaxUncertaintyRel(k)).unwrap(),
+            )
+            .faces
+            .len()
+        };
+        // K = 1/3 asks for three typical observations' weight, which every voxel here holds
+        // exactly (1/W = harmonic / 3).
+        assert!(keep(0.34) > 0, "1/W = reference/3 passes K = 0.34");
+        assert_eq!(keep(0.32), 0, "and fails K = 0.32");
+        assert_eq!(keep(f64::INFINITY), keep(0.34));
+    }
+
+    #[test]
+    fn reference_uncertainty_matches_brute_force_on_a_mixed_volume() {
+        // Two overlapping planes seen with different σ per half of the image make the
+        // per-voxel Q/W vary; the selection must equal a full sort.
+        let mut params = VolumeParams::new(0.05, 0.2);
+        params.alloc_stride = 1;
+        let mut vol = Volume::new(params).unwrap();
+        let (w, h) = (64, 48);
+        for (k, z) in [2.0f32, 2.02, 1.97].iter().enumerate() {
+            let depth = vec![*z; w * h];
+            let sigma: Vec<f32> = (0..w * h)
+                .map(|i| 0.01 * (1 + (i % w) / 8 + k) as f32)
+                .collect();
+            vol.integrate(&DepthFrame {
+                width: w,
+                height: h,
+                depth: &depth,
+                depth_sigma: &sigma,
+                color: None,
+                intrinsics: [50.0, 50.0, 31.5, 23.5],
+                cam_from_world: Se3::identity(),
+            })
+            .unwrap();
+        }
+        let r = reference_uncertainty(&vol).unwrap();
+        assert_eq!(r, brute_median(&vol, |q, w| q as f64 / w as f64));
+        let s = reference_std_voxels(&vol);
+        assert_eq!(
+            s,
+            brute_median(&vol, |q, w| crate::tsdf::std_voxels(q, w, 0.05))
+        );
+    }
+
+    #[test]
+    fn uniform_reference_is_one_and_inv_var_is_refused() {
+        let vol = plane_volume(Weighting::Uniform, &[0.01, 0.02]);
+        assert_eq!(reference_uncertainty(&vol).unwrap(), 1.0);
+        // Uniform weights, two views: 1/W = 1/2, so K = 0.5 keeps the plane and 0.4 not.
+        let faces = |k: f64| {
+            extract_mesh(
+                &vol,
+                resolve_bound(&vol, BoundRule::MaxUncertaintyRel(k)).unwrap(),
+            )
+            .faces
+            .len()
+        };
+        assert!(faces(0.5) > 0);
+        assert_eq!(faces(0.4), 0);
+
+        let vol = plane_volume(Weighting::InvVar, &[0.01, 0.02]);
+        let e = resolve_bound(&vol, BoundRule::MaxUncertaintyRel(0.5)).unwrap_err();
+        assert!(e.to_string().contains("inv-var"), "{e}");
+        assert!(resolve_bound(&vol, BoundRule::default_for(Weighting::InvVar)).is_ok());
+        assert_eq!(
+            BoundRule::default(),
+            BoundRule::MaxUncertaintyRel(DEFAULT_MAX_UNCERTAINTY_REL)
+        );
+    }
+
+    #[test]
+    fn empty_volume_reference_is_infinite() {
+        let vol = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
+        assert_eq!(reference_uncertainty(&vol).unwrap(), f64::INFINITY);
+        assert_eq!(reference_std_voxels(&vol), f64::INFINITY);
+    }
 }

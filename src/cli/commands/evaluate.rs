@@ -143,6 +143,7 @@ fn run_sweep_cmd(
         bounds,
         kind: match s.bound_kind {
             BoundKindArg::Uncertainty => BoundKind::Uncertainty,
+            BoundKindArg::UncertaintyRel => BoundKind::UncertaintyRel,
             BoundKindArg::Std => BoundKind::Std,
             BoundKindArg::StdRel => BoundKind::StdRel,
         },

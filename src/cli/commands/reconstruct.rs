@@ -80,17 +80,18 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
             bail!("--weight-cap must be positive, got {c}");
         }
     }
+    let weighting = Weighting::from_name(&a.weighting).unwrap_or(Weighting::InvSigma);
     let fusion = FusionParams {
         upsample,
         upsample_desc: format!("{}, {}", a.padding, a.variance_propagation),
-        weighting: Weighting::from_name(&a.weighting).unwrap_or(Weighting::InvSigma),
+        weighting,
         voxel_size: auto_or_positive("--voxel-size", &a.voxel_size)?,
         truncation: auto_or_positive("--truncation", &a.truncation)?,
         min_depth: a.min_depth,
         max_depth: auto_or_positive("--max-depth", &a.max_depth)?,
         filter,
         weight_cap: a.weight_cap,
-        bound: mesh_bound(&a.mesh)?,
+        bound: mesh_bound(&a.mesh, weighting)?,
         colors: !a.no_color,
         memory_budget: None,
     };
@@ -131,15 +132,34 @@ pub fn parse_bound_value(name: &str, s: &str) -> Result<f64> {
     }
 }
 
-/// The bound rule from `--max-uncertainty` / `--max-std` / `--max-std-rel` (default:
-/// `--max-std-rel 1`).
-pub fn mesh_bound(m: &MeshArgs) -> Result<BoundRule> {
-    Ok(match (&m.max_uncertainty, &m.max_std, &m.max_std_rel) {
-        (Some(b), _, _) => BoundRule::MaxUncertainty(parse_bound_value("--max-uncertainty", b)?),
-        (None, Some(k), _) => BoundRule::MaxStd(parse_bound_value("--max-std", k)?),
-        (None, None, Some(k)) => BoundRule::MaxStdRel(parse_bound_value("--max-std-rel", k)?),
-        (None, None, None) => BoundRule::default(),
-    })
+/// The bound rule from `--max-uncertainty` / `--max-uncertainty-rel` / `--max-std` /
+/// `--max-std-rel`; without any, the default rule of `weighting`
+/// ([`BoundRule::default_for`]: `--max-uncertainty-rel 0.5`).
+pub fn mesh_bound(m: &MeshArgs, weighting: Weighting) -> Result<BoundRule> {
+    Ok(
+        match (
+            &m.max_uncertainty,
+            &m.max_uncertainty_rel,
+            &m.max_std,
+            &m.max_std_rel,
+        ) {
+            (Some(b), ..) => BoundRule::MaxUncertainty(parse_bound_value("--max-uncertainty", b)?),
+            (None, Some(k), ..) => {
+                if weighting == Weighting::InvVar {
+                    bail!(
+                        "--max-uncertainty-rel needs `--weighting inv-sigma` or `uniform` (the \
+                         observation count of inv-var weights is not kept); use --max-std-rel"
+                    );
+                }
+                BoundRule::MaxUncertaintyRel(parse_bound_value("--max-uncertainty-rel", k)?)
+            }
+            (None, None, Some(k), _) => BoundRule::MaxStd(parse_bound_value("--max-std", k)?),
+            (None, None, None, Some(k)) => {
+                BoundRule::MaxStdRel(parse_bound_value("--max-std-rel", k)?)
+            }
+            (None, None, None, None) => BoundRule::default_for(weighting),
+        },
+    )
 }
 
 /// Runs the pipeline and prints a short summary.
@@ -215,6 +235,15 @@ pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
         }
         for w in &ba.warnings {
             println!("warning: {w}");
+        }
+        if f.triangles == 0 && f.observed_voxels > 0 {
+            println!(
+                "warning: the mesh is empty at {}: no observed surface passes the bound (with \
+                 the default, no part holds the weight of two typical keyframes' views); \
+                 `pvfusion remesh {} --max-uncertainty inf` meshes everything observed",
+                f.bound_rule,
+                a.out.join("volume.safetensors").display()
+            );
         }
         println!("wrote {} in {}", r.outputs.join(", "), a.out.display());
     }

@@ -10,15 +10,25 @@ use pvfusion::pipeline::fusion::{read_volume, resolve_bound, rule_desc, BoundRul
 use super::reconstruct::parse_bound_value;
 use crate::cli::args::RemeshArgs;
 
-/// Every bound asked for, in order.
-fn bounds(a: &RemeshArgs) -> Result<Vec<BoundRule>> {
-    let (list, make, name): (&str, fn(f64) -> BoundRule, &str) =
-        match (&a.max_uncertainty, &a.max_std, &a.max_std_rel) {
-            (Some(b), _, _) => (b.as_str(), BoundRule::MaxUncertainty, "--max-uncertainty"),
-            (None, Some(k), _) => (k.as_str(), BoundRule::MaxStd, "--max-std"),
-            (None, None, Some(k)) => (k.as_str(), BoundRule::MaxStdRel, "--max-std-rel"),
-            (None, None, None) => return Ok(vec![BoundRule::default()]),
-        };
+/// Every bound asked for, in order; `None` when none was given (the default rule of the
+/// volume's weighting applies, [`BoundRule::default_for`]).
+fn bounds(a: &RemeshArgs) -> Result<Option<Vec<BoundRule>>> {
+    let (list, make, name): (&str, fn(f64) -> BoundRule, &str) = match (
+        &a.max_uncertainty,
+        &a.max_uncertainty_rel,
+        &a.max_std,
+        &a.max_std_rel,
+    ) {
+        (Some(b), ..) => (b.as_str(), BoundRule::MaxUncertainty, "--max-uncertainty"),
+        (None, Some(k), ..) => (
+            k.as_str(),
+            BoundRule::MaxUncertaintyRel,
+            "--max-uncertainty-rel",
+        ),
+        (None, None, Some(k), _) => (k.as_str(), BoundRule::MaxStd, "--max-std"),
+        (None, None, None, Some(k)) => (k.as_str(), BoundRule::MaxStdRel, "--max-std-rel"),
+        (None, None, None, None) => return Ok(None),
+    };
     let v: Vec<BoundRule> = list
         .split(',')
         .map(|s| parse_bound_value(name, s).map(make))
@@ -26,11 +36,12 @@ fn bounds(a: &RemeshArgs) -> Result<Vec<BoundRule>> {
     if v.is_empty() {
         bail!("{name}: no bound given");
     }
-    Ok(v)
+    Ok(Some(v))
 }
 
 fn file_name(b: &BoundRule, ext: &str) -> String {
     match b {
+        BoundRule::MaxUncertaintyRel(k) => format!("mesh_uncrel_{k}.{ext}"),
         BoundRule::MaxStdRel(k) => format!("mesh_stdrel_{k}.{ext}"),
         BoundRule::MaxStd(k) => format!("mesh_std_{k}.{ext}"),
         BoundRule::MaxUncertainty(u) => format!("mesh_unc_{u}.{ext}"),
@@ -39,8 +50,9 @@ fn file_name(b: &BoundRule, ext: &str) -> String {
 
 /// Writes one mesh per bound.
 pub fn run(a: &RemeshArgs, quiet: bool) -> Result<ExitCode> {
-    let bounds = bounds(a)?;
+    let asked = bounds(a)?;
     let volume = read_volume(&a.volume)?;
+    let bounds = asked.unwrap_or_else(|| vec![BoundRule::default_for(volume.params().weighting)]);
     let ext = a.format.as_str();
     let targets: Vec<(BoundRule, PathBuf)> = if bounds.len() == 1 {
         let path = match &a.output {
@@ -60,7 +72,8 @@ pub fn run(a: &RemeshArgs, quiet: bool) -> Result<ExitCode> {
             .collect()
     };
     for (b, path) in targets {
-        let bound = resolve_bound(&volume, b);
+        let bound = resolve_bound(&volume, b)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", a.volume.display()))?;
         let mesh = extract_mesh(&volume, bound);
         let is_obj = path
             .extension()
