@@ -18,7 +18,9 @@ Prints
 3. per label, the correlation between the BA's depth error of a pixel in keyframe i and
    the error of the pixel of keyframe j = i+1..i+3 that sees the same point (true
    geometry): near 0 when the errors are independent between keyframes, near 1 when they
-   are shared (the case a multi-view consistency test cannot detect).
+   are shared (the case a multi-view consistency test cannot detect);
+4. per region, the weighted mesh's vertex error by quartile of the vertex's `uncertainty`
+   (its interpolated 1/W): whether the uncertainty ranks the error.
 """
 import json
 import sys
@@ -34,7 +36,8 @@ def ranks(x):
     return r
 
 
-def read_ply_vertices(path):
+def read_ply_vertex_table(path):
+    """The vertex element of a binary little-endian PLY as a NumPy structured array."""
     with open(path, "rb") as f:
         n = None
         props = []
@@ -50,8 +53,18 @@ def read_ply_vertices(path):
                 props.append((name, {"float": "<f4", "uchar": "u1", "double": "<f8"}[t]))
             elif line == "end_header":
                 break
-        data = np.frombuffer(f.read(n * np.dtype(props).itemsize), dtype=props, count=n)
+        return np.frombuffer(f.read(n * np.dtype(props).itemsize), dtype=props, count=n)
+
+
+def read_ply_vertices(path):
+    data = read_ply_vertex_table(path)
     return np.stack([data["x"], data["y"], data["z"]], 1).astype(float)
+
+
+def true_alignment(demo):
+    """gt_from_export of the synthetic sequence: rotation, scale, translation (truth/sim3.json)."""
+    s = json.load(open(f"{demo}/sequence/truth/sim3.json"))["world_from_export"]
+    return quat_to_r(s["rotation_xyzw"]), s["scale"], np.array(s["translation"])
 
 
 def quat_to_r(q):
@@ -80,8 +93,7 @@ LABELS = ["textured", "textureless", "repeating"]
 
 def mesh_recall(demo):
     seq = f"{demo}/sequence"
-    s = json.load(open(f"{seq}/truth/sim3.json"))["world_from_export"]
-    r, sc, t = quat_to_r(s["rotation_xyzw"]), s["scale"], np.array(s["translation"])
+    r, sc, t = true_alignment(demo)
     gt = read_ply_vertices(f"{seq}/mav0/pointcloud0/data.ply")
     reg = gt_regions(gt)
     print("1. per ground-truth region: recall at 5 cm (fraction of the region's GT points "
@@ -181,8 +193,34 @@ def depth_stats(demo):
                   f"{np.median(np.abs(a - b)) / np.median(np.abs(a)):.2f}")
 
 
+def error_by_uncertainty(demo):
+    """Per region, the weighted mesh's vertex error by quartile of its `uncertainty` (1/W)."""
+    r, sc, t = true_alignment(demo)
+    gt = read_ply_vertices(f"{demo}/sequence/mav0/pointcloud0/data.ply")
+    reg = gt_regions(gt)
+    data = read_ply_vertex_table(f"{demo}/weighted/mesh.ply")
+    v = np.stack([data["x"], data["y"], data["z"]], 1).astype(float)
+    u = data["uncertainty"].astype(float)
+    dist, idx = cKDTree(gt).query(sc * v @ r.T + t)
+    rv = reg[idx]
+    print("4. weighted mesh: vertex error (m, distances over 0.5 m dropped) by quartile of "
+          "the vertex's uncertainty, per ground-truth region")
+    for k, name in enumerate(NAMES):
+        m = (rv == k) & (dist <= 0.5)
+        if m.sum() < 100:
+            continue
+        print(f"{name}: {m.sum()} vertices, RMSE {np.sqrt(np.mean(dist[m] ** 2)):.4f}")
+        qs = np.quantile(u[m], [0, 0.25, 0.5, 0.75, 1])
+        for a, b in zip(qs, qs[1:]):
+            e = dist[m & (u >= a) & (u <= b)]
+            print(f"   uncertainty in [{a:.2f}, {b:.2f}]: {len(e):8d} vertices, RMSE "
+                  f"{np.sqrt(np.mean(e ** 2)):.4f}, median {np.median(e):.4f}, "
+                  f"beyond 10 cm {(e > 0.1).mean():.3f}")
+
+
 if __name__ == "__main__":
     if len(sys.argv) != 2:
         sys.exit(__doc__)
     mesh_recall(sys.argv[1])
     depth_stats(sys.argv[1])
+    error_by_uncertainty(sys.argv[1])
