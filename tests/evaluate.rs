@@ -759,4 +759,37 @@ fn sweep_remeshes_evaluates_and_plots() {
     let e = one_line_error(&o);
     assert!(e.contains("garbage.safetensors"), "{e}");
     assert!(!dir.path().join("o3").exists());
+    // The default rule's quantity needs the observation count, which an inv-var volume
+    // does not keep: refused, naming the volume.
+    let inv_var = dir.path().join("inv_var.safetensors");
+    let mut params = pvfusion::tsdf::VolumeParams::new(0.05, 0.2);
+    params.weighting = pvfusion::tsdf::Weighting::InvVar;
+    pvfusion::tsdf::Volume::new(params)
+        .unwrap()
+        .write_safetensors(&inv_var)
+        .unwrap();
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg("--sweep")
+        .arg(&inv_var)
+        .arg("--gt")
+        .arg(&gt)
+        .args([
+            "--bounds",
+            "0.5",
+            "--bound-kind",
+            "uncertainty-rel",
+            "--align",
+            "none",
+        ])
+        .arg("--out")
+        .arg(dir.path().join("o4"))
+        .output()
+        .unwrap();
+    let e = one_line_error(&o);
+    assert!(
+        e.contains("inv_var.safetensors") && e.contains("inv-var"),
+        "{e}"
+    );
+    assert!(!dir.path().join("o4").exists());
 }

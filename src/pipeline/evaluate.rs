@@ -992,7 +992,10 @@ pub fn sweep_volume(
     progress("sweep", 0, total);
     let mut rows = Vec::with_capacity(bounds.len());
     for (i, &b) in bounds.iter().enumerate() {
-        let mesh = extract_mesh(input.volume, kind.mesh_bound(input.volume, b)?);
+        let bound = kind
+            .mesh_bound(input.volume, b)
+            .map_err(|e| EvaluateError::Invalid(format!("{}: {e}", input.volume_path.display())))?;
+        let mesh = extract_mesh(input.volume, bound);
         let report = if mesh.faces.is_empty() {
             None
         } else {
