@@ -282,9 +282,11 @@ fn keep_first_component(
 
 /// The BA and the covariance on the sound part of `export`: a keyframe at which the reduced
 /// system is not positive definite (e.g. a pose that no residual constrains) is left out and
-/// the BA rerun, at most [`MAX_FAULT_RETRIES`] times. Returns the export actually solved; the
-/// solved BA's edges without a weighted residual in front of the camera and a refused
-/// (indefinite) step are recorded in `faults`.
+/// the BA rerun, at most [`MAX_FAULT_RETRIES`] times. Returns the export actually solved,
+/// without its per-edge flow `target` and `weight` (only the BA and the covariance read them:
+/// `E·h·w·2` f32 each, 150 MB for synth `euroc`, freed before a TSDF grows; `export.e` keeps
+/// the edge count); the solved BA's edges without a weighted residual in front of the camera
+/// and a refused (indefinite) step are recorded in `faults`.
 pub fn solve_sound(
     mut export: FrontendExport,
     params: &BaParams,
@@ -313,6 +315,8 @@ pub fn solve_sound(
                     f.iteration = Some(it);
                     faults.push(f);
                 }
+                export.target = Vec::new();
+                export.weight = Vec::new();
                 return Ok((export, state, report, cov));
             }
             Err(e @ ba::BaError::NotPositiveDefinite { .. })
@@ -443,7 +447,8 @@ pub fn reconstruct(
     let mut faults = Vec::new();
     let mut ids: Vec<usize> = (0..export.e).collect();
     let export = sound_export(export, &mut faults, &mut ids);
-    let (mut export, state, ba_report, cov) = solve_sound(
+    // `solve_sound` has freed the edges' flow targets and weights.
+    let (export, state, ba_report, cov) = solve_sound(
         export,
         &params.ba,
         frontend,
@@ -451,11 +456,6 @@ pub fn reconstruct(
         &mut faults,
         &mut ids,
     )?;
-    // The edges' per-pixel flow targets and weights are only read by the BA and the
-    // covariance, both done: free them (`E·h·w·2` f32 each, 150 MB for synth `euroc`) before
-    // the TSDF grows. `export.e` keeps the edge count; nothing below reads the two tensors.
-    export.target = Vec::new();
-    export.weight = Vec::new();
     let total = t.elapsed().as_secs_f64();
     stages.push(StageTime {
         stage: "ba".into(),
