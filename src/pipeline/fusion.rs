@@ -66,6 +66,25 @@ impl BoundRule {
             }
         }
     }
+
+    /// Whether the rule can be resolved on a volume fused with `weighting`: every rule but
+    /// [`BoundRule::MaxUncertaintyRel`] on `inv-var` weights, whose observation count the
+    /// volume does not keep ([`single_observation_uncertainty`]). Checked before any work
+    /// by [`crate::pipeline::reconstruct::reconstruct`], [`fuse`] and the CLI, and by
+    /// [`resolve_bound`] on a saved volume.
+    pub fn check_weighting(&self, weighting: Weighting) -> Result<()> {
+        if matches!(self, BoundRule::MaxUncertaintyRel(_))
+            && single_observation_uncertainty(weighting, 1.0, 1.0).is_none()
+        {
+            return Err(Error::Invalid(format!(
+                "--max-uncertainty-rel needs `inv-sigma` or `uniform` weights (`{}` weights do \
+                 not keep the observation count); use --max-uncertainty, --max-std or \
+                 --max-std-rel",
+                weighting.name()
+            )));
+        }
+        Ok(())
+    }
 }
 
 /// Human-readable form: `max-uncertainty-rel 0.5`, `max-std-rel 1`, `max-std 2`,
@@ -130,43 +149,41 @@ pub fn single_observation_uncertainty(weighting: Weighting, q: f32, weight: f32)
 /// Errors when the volume's weighting is `inv-var` (the observation count is not stored).
 pub fn reference_uncertainty(volume: &Volume) -> Result<f64> {
     let weighting = volume.params().weighting;
-    if single_observation_uncertainty(weighting, 1.0, 1.0).is_none() {
-        return Err(Error::Invalid(format!(
-            "--max-uncertainty-rel needs `inv-sigma` or `uniform` weights (this volume has `{}`, \
-             whose observation count is not recoverable); use --max-uncertainty, --max-std or \
-             --max-std-rel",
-            weighting.name()
-        )));
-    }
+    BoundRule::MaxUncertaintyRel(DEFAULT_MAX_UNCERTAINTY_REL).check_weighting(weighting)?;
     Ok(near_surface_median(volume, |q, w| {
         single_observation_uncertainty(weighting, q, w).unwrap_or(f64::INFINITY)
     }))
 }
 
-/// The [`MeshBound`] that `rule` means for `volume`. Errors only for
-/// [`BoundRule::MaxUncertaintyRel`] on an `inv-var` volume ([`reference_uncertainty`]).
+/// The [`MeshBound`] that `rule` means for `volume`, computing only the reference the rule
+/// needs. Errors only for [`BoundRule::MaxUncertaintyRel`] on an `inv-var` volume
+/// ([`BoundRule::check_weighting`]).
 pub fn resolve_bound(volume: &Volume, rule: BoundRule) -> Result<MeshBound> {
-    Ok(match rule {
+    rule.check_weighting(volume.params().weighting)?;
+    Ok(bound_from_references(
+        rule,
+        || reference_uncertainty(volume).unwrap_or(f64::INFINITY),
+        || reference_std_voxels(volume),
+    ))
+}
+
+/// `rule` as a [`MeshBound`], given (lazily) the volume's two references; the rule has been
+/// checked against the volume's weighting. A relative rule at `K = inf` needs no reference.
+fn bound_from_references(
+    rule: BoundRule,
+    uncertainty: impl FnOnce() -> f64,
+    std_voxels: impl FnOnce() -> f64,
+) -> MeshBound {
+    match rule {
         BoundRule::MaxUncertainty(b) => MeshBound::MaxUncertainty(b),
-        BoundRule::MaxUncertaintyRel(k) => {
-            // `inf` needs no reference, but an inv-var volume is refused either way so that
-            // the rule means the same for every K.
-            let reference = reference_uncertainty(volume)?;
-            if k.is_infinite() {
-                MeshBound::MaxUncertainty(f64::INFINITY)
-            } else {
-                MeshBound::MaxUncertainty(k * reference)
-            }
+        BoundRule::MaxUncertaintyRel(k) if k.is_infinite() => {
+            MeshBound::MaxUncertainty(f64::INFINITY)
         }
+        BoundRule::MaxUncertaintyRel(k) => MeshBound::MaxUncertainty(k * uncertainty()),
         BoundRule::MaxStd(k) => MeshBound::MaxStd(k),
-        BoundRule::MaxStdRel(k) => {
-            if k.is_infinite() {
-                MeshBound::MaxStd(f64::INFINITY)
-            } else {
-                MeshBound::MaxStd(k * reference_std_voxels(volume))
-            }
-        }
-    })
+        BoundRule::MaxStdRel(k) if k.is_infinite() => MeshBound::MaxStd(f64::INFINITY),
+        BoundRule::MaxStdRel(k) => MeshBound::MaxStd(k * std_voxels()),
+    }
 }
 
 /// Pre-fusion depth filter.
@@ -391,6 +408,7 @@ pub fn fuse(
     params: &FusionParams,
     progress: &(dyn Fn(&str, u64, u64) + Sync),
 ) -> Result<(Volume, TriMesh, FusionReport)> {
+    params.bound.check_weighting(params.weighting)?;
     let (voxel, trunc, range) = resolve_geometry(state, cov, export.intrinsics, params)?;
     let mut vp = VolumeParams::new(voxel, trunc);
     vp.max_depth = range[1];
@@ -502,10 +520,15 @@ pub fn fuse(
     report.std_voxels_percentiles = stats.std_voxels;
 
     progress("mesh", 0, 1);
-    let bound = resolve_bound(&volume, params.bound)?;
-    report.bound = bound_desc(&bound);
+    // Both references go into the report; each is one pass over the volume, done once.
     report.reference_std_voxels = reference_std_voxels(&volume);
     report.reference_uncertainty = reference_uncertainty(&volume).ok();
+    let bound = bound_from_references(
+        params.bound,
+        || report.reference_uncertainty.unwrap_or(f64::INFINITY),
+        || report.reference_std_voxels,
+    );
+    report.bound = bound_desc(&bound);
     let mesh = extract_mesh(&volume, bound);
     progress("mesh", 1, 1);
     report.vertices = mesh.positions.len();
@@ -614,22 +637,21 @@ mod tests {
     use super::*;
     use crate::geom::Se3;
 
-    /// A fronto-parallel plane at z = 2 seen from the origin by one frame per σ in `sigmas`
-    /// (constant over the frame), fused with `weighting`.
-    fn plane_volume(weighting: Weighting, sigmas: &[f32]) -> Volume {
+    /// Fronto-parallel planes seen from the origin by one 64 × 48 frame each (`(depth,
+    /// per-pixel σ)`), fused with `weighting`.
+    fn fused_frames(weighting: Weighting, frames: &[(f32, Vec<f32>)]) -> Volume {
         let mut params = VolumeParams::new(0.05, 0.2);
         params.alloc_stride = 1;
         params.weighting = weighting;
         let mut vol = Volume::new(params).unwrap();
         let (w, h) = (64, 48);
-        let depth = vec![2.0f32; w * h];
-        for &s in sigmas {
-            let sigma = vec![s; w * h];
+        for (z, sigma) in frames {
+            let depth = vec![*z; w * h];
             vol.integrate(&DepthFrame {
                 width: w,
                 height: h,
                 depth: &depth,
-                depth_sigma: &sigma,
+                depth_sigma: sigma,
                 color: None,
                 intrinsics: [50.0, 50.0, 31.5, 23.5],
                 cam_from_world: Se3::identity(),
@@ -637,6 +659,13 @@ mod tests {
             .unwrap();
         }
         vol
+    }
+
+    /// A plane at z = 2 seen by one frame per σ in `sigmas` (constant over the frame).
+    fn plane_volume(weighting: Weighting, sigmas: &[f32]) -> Volume {
+        let frames: Vec<(f32, Vec<f32>)> =
+            sigmas.iter().map(|&s| (2.0, vec![s; 64 * 48])).collect();
+        fused_frames(weighting, &frames)
     }
 
     /// Brute force: the median (upper, index n/2) of `f` over voxels with W > 0 and
@@ -686,28 +715,20 @@ mod tests {
 
     #[test]
     fn reference_uncertainty_matches_brute_force_on_a_mixed_volume() {
-        // Two overlapping planes seen with different σ per half of the image make the
-        // per-voxel Q/W vary; the selection must equal a full sort.
-        let mut params = VolumeParams::new(0.05, 0.2);
-        params.alloc_stride = 1;
-        let mut vol = Volume::new(params).unwrap();
-        let (w, h) = (64, 48);
-        for (k, z) in [2.0f32, 2.02, 1.97].iter().enumerate() {
-            let depth = vec![*z; w * h];
-            let sigma: Vec<f32> = (0..w * h)
-                .map(|i| 0.01 * (1 + (i % w) / 8 + k) as f32)
-                .collect();
-            vol.integrate(&DepthFrame {
-                width: w,
-                height: h,
-                depth: &depth,
-                depth_sigma: &sigma,
-                color: None,
-                intrinsics: [50.0, 50.0, 31.5, 23.5],
-                cam_from_world: Se3::identity(),
+        // Three nearby planes seen with σ varying across the image and between frames make
+        // the per-voxel Q/W vary; the selection must equal a full sort.
+        let w = 64;
+        let frames: Vec<(f32, Vec<f32>)> = [2.0f32, 2.02, 1.97]
+            .iter()
+            .enumerate()
+            .map(|(k, z)| {
+                let sigma = (0..w * 48)
+                    .map(|i| 0.01 * (1 + (i % w) / 8 + k) as f32)
+                    .collect();
+                (*z, sigma)
             })
-            .unwrap();
-        }
+            .collect();
+        let vol = fused_frames(Weighting::InvSigma, &frames);
         let r = reference_uncertainty(&vol).unwrap();
         assert_eq!(r, brute_median(&vol, |q, w| q as f64 / w as f64));
         let s = reference_std_voxels(&vol);

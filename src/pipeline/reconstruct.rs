@@ -431,6 +431,10 @@ pub fn reconstruct(
     params: &ReconstructParams,
     progress: ProgressFn<'_>,
 ) -> Result<ReconstructReport> {
+    params
+        .fusion
+        .bound
+        .check_weighting(params.fusion.weighting)?;
     let mut stages = Vec::new();
     let t = Instant::now();
     progress("read", 0, 1);

@@ -132,34 +132,56 @@ pub fn parse_bound_value(name: &str, s: &str) -> Result<f64> {
     }
 }
 
+/// The rule a bound option's value makes.
+pub type MakeRule = fn(f64) -> BoundRule;
+
+/// A bound option's value (or comma list), the rule a value makes, and the flag's name.
+pub type BoundOption<'a> = (&'a str, MakeRule, &'static str);
+
+/// Which bound option was given (`--max-uncertainty`, `--max-uncertainty-rel`, `--max-std`,
+/// `--max-std-rel`; clap lets at most one through): its value, the rule it makes and its
+/// flag. `None` when none was given.
+pub fn bound_option<'a>(
+    max_uncertainty: &'a Option<String>,
+    max_uncertainty_rel: &'a Option<String>,
+    max_std: &'a Option<String>,
+    max_std_rel: &'a Option<String>,
+) -> Option<BoundOption<'a>> {
+    let options: [(&Option<String>, MakeRule, &'static str); 4] = [
+        (
+            max_uncertainty,
+            BoundRule::MaxUncertainty,
+            "--max-uncertainty",
+        ),
+        (
+            max_uncertainty_rel,
+            BoundRule::MaxUncertaintyRel,
+            "--max-uncertainty-rel",
+        ),
+        (max_std, BoundRule::MaxStd, "--max-std"),
+        (max_std_rel, BoundRule::MaxStdRel, "--max-std-rel"),
+    ];
+    options
+        .into_iter()
+        .find_map(|(v, make, name)| v.as_deref().map(|v| (v, make, name)))
+}
+
 /// The bound rule from `--max-uncertainty` / `--max-uncertainty-rel` / `--max-std` /
 /// `--max-std-rel`; without any, the default rule of `weighting`
-/// ([`BoundRule::default_for`]: `--max-uncertainty-rel 0.5`).
+/// ([`BoundRule::default_for`]: `--max-uncertainty-rel 0.5`). A rule the weighting cannot
+/// resolve is refused here, before any work ([`BoundRule::check_weighting`]).
 pub fn mesh_bound(m: &MeshArgs, weighting: Weighting) -> Result<BoundRule> {
-    Ok(
-        match (
-            &m.max_uncertainty,
-            &m.max_uncertainty_rel,
-            &m.max_std,
-            &m.max_std_rel,
-        ) {
-            (Some(b), ..) => BoundRule::MaxUncertainty(parse_bound_value("--max-uncertainty", b)?),
-            (None, Some(k), ..) => {
-                if weighting == Weighting::InvVar {
-                    bail!(
-                        "--max-uncertainty-rel needs `--weighting inv-sigma` or `uniform` (the \
-                         observation count of inv-var weights is not kept); use --max-std-rel"
-                    );
-                }
-                BoundRule::MaxUncertaintyRel(parse_bound_value("--max-uncertainty-rel", k)?)
-            }
-            (None, None, Some(k), _) => BoundRule::MaxStd(parse_bound_value("--max-std", k)?),
-            (None, None, None, Some(k)) => {
-                BoundRule::MaxStdRel(parse_bound_value("--max-std-rel", k)?)
-            }
-            (None, None, None, None) => BoundRule::default_for(weighting),
-        },
-    )
+    let rule = match bound_option(
+        &m.max_uncertainty,
+        &m.max_uncertainty_rel,
+        &m.max_std,
+        &m.max_std_rel,
+    ) {
+        Some((value, make, name)) => make(parse_bound_value(name, value)?),
+        None => BoundRule::default_for(weighting),
+    };
+    rule.check_weighting(weighting)?;
+    Ok(rule)
 }
 
 /// Runs the pipeline and prints a short summary.

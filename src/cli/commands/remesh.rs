@@ -7,27 +7,19 @@ use anyhow::{bail, Result};
 use pvfusion::mesh::marching_cubes::extract_mesh;
 use pvfusion::pipeline::fusion::{read_volume, resolve_bound, rule_desc, BoundRule};
 
-use super::reconstruct::parse_bound_value;
+use super::reconstruct::{bound_option, parse_bound_value};
 use crate::cli::args::RemeshArgs;
 
 /// Every bound asked for, in order; `None` when none was given (the default rule of the
 /// volume's weighting applies, [`BoundRule::default_for`]).
 fn bounds(a: &RemeshArgs) -> Result<Option<Vec<BoundRule>>> {
-    let (list, make, name): (&str, fn(f64) -> BoundRule, &str) = match (
+    let Some((list, make, name)) = bound_option(
         &a.max_uncertainty,
         &a.max_uncertainty_rel,
         &a.max_std,
         &a.max_std_rel,
-    ) {
-        (Some(b), ..) => (b.as_str(), BoundRule::MaxUncertainty, "--max-uncertainty"),
-        (None, Some(k), ..) => (
-            k.as_str(),
-            BoundRule::MaxUncertaintyRel,
-            "--max-uncertainty-rel",
-        ),
-        (None, None, Some(k), _) => (k.as_str(), BoundRule::MaxStd, "--max-std"),
-        (None, None, None, Some(k)) => (k.as_str(), BoundRule::MaxStdRel, "--max-std-rel"),
-        (None, None, None, None) => return Ok(None),
+    ) else {
+        return Ok(None);
     };
     let v: Vec<BoundRule> = list
         .split(',')
