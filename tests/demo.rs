@@ -55,6 +55,7 @@ fn tiny_weighted_fusion_is_more_accurate_than_the_raw_baseline() {
         "sweep/sweep.csv",
         "sweep/sweep_tradeoff.svg",
         "sequence/frontend.safetensors",
+        "sequence/truth/observed.ply",
     ] {
         assert!(out.join(f).is_file(), "{f} not written");
     }
@@ -74,6 +75,28 @@ fn tiny_weighted_fusion_is_more_accurate_than_the_raw_baseline() {
         cw < cd,
         "weighted completeness RMSE {cw} vs DROID filter {cd}"
     );
+    // The observed-region cloud scored every non-empty mesh; it is a part of the whole
+    // cloud, so the completeness over it is never worse (the unseen surfaces are the far
+    // ones), and the table shows it.
+    assert!(text.contains("comp obs. m"), "{text}");
+    for key in ["baseline", "droid-filter", "weighted"] {
+        let m = d["methods"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|m| m["key"] == key)
+            .unwrap();
+        let obs = &m["report_observed"]["completeness"];
+        let all = &m["report"]["completeness"];
+        assert!(
+            obs["points"].as_u64().unwrap() < all["points"].as_u64().unwrap(),
+            "{key}: {obs} vs {all}"
+        );
+        assert!(
+            obs["rmse"].as_f64().unwrap() < all["rmse"].as_f64().unwrap(),
+            "{key}: {obs} vs {all}"
+        );
+    }
     // Raising the bound never makes the sweep's mesh smaller.
     let rows = d["sweep"]["rows"].as_array().unwrap();
     let faces: Vec<u64> = rows

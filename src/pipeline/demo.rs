@@ -17,7 +17,11 @@
 //! 4. The trajectory is aligned once to the dataset's ground truth (Sim(3) Umeyama on the
 //!    keyframe positions, exactly as `pvfusion evaluate --align trajectory`), and every mesh
 //!    is scored with the same options: accuracy and completeness RMSE (metres, distances
-//!    beyond the cap dropped), precision, recall and F-score at τ.
+//!    beyond the cap dropped), precision, recall and F-score at τ. When the dataset has
+//!    an observed-region cloud (`truth/observed.ply`, written by `synth`; or
+//!    [`DemoParams::observed_gt`]), every mesh is also scored against it: completeness over
+//!    the surfaces some keyframe saw, which the whole-room cloud dilutes with surfaces no
+//!    method could reconstruct (`src/synth/observed.rs`).
 //! 5. The weighted volume is swept over the default bound's quantity (the sweep of
 //!    `pvfusion evaluate --sweep`), with the two baselines as markers; the sweep's row at
 //!    the default bound is the weighted method's evaluation.
@@ -82,6 +86,9 @@ pub struct DemoParams {
     /// Evaluation parameters (sampling density, seed, cap, τ); the alignment is computed
     /// by the demo.
     pub eval: EvaluateParams,
+    /// Ground truth of the observed region only (world frame, metres); `None`: the
+    /// dataset's `truth/observed.ply` when it exists.
+    pub observed_gt: Option<PathBuf>,
 }
 
 /// The sweep's default uncertainty-rel bounds: from everything observed to a tenth of one
@@ -100,6 +107,7 @@ impl DemoParams {
             paper_bound: 0.1,
             sweep_bounds: DEFAULT_SWEEP_BOUNDS.to_vec(),
             eval: EvaluateParams::default(),
+            observed_gt: None,
         }
     }
 }
@@ -119,6 +127,9 @@ pub struct DemoMethod {
     pub triangles: usize,
     /// The evaluation; `None` when the mesh is empty.
     pub report: Option<EvalReport>,
+    /// The evaluation against the observed-region cloud (`None` without one, or when the
+    /// mesh is empty).
+    pub report_observed: Option<EvalReport>,
 }
 
 /// What a demo run found (serialised as `demo.json`).
@@ -136,6 +147,8 @@ pub struct DemoResult {
     pub edges: usize,
     /// The trajectory alignment (ATE in metres).
     pub trajectory: TrajectoryReport,
+    /// The observed-region ground truth the methods were also scored against.
+    pub observed_gt: Option<PathBuf>,
     /// The methods, in table order.
     pub methods: Vec<DemoMethod>,
     /// The fusion reports of the baseline, the DROID filter and the weighted fusion.
@@ -307,6 +320,17 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
             ),
         ),
     ];
+    let observed_path = match &p.observed_gt {
+        Some(o) => Some(o.clone()),
+        None => Some(dataset.join("truth").join("observed.ply")).filter(|o| o.is_file()),
+    };
+    let observed = match &observed_path {
+        Some(o) => {
+            let cloud = read_input(o, "observed-region ground truth")?;
+            Some(prepare_ground_truth(&cloud, o, &opts)?)
+        }
+        None => None,
+    };
     let mut methods = Vec::new();
     let n_eval = meshes.len() as u64;
     progress("evaluate", 0, n_eval);
@@ -322,6 +346,13 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
                     .report,
             )
         };
+        let report_observed = match (&observed, &observed_path) {
+            (Some(gt), Some(gt_path)) if !mesh.faces.is_empty() => Some(
+                evaluate_prepared(mesh, &path, gt, gt_path, &opts, Some(trajectory.clone()))?
+                    .report,
+            ),
+            _ => None,
+        };
         methods.push(DemoMethod {
             key: key.clone(),
             label: label.to_string(),
@@ -329,6 +360,7 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
             mesh: path,
             triangles: mesh.faces.len(),
             report,
+            report_observed,
         });
         progress("evaluate", i as u64 + 1, n_eval);
     }
@@ -366,6 +398,7 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         keyframes: export.n,
         edges: export.e,
         trajectory,
+        observed_gt: observed_path,
         methods,
         fusion: fusion_reports,
         sweep,
@@ -398,11 +431,16 @@ pub fn demo_text(r: &DemoResult) -> String {
         r.edges,
         r.trajectory.rmse_after
     );
-    let _ = writeln!(
+    let obs = r.methods.iter().any(|d| d.report_observed.is_some());
+    let _ = write!(
         s,
         "{:<38} {:>11} {:>12} {:>9} {:>9} {:>9} {:>10}",
         "method", "acc RMSE m", "comp RMSE m", "precision", "recall", "F-score", "triangles"
     );
+    if obs {
+        let _ = write!(s, " {:>12} {:>10}", "comp obs. m", "recall obs.");
+    }
+    let _ = writeln!(s);
     for d in &r.methods {
         let (a, c, pr, re, f) = match &d.report {
             Some(x) => (
@@ -414,11 +452,19 @@ pub fn demo_text(r: &DemoResult) -> String {
             ),
             None => ("-".into(), "-".into(), "-".into(), "-".into(), "-".into()),
         };
-        let _ = writeln!(
+        let _ = write!(
             s,
             "{:<38} {a:>11} {c:>12} {pr:>9} {re:>9} {f:>9} {:>10}",
             d.label, d.triangles
         );
+        if obs {
+            let (c, re) = match &d.report_observed {
+                Some(x) => (m(x.completeness.rmse), format!("{:.3}", x.recall)),
+                None => ("-".into(), "-".into()),
+            };
+            let _ = write!(s, " {c:>12} {re:>10}");
+        }
+        let _ = writeln!(s);
     }
     if let Some(rep) = r.methods.first().and_then(|d| d.report.as_ref()) {
         let o = &rep.metrics_options;
@@ -426,6 +472,20 @@ pub fn demo_text(r: &DemoResult) -> String {
             s,
             "distances beyond {} m dropped from the RMSEs; precision/recall at τ = {} m",
             o.max_distance, o.tau
+        );
+    }
+    if let (true, Some(o), Some(n)) = (
+        obs,
+        &r.observed_gt,
+        r.methods
+            .iter()
+            .find_map(|d| d.report_observed.as_ref())
+            .map(|x| x.completeness.points),
+    ) {
+        let _ = writeln!(
+            s,
+            "obs.: ground truth → mesh against {} ({n} points: the surfaces some keyframe saw)",
+            o.display()
         );
     }
     if let Some(g) = r.accuracy_gain {

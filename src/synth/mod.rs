@@ -11,6 +11,7 @@
 //! depth 1): `p_E = s · cam0_from_world(p_W)` with `s` export units per metre.
 
 pub mod frontend;
+pub mod observed;
 pub mod output;
 pub mod path;
 pub mod render;
@@ -118,6 +119,8 @@ pub struct SynthSummary {
     pub image_size: [usize; 2],
     /// Points in `mav0/pointcloud0/data.ply`.
     pub gt_points: usize,
+    /// Of those, the points some keyframe saw (`truth/observed.ply`).
+    pub observed_points: usize,
     /// Path of `frontend.safetensors`.
     pub frontend_path: PathBuf,
     /// Total bytes of all files written.

@@ -8,6 +8,7 @@
 //! <out>/mav0/body.yaml
 //! <out>/frontend.safetensors               the emulated export (contract v1)
 //! <out>/truth/truth.safetensors, sim3.json, trajectory_world.txt
+//! <out>/truth/observed.ply                 the cloud's points some keyframe saw (observed.rs)
 //! ```
 //! Every file is written atomically.
 
@@ -15,6 +16,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
+use crate::geom::camera::Intrinsics;
 use crate::geom::camera::PinholeRadTan;
 use crate::geom::Se3;
 use crate::io::atomic::{write_atomic, write_bytes_atomic};
@@ -25,6 +27,7 @@ use crate::io::safetensors::{Dtype, SafeTensorsWriter, TensorSpec};
 use crate::io::trajectory::write_tum_ns_file;
 use crate::mesh::TriMesh;
 
+use super::observed::observed_mask;
 use super::path::{body_from_cam, CameraPath};
 use super::world::Scene;
 use super::{render, SynthScene, SynthSummary};
@@ -128,6 +131,35 @@ pub fn write_all(
     files.push(p);
     progress("sample ground-truth cloud", 1, 1);
 
+    // Its observed part (the points some keyframe saw; src/synth/observed.rs).
+    progress("prune the cloud to the observed region", 0, 1);
+    let [h, w] = sc.export.image_size;
+    let k_full = Intrinsics::from_array(sc.export.intrinsics).scaled(8.0);
+    let seen = observed_mask(
+        &scene,
+        &cloud.positions,
+        &sc.truth.world_from_cam,
+        &k_full,
+        [h, w],
+    );
+    let keep = |i: usize| seen[i];
+    let observed = TriMesh {
+        positions: (0..n_points)
+            .filter(|&i| keep(i))
+            .map(|i| cloud.positions[i])
+            .collect(),
+        colors: cloud
+            .colors
+            .as_ref()
+            .map(|c| (0..n_points).filter(|&i| keep(i)).map(|i| c[i]).collect()),
+        ..TriMesh::default()
+    };
+    let observed_points = observed.positions.len();
+    let p = truth_dir.join("observed.ply");
+    write_ply_file(&p, &observed, PlyFormat::BinaryLittleEndian)?;
+    files.push(p);
+    progress("prune the cloud to the observed region", 1, 1);
+
     // The export.
     let frontend_path = out.join("frontend.safetensors");
     progress("write frontend.safetensors", 0, 1);
@@ -176,6 +208,7 @@ pub fn write_all(
         coarse: [sc.export.h, sc.export.w],
         image_size: sc.export.image_size,
         gt_points: n_points,
+        observed_points,
         frontend_path,
         bytes_written: bytes,
     })

@@ -640,6 +640,27 @@ fn files_on_disk_are_euroc_like_and_deterministic() {
     assert_eq!(n, s1.gt_points);
     let area = Scene::room().nominal_area();
     assert!((n as f64 / area) > 8500.0 && (n as f64 / area) < 10100.0);
+    // The observed cloud: the whole cloud's points, in order, that the mask keeps.
+    let whole = crate::io::ply::read_ply(&d1.path().join("mav0/pointcloud0/data.ply")).unwrap();
+    let obs = crate::io::ply::read_ply(&d1.path().join("truth/observed.ply")).unwrap();
+    let k_full = Intrinsics::from_array(sc.export.intrinsics).scaled(8.0);
+    let mask = observed::observed_mask(
+        &Scene::room(),
+        &whole.positions,
+        &sc.truth.world_from_cam,
+        &k_full,
+        sc.export.image_size,
+    );
+    let kept: Vec<[f32; 3]> = whole
+        .positions
+        .iter()
+        .zip(&mask)
+        .filter(|(_, &m)| m)
+        .map(|(p, _)| *p)
+        .collect();
+    assert_eq!(obs.positions, kept);
+    assert_eq!(obs.positions.len(), s1.observed_points);
+    assert!(s1.observed_points > 0 && s1.observed_points < n / 2);
 }
 
 #[test]

@@ -42,7 +42,7 @@ pub fn run(a: &SynthArgs, quiet: bool) -> Result<ExitCode> {
     drop(bars);
     if !quiet {
         println!(
-            "wrote {}: {} keyframes, {} edges, coarse {}x{}, images {}x{}, {} ground-truth points, {:.1} MB",
+            "wrote {}: {} keyframes, {} edges, coarse {}x{}, images {}x{}, {} ground-truth points ({} observed), {:.1} MB",
             a.out.display(),
             s.keyframes,
             s.edges,
@@ -51,6 +51,7 @@ pub fn run(a: &SynthArgs, quiet: bool) -> Result<ExitCode> {
             s.image_size[0],
             s.image_size[1],
             s.gt_points,
+            s.observed_points,
             s.bytes_written as f64 / 1e6
         );
         println!("next: pvfusion reconstruct {} --out <DIR>", a.out.display());
