@@ -105,3 +105,24 @@ fn tiny_weighted_fusion_is_more_accurate_than_the_raw_baseline() {
         .collect();
     assert!(faces.windows(2).all(|f| f[0] >= f[1]), "{faces:?}");
 }
+
+#[test]
+fn a_missing_observed_cloud_fails_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = crate::util::synth_tiny(dir.path());
+    let missing = dir.path().join("no-such-cloud.ply");
+    let out = dir.path().join("demo");
+    let o = pvfusion()
+        .arg("demo")
+        .arg("--dataset")
+        .arg(&seq)
+        .arg("--observed-gt")
+        .arg(&missing)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains("no-such-cloud.ply"), "{}", stderr(&o));
+    assert!(!out.join("trajectory.txt").exists());
+}

@@ -373,6 +373,10 @@ pub struct DemoArgs {
     /// mav0/pointcloud0/data.ply) instead of synthesizing one.
     #[arg(long, value_name = "DIR", conflicts_with_all = ["preset", "seed"])]
     pub dataset: Option<PathBuf>,
+    /// Also score every mesh against this ground truth of the observed region only (PLY,
+    /// world frame, metres; default: the dataset's truth/observed.ply when it exists).
+    #[arg(long, value_name = "FILE")]
+    pub observed_gt: Option<PathBuf>,
     /// The paper's bound on 1/W, meshed from the weighted volume for reference.
     #[arg(long, default_value_t = 0.1, value_name = "B")]
     pub paper_bound: f64,

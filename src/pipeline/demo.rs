@@ -187,6 +187,15 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
     let gt_path = dataset.join("mav0").join("pointcloud0").join("data.ply");
     let export = read_export(&frontend)?;
     let ds = EurocDataset::open(&dataset)?;
+    // Read before the long stages, so that a bad file fails fast.
+    let observed_path = match &p.observed_gt {
+        Some(o) => Some(o.clone()),
+        None => Some(dataset.join("truth").join("observed.ply")).filter(|o| o.is_file()),
+    };
+    let observed_cloud = match &observed_path {
+        Some(o) => Some(read_input(o, "observed-region ground truth")?),
+        None => None,
+    };
 
     // 2. BA and covariance, once, on the sound part of the export (as `reconstruct`: edges
     //    without weight and keyframes that make the system indefinite are left out and
@@ -320,16 +329,9 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
             ),
         ),
     ];
-    let observed_path = match &p.observed_gt {
-        Some(o) => Some(o.clone()),
-        None => Some(dataset.join("truth").join("observed.ply")).filter(|o| o.is_file()),
-    };
-    let observed = match &observed_path {
-        Some(o) => {
-            let cloud = read_input(o, "observed-region ground truth")?;
-            Some(prepare_ground_truth(&cloud, o, &opts)?)
-        }
-        None => None,
+    let observed = match (&observed_cloud, &observed_path) {
+        (Some(cloud), Some(o)) => Some(prepare_ground_truth(cloud, o, &opts)?),
+        _ => None,
     };
     let mut methods = Vec::new();
     let n_eval = meshes.len() as u64;

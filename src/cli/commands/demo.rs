@@ -24,6 +24,7 @@ pub fn run(a: &DemoArgs, quiet: bool) -> Result<ExitCode> {
     }
     let mut p = DemoParams::new(input, a.out.clone());
     p.paper_bound = a.paper_bound;
+    p.observed_gt = a.observed_gt.clone();
     p.sweep_bounds = parse_bounds(&a.sweep_bounds)
         .map_err(|e| anyhow::anyhow!("{}", e.to_string().replace("--bounds", "--sweep-bounds")))?;
     let bars = StageBars::new(quiet);
