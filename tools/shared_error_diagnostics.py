@@ -20,7 +20,13 @@ Prints
    geometry): near 0 when the errors are independent between keyframes, near 1 when they
    are shared (the case a multi-view consistency test cannot detect);
 4. per region, the weighted mesh's vertex error by quartile of the vertex's `uncertainty`
-   (its interpolated 1/W): whether the uncertainty ranks the error.
+   (its interpolated 1/W): whether the uncertainty ranks the error;
+5. per region of the observed cloud (`sequence/truth/observed.ply`, the ground-truth points
+   some keyframe saw), recall at 5 cm and completeness RMSE of each demo mesh (and of
+   `DEMO/winf.ply` when present, e.g. `pvfusion remesh DEMO/weighted/volume.safetensors
+   --max-uncertainty inf -o DEMO/winf.ply`), and where each mesh puts the textureless wall:
+   the signed distance behind the wall (y = 2.5) of its front-facing vertices (normal
+   towards the room) within the wall's extent.
 """
 import json
 import sys
@@ -218,9 +224,45 @@ def error_by_uncertainty(demo):
                   f"beyond 10 cm {(e > 0.1).mean():.3f}")
 
 
+def observed_regions(demo):
+    """Part 5: completeness per region over the observed cloud, and the wall's offset."""
+    import os
+    r, sc, t = true_alignment(demo)
+    gt = read_ply_vertices(f"{demo}/sequence/truth/observed.ply")
+    reg = gt_regions(gt)
+    meshes = [f"{demo}/{m}/mesh.ply" for m in ["baseline", "droid-filter", "weighted"]]
+    if os.path.exists(f"{demo}/winf.ply"):
+        meshes.append(f"{demo}/winf.ply")
+    print("\n5. observed cloud: recall at 5 cm / completeness RMSE (m, over 0.5 m dropped) per "
+          "region; the wall's front-facing vertices: signed distance behind y = 2.5 (m)")
+    print(f"{'mesh':28s}" + "".join(f"{n:>26s}" for n in NAMES))
+    for path in meshes:
+        data = read_ply_vertex_table(path)
+        v = np.stack([data["x"], data["y"], data["z"]], 1).astype(float)
+        vw = sc * v @ r.T + t
+        d, _ = cKDTree(vw).query(gt, distance_upper_bound=0.5)
+        cells = []
+        for k in range(4):
+            dk = d[reg == k]
+            fin = dk[np.isfinite(dk)]
+            rm = np.sqrt(np.mean(fin ** 2)) if len(fin) else float("nan")
+            cells.append(f"{(dk < 0.05).mean() if len(dk) else float('nan'):.3f} / {rm:.4f} / {len(dk):6d}")
+        name = os.path.relpath(path, demo)
+        print(f"{name:28s}" + "".join(f"{c:>26s}" for c in cells))
+        nw = np.stack([data["nx"], data["ny"], data["nz"]], 1).astype(float) @ r.T
+        sel = ((vw[:, 0] > -2.7) & (vw[:, 0] < 2.7) & (vw[:, 2] > 0.2) & (vw[:, 2] < 2.6)
+               & (vw[:, 1] > 2.25) & (nw[:, 1] < -0.5))
+        off = vw[sel, 1] - 2.5
+        if len(off):
+            p10, p50, p90 = np.percentile(off, [10, 50, 90])
+            print(f"{'':28s}wall: {len(off)} front-facing vertices, median {p50:+.3f}, "
+                  f"10-90 % {p10:+.3f} .. {p90:+.3f}, beyond +0.30 {(off > 0.3).mean():.2f}")
+
+
 if __name__ == "__main__":
     if len(sys.argv) != 2:
         sys.exit(__doc__)
     mesh_recall(sys.argv[1])
     depth_stats(sys.argv[1])
     error_by_uncertainty(sys.argv[1])
+    observed_regions(sys.argv[1])
