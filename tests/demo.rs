@@ -97,6 +97,40 @@ fn tiny_weighted_fusion_is_more_accurate_than_the_raw_baseline() {
             "{key}: {obs} vs {all}"
         );
     }
+    // Without truth/observed.ply (a real dataset), the demo prunes the whole cloud with a
+    // z-buffer from the true keyframe poses; its completeness agrees with the exact one.
+    std::fs::remove_file(out.join("sequence/truth/observed.ply")).unwrap();
+    let out2 = dir.path().join("demo2");
+    let o = pvfusion()
+        .args(["demo", "--sweep-bounds", "inf", "--dataset"])
+        .arg(out.join("sequence"))
+        .arg("--out")
+        .arg(&out2)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(out2.join("observed_gt.ply").is_file());
+    assert!(stdout(&o).contains("z-buffer"), "{}", stdout(&o));
+    let d2: Value =
+        serde_json::from_slice(&std::fs::read(out2.join("demo.json")).unwrap()).unwrap();
+    assert_eq!(d2["observed_gt_pruned"], true);
+    for key in ["baseline", "droid-filter", "weighted"] {
+        let c = |d: &Value| {
+            d["methods"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .find(|m| m["key"] == key)
+                .unwrap()["report_observed"]["completeness"]["rmse"]
+                .as_f64()
+                .unwrap()
+        };
+        let (exact, zbuf) = (c(&d), c(&d2));
+        assert!(
+            (zbuf - exact).abs() < 0.1 * exact,
+            "{key}: z-buffer {zbuf} vs exact {exact}"
+        );
+    }
     // Raising the bound never makes the sweep's mesh smaller.
     let rows = d["sweep"]["rows"].as_array().unwrap();
     let faces: Vec<u64> = rows

@@ -374,7 +374,8 @@ pub struct DemoArgs {
     #[arg(long, value_name = "DIR", conflicts_with_all = ["preset", "seed"])]
     pub dataset: Option<PathBuf>,
     /// Also score every mesh against this ground truth of the observed region only (PLY,
-    /// world frame, metres; default: the dataset's truth/observed.ply when it exists).
+    /// world frame, metres). Default: the dataset's truth/observed.ply when it exists, else
+    /// the whole cloud pruned by a z-buffer from the true keyframe poses (observed_gt.ply).
     #[arg(long, value_name = "FILE")]
     pub observed_gt: Option<PathBuf>,
     /// The paper's bound on 1/W, meshed from the weighted volume for reference.

@@ -10,6 +10,7 @@ pub mod error_cloud;
 pub mod icp;
 pub mod knn;
 pub mod metrics;
+pub mod observed;
 pub mod plot;
 pub mod sample;
 pub mod umeyama;

@@ -21,7 +21,9 @@
 //!    an observed-region cloud (`truth/observed.ply`, written by `synth`; or
 //!    [`DemoParams::observed_gt`]), every mesh is also scored against it: completeness over
 //!    the surfaces some keyframe saw, which the whole-room cloud dilutes with surfaces no
-//!    method could reconstruct (`src/synth/observed.rs`).
+//!    method could reconstruct (`src/synth/observed.rs`). Without one (a real dataset), the
+//!    whole cloud is pruned by a z-buffer from the true keyframe poses
+//!    ([`crate::eval::observed`]) and written to `OUT/observed_gt.ply`.
 //! 5. The weighted volume is swept over the default bound's quantity (the sweep of
 //!    `pvfusion evaluate --sweep`), with the two baselines as markers; the sweep's row at
 //!    the default bound is the weighted method's evaluation.
@@ -38,16 +40,20 @@ use serde::Serialize;
 
 use crate::ba::BaParams;
 use crate::error::{Error, Result};
+use crate::eval::observed::{observed_by_zbuffer, ZBufferParams};
 use crate::eval::{EvalReport, TrajectoryReport};
 use crate::filter::DroidFilterOptions;
+use crate::geom::camera::Intrinsics;
 use crate::io::atomic;
-use crate::io::euroc::EurocDataset;
+use crate::io::euroc::{EurocDataset, StampMatch};
 use crate::io::frontend::read_export;
+use crate::io::ply::{write_ply_file, PlyFormat};
 use crate::mesh::marching_cubes::extract_mesh;
 use crate::mesh::TriMesh;
 use crate::pipeline::evaluate::{
-    align_to_dataset, eval_options, evaluate_prepared, prepare_ground_truth, read_input,
-    sweep_volume, write_sweep, BoundKind, EvaluateParams, SweepInput, SweepMarker, SweepResult,
+    align_to_dataset, eval_options, evaluate_prepared, groundtruth_camera_poses,
+    prepare_ground_truth, read_input, sweep_volume, write_sweep, BoundKind, EvaluateParams,
+    SweepInput, SweepMarker, SweepResult, GT_STAMP_TOLERANCE_NS,
 };
 use crate::pipeline::fusion::{
     self, resolve_bound, BoundRule, DepthFilter, FusionParams, FusionReport, MeshFormat,
@@ -87,7 +93,8 @@ pub struct DemoParams {
     /// by the demo.
     pub eval: EvaluateParams,
     /// Ground truth of the observed region only (world frame, metres); `None`: the
-    /// dataset's `truth/observed.ply` when it exists.
+    /// dataset's `truth/observed.ply` when it exists, else the whole cloud pruned by a
+    /// z-buffer from the true keyframe poses.
     pub observed_gt: Option<PathBuf>,
 }
 
@@ -149,6 +156,9 @@ pub struct DemoResult {
     pub trajectory: TrajectoryReport,
     /// The observed-region ground truth the methods were also scored against.
     pub observed_gt: Option<PathBuf>,
+    /// True when that cloud is the dataset's whole cloud pruned by the demo's z-buffer
+    /// (`OUT/observed_gt.ply`; no `truth/observed.ply` and no `--observed-gt`).
+    pub observed_gt_pruned: bool,
     /// The methods, in table order.
     pub methods: Vec<DemoMethod>,
     /// The fusion reports of the baseline, the DROID filter and the weighted fusion.
@@ -329,6 +339,51 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
             ),
         ),
     ];
+    // Without an observed-region cloud, the whole cloud pruned by a z-buffer from the
+    // keyframes' true poses (src/eval/observed.rs), written to OUT/observed_gt.ply.
+    let (observed_cloud, observed_path, observed_pruned) = match (observed_cloud, observed_path) {
+        (Some(c), Some(o)) => (Some(c), Some(o), false),
+        _ => {
+            let cloud = read_input(&gt_path, "ground truth")?;
+            let keyframes = crate::io::trajectory::read_tum(&traj_path)
+                .map_err(|e| Error::Invalid(format!("{}: {e}", traj_path.display())))?;
+            let poses: Vec<_> = groundtruth_camera_poses(
+                &keyframes,
+                &ds,
+                StampMatch::Nearest {
+                    tolerance_ns: GT_STAMP_TOLERANCE_NS,
+                },
+            )
+            .into_iter()
+            .map(|(_, p)| p)
+            .collect();
+            let k_full = Intrinsics::from_array(export.intrinsics).scaled(8.0);
+            let keep = observed_by_zbuffer(
+                &cloud.positions,
+                &poses,
+                &k_full,
+                export.image_size,
+                &ZBufferParams::default(),
+            );
+            let pruned = TriMesh {
+                positions: cloud
+                    .positions
+                    .iter()
+                    .zip(&keep)
+                    .filter(|(_, &k)| k)
+                    .map(|(p, _)| *p)
+                    .collect(),
+                ..TriMesh::default()
+            };
+            if pruned.positions.is_empty() {
+                (None, None, false)
+            } else {
+                let o = p.out.join("observed_gt.ply");
+                write_ply_file(&o, &pruned, PlyFormat::BinaryLittleEndian)?;
+                (Some(pruned), Some(o), true)
+            }
+        }
+    };
     let observed = match (&observed_cloud, &observed_path) {
         (Some(cloud), Some(o)) => Some(prepare_ground_truth(cloud, o, &opts)?),
         _ => None,
@@ -401,6 +456,7 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         edges: export.e,
         trajectory,
         observed_gt: observed_path,
+        observed_gt_pruned: observed_pruned,
         methods,
         fusion: fusion_reports,
         sweep,
@@ -486,8 +542,13 @@ pub fn demo_text(r: &DemoResult) -> String {
     ) {
         let _ = writeln!(
             s,
-            "obs.: ground truth → mesh against {} ({n} points: the surfaces some keyframe saw)",
-            o.display()
+            "obs.: ground truth → mesh against {} ({n} points: the surfaces some keyframe saw{})",
+            o.display(),
+            if r.observed_gt_pruned {
+                ", z-buffer from the true keyframe poses"
+            } else {
+                ""
+            }
         );
     }
     if let Some(g) = r.accuracy_gain {
