@@ -793,3 +793,60 @@ fn sweep_remeshes_evaluates_and_plots() {
     );
     assert!(!dir.path().join("o4").exists());
 }
+
+#[test]
+fn observed_only_prunes_the_ground_truth_to_what_the_keyframes_saw() {
+    // The synthetic sequence's exact observed cloud, scored against its whole cloud with the
+    // true trajectory: with --observed-only almost every pruned ground-truth point has an
+    // estimate point on it (the z-buffer agrees with the exact visibility); without, most of
+    // the room is missing.
+    let dir = tempfile::tempdir().unwrap();
+    let seq = crate::util::synth_tiny(dir.path());
+    let run = |observed: bool| {
+        let report = dir.path().join(format!("r{observed}.json"));
+        let mut c = pvfusion();
+        c.arg("evaluate")
+            .arg(seq.join("truth/observed.ply"))
+            .arg("--gt")
+            .arg(seq.join("mav0/pointcloud0/data.ply"))
+            .arg("--trajectory")
+            .arg(seq.join("truth/trajectory_world.txt"))
+            .arg("--dataset")
+            .arg(&seq)
+            .arg("--json")
+            .arg(&report);
+        if observed {
+            c.arg("--observed-only");
+        }
+        let o = c.output().unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert_eq!(
+            stdout(&o).contains("pruned to the observed region"),
+            observed
+        );
+        json(&report)
+    };
+    let (pruned, whole) = (run(true), run(false));
+    let recall = |r: &serde_json::Value| r["recall"].as_f64().unwrap();
+    let gt_points = |r: &serde_json::Value| r["completeness"]["points"].as_u64().unwrap();
+    let est_points = pruned["accuracy"]["points"].as_u64().unwrap();
+    assert!(recall(&pruned) > 0.99, "{pruned}");
+    assert!(recall(&whole) < 0.3, "{whole}");
+    // The z-buffer keeps about the exact number of points (measured 141 151 vs 142 824).
+    let n = gt_points(&pruned) as f64;
+    assert!(
+        (n / est_points as f64 - 1.0).abs() < 0.03,
+        "{n} vs {est_points}"
+    );
+    assert!(gt_points(&whole) > 5 * gt_points(&pruned));
+    // Without a trajectory there are no keyframes to see with.
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg(seq.join("truth/observed.ply"))
+        .arg("--gt")
+        .arg(seq.join("mav0/pointcloud0/data.ply"))
+        .arg("--observed-only")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+}

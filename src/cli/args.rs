@@ -234,6 +234,15 @@ pub struct EvaluateArgs {
     /// on keyframe positions; the default with --trajectory) or `none` (already aligned).
     #[arg(long, value_enum)]
     pub align: Option<AlignArg>,
+    /// Score against the ground-truth points some keyframe observed only: a z-buffer of
+    /// the cloud from the true poses of the trajectory's keyframes (needs --trajectory and
+    /// --dataset; intrinsics and image size from --frontend).
+    #[arg(long, requires_all = ["trajectory", "dataset"])]
+    pub observed_only: bool,
+    /// With --observed-only: the front-end export giving the intrinsics and image size
+    /// (default: DATASET/frontend.safetensors).
+    #[arg(long, value_name = "FILE", requires = "observed_only")]
+    pub frontend: Option<PathBuf>,
     /// Refine the alignment with rigid point-to-plane ICP.
     #[arg(long)]
     pub icp: bool,

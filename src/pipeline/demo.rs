@@ -40,20 +40,18 @@ use serde::Serialize;
 
 use crate::ba::BaParams;
 use crate::error::{Error, Result};
-use crate::eval::observed::{observed_by_zbuffer, ZBufferParams};
 use crate::eval::{EvalReport, TrajectoryReport};
 use crate::filter::DroidFilterOptions;
-use crate::geom::camera::Intrinsics;
 use crate::io::atomic;
-use crate::io::euroc::{EurocDataset, StampMatch};
+use crate::io::euroc::EurocDataset;
 use crate::io::frontend::read_export;
 use crate::io::ply::{write_ply_file, PlyFormat};
 use crate::mesh::marching_cubes::extract_mesh;
 use crate::mesh::TriMesh;
 use crate::pipeline::evaluate::{
-    align_to_dataset, eval_options, evaluate_prepared, groundtruth_camera_poses,
-    prepare_ground_truth, read_input, sweep_volume, write_sweep, BoundKind, EvaluateParams,
-    SweepInput, SweepMarker, SweepResult, GT_STAMP_TOLERANCE_NS,
+    align_to_dataset, eval_options, evaluate_prepared, prepare_ground_truth, prune_to_observed,
+    read_input, sweep_volume, write_sweep, BoundKind, EvaluateParams, SweepInput, SweepMarker,
+    SweepResult,
 };
 use crate::pipeline::fusion::{
     self, resolve_bound, BoundRule, DepthFilter, FusionParams, FusionReport, MeshFormat,
@@ -345,43 +343,17 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         (Some(c), Some(o)) => (Some(c), Some(o), false),
         _ => {
             let cloud = read_input(&gt_path, "ground truth")?;
-            let keyframes = crate::io::trajectory::read_tum(&traj_path)
-                .map_err(|e| Error::Invalid(format!("{}: {e}", traj_path.display())))?;
-            let poses: Vec<_> = groundtruth_camera_poses(
-                &keyframes,
+            let pruned = prune_to_observed(
+                &cloud,
+                &gt_path,
+                &traj_path,
                 &ds,
-                StampMatch::Nearest {
-                    tolerance_ns: GT_STAMP_TOLERANCE_NS,
-                },
-            )
-            .into_iter()
-            .map(|(_, p)| p)
-            .collect();
-            let k_full = Intrinsics::from_array(export.intrinsics).scaled(8.0);
-            let keep = observed_by_zbuffer(
-                &cloud.positions,
-                &poses,
-                &k_full,
+                export.intrinsics,
                 export.image_size,
-                &ZBufferParams::default(),
-            );
-            let pruned = TriMesh {
-                positions: cloud
-                    .positions
-                    .iter()
-                    .zip(&keep)
-                    .filter(|(_, &k)| k)
-                    .map(|(p, _)| *p)
-                    .collect(),
-                ..TriMesh::default()
-            };
-            if pruned.positions.is_empty() {
-                (None, None, false)
-            } else {
-                let o = p.out.join("observed_gt.ply");
-                write_ply_file(&o, &pruned, PlyFormat::BinaryLittleEndian)?;
-                (Some(pruned), Some(o), true)
-            }
+            )?;
+            let o = p.out.join("observed_gt.ply");
+            write_ply_file(&o, &pruned, PlyFormat::BinaryLittleEndian)?;
+            (Some(pruned), Some(o), true)
         }
     };
     let observed = match (&observed_cloud, &observed_path) {

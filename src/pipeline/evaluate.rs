@@ -131,6 +131,9 @@ pub enum EvaluateError {
         /// What is wrong.
         msg: String,
     },
+    /// The front-end export (read for its intrinsics) is malformed.
+    #[error(transparent)]
+    Frontend(#[from] crate::io::frontend::FrontendError),
     /// Invalid parameters.
     #[error("{0}")]
     Invalid(String),
@@ -168,6 +171,10 @@ pub struct EvaluateParams {
     pub icp: Option<IcpOptions>,
     /// Metric parameters (cap, its convention, τ).
     pub metrics: MetricOptions,
+    /// Prune the ground truth to the region the keyframes observed
+    /// ([`prune_to_observed`]); the front-end export that gives the intrinsics and image
+    /// size. Needs [`AlignSpec::Trajectory`] (the keyframes and their true poses).
+    pub observed_only: Option<PathBuf>,
 }
 
 impl Default for EvaluateParams {
@@ -178,6 +185,7 @@ impl Default for EvaluateParams {
             align: AlignSpec::None,
             icp: None,
             metrics: MetricOptions::default(),
+            observed_only: None,
         }
     }
 }
@@ -433,6 +441,104 @@ pub fn align_to_dataset(trajectory: &Path, dataset: &Path) -> Result<Alignment, 
     })
 }
 
+/// The points of a ground-truth cloud (world frame, metres) that some keyframe observed:
+/// the z-buffer of [`crate::eval::observed`] from the keyframes' true poses (the
+/// trajectory's timestamps matched in the dataset's ground truth, `T_BS` applied) with the
+/// export's full-resolution intrinsics (`8 ×` coarse) and image size. A ground truth with
+/// faces is refused (prune its cloud before meshing it).
+pub fn prune_to_observed(
+    gt: &TriMesh,
+    gt_path: &Path,
+    trajectory: &Path,
+    dataset: &EurocDataset,
+    intrinsics: [f64; 4],
+    image_size: [usize; 2],
+) -> Result<TriMesh, EvaluateError> {
+    if !gt.faces.is_empty() {
+        return Err(EvaluateError::Invalid(format!(
+            "{}: observed-region pruning needs a point cloud, the ground truth has {} faces",
+            gt_path.display(),
+            gt.faces.len()
+        )));
+    }
+    let keyframes = crate::io::trajectory::read_tum(trajectory)?;
+    let poses: Vec<Se3> = groundtruth_camera_poses(
+        &keyframes,
+        dataset,
+        StampMatch::Nearest {
+            tolerance_ns: GT_STAMP_TOLERANCE_NS,
+        },
+    )
+    .into_iter()
+    .map(|(_, p)| p)
+    .collect();
+    let k_full = crate::geom::camera::Intrinsics::from_array(intrinsics).scaled(8.0);
+    let keep = crate::eval::observed::observed_by_zbuffer(
+        &gt.positions,
+        &poses,
+        &k_full,
+        image_size,
+        &crate::eval::observed::ZBufferParams::default(),
+    );
+    let pick = |v: &Vec<[f32; 3]>| -> Vec<[f32; 3]> {
+        v.iter()
+            .zip(&keep)
+            .filter(|(_, &k)| k)
+            .map(|(p, _)| *p)
+            .collect()
+    };
+    let pruned = TriMesh {
+        positions: pick(&gt.positions),
+        normals: gt.normals.as_ref().map(pick),
+        colors: gt.colors.as_ref().map(|c| {
+            c.iter()
+                .zip(&keep)
+                .filter(|(_, &k)| k)
+                .map(|(c, _)| *c)
+                .collect()
+        }),
+        ..TriMesh::default()
+    };
+    if pruned.positions.is_empty() {
+        return Err(EvaluateError::EmptyInput {
+            path: gt_path.to_path_buf(),
+            what: "ground truth pruned to the observed region",
+        });
+    }
+    Ok(pruned)
+}
+
+/// The ground truth as [`EvaluateParams`] asks: pruned to the observed region when
+/// `observed_only` is set (reading the export's intrinsics), as read otherwise.
+fn ground_truth_for(
+    gt: TriMesh,
+    gt_path: &Path,
+    params: &EvaluateParams,
+) -> Result<TriMesh, EvaluateError> {
+    let Some(frontend) = &params.observed_only else {
+        return Ok(gt);
+    };
+    let AlignSpec::Trajectory {
+        trajectory,
+        dataset,
+    } = &params.align
+    else {
+        return Err(EvaluateError::Invalid(
+            "--observed-only needs the keyframes' poses: give --trajectory and --dataset".into(),
+        ));
+    };
+    let ds = EurocDataset::open(dataset)?;
+    let export = crate::io::frontend::read_export(frontend)?;
+    prune_to_observed(
+        &gt,
+        gt_path,
+        trajectory,
+        &ds,
+        export.intrinsics,
+        export.image_size,
+    )
+}
+
 /// The initial `gt_from_est` and, for a trajectory alignment, its report.
 pub fn initial_alignment(
     spec: &AlignSpec,
@@ -518,7 +624,7 @@ pub fn evaluate_files(
 ) -> Result<Evaluation, EvaluateError> {
     // The alignment first: it is cheap and its inputs are the likeliest to be wrong.
     let (g, traj) = initial_alignment(&params.align)?;
-    let gt_mesh = read_input(gt, "ground truth")?;
+    let gt_mesh = ground_truth_for(read_input(gt, "ground truth")?, gt, params)?;
     let est = read_input(input, "estimate")?;
     evaluate_mesh(&est, input, &gt_mesh, gt, &eval_options(params, g), traj)
 }
@@ -926,7 +1032,7 @@ pub fn run_sweep(
     progress: &dyn Fn(&str, u64, u64),
 ) -> Result<SweepResult, EvaluateError> {
     let (g, traj) = initial_alignment(&p.eval.align)?;
-    let gt = read_input(&p.gt, "ground truth")?;
+    let gt = ground_truth_for(read_input(&p.gt, "ground truth")?, &p.gt, &p.eval)?;
     // Marker meshes are read up front so that a bad path fails before the long part.
     let mut marker_meshes = Vec::new();
     for (label, path) in [("baseline", &p.baseline), ("DROID filter", &p.droid_filter)] {

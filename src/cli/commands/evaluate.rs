@@ -82,6 +82,14 @@ pub fn params(a: &EvaluateArgs) -> Result<EvaluateParams> {
             },
             tau: positive("--tau", a.tau)?,
         },
+        observed_only: match (a.observed_only, &a.dataset) {
+            (true, Some(d)) => Some(
+                a.frontend
+                    .clone()
+                    .unwrap_or_else(|| pvfusion::pipeline::check::default_frontend(d)),
+            ),
+            _ => None,
+        },
     })
 }
 
@@ -117,6 +125,13 @@ pub fn run(a: &EvaluateArgs, quiet: bool) -> Result<ExitCode> {
     let e = evaluate_files(input, &a.gt, &params).map_err(one_line)?;
     write_outputs(&e, &outputs).map_err(one_line)?;
     if !quiet {
+        if a.observed_only {
+            println!(
+                "ground truth pruned to the observed region: {} points (z-buffer from the \
+                 keyframes' true poses)",
+                e.report.completeness.points
+            );
+        }
         print!("{}", report_text(&e.report, input, &a.gt));
     }
     Ok(ExitCode::SUCCESS)
