@@ -21,6 +21,25 @@ pub struct TriMesh {
 }
 
 impl TriMesh {
+    /// The point cloud of the vertices with `keep[i]` (positions and, when present,
+    /// normals, colours and uncertainties, in order); faces are dropped.
+    pub fn select_points(&self, keep: &[bool]) -> TriMesh {
+        fn pick<T: Copy>(v: &[T], keep: &[bool]) -> Vec<T> {
+            v.iter()
+                .zip(keep)
+                .filter(|(_, &k)| k)
+                .map(|(x, _)| *x)
+                .collect()
+        }
+        TriMesh {
+            positions: pick(&self.positions, keep),
+            normals: self.normals.as_deref().map(|n| pick(n, keep)),
+            colors: self.colors.as_deref().map(|c| pick(c, keep)),
+            uncertainty: self.uncertainty.as_deref().map(|u| pick(u, keep)),
+            ..TriMesh::default()
+        }
+    }
+
     /// Number of vertices.
     pub fn len(&self) -> usize {
         self.positions.len()
@@ -66,5 +85,26 @@ impl TriMesh {
             ));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::TriMesh;
+
+    #[test]
+    fn select_points_keeps_the_chosen_vertices_and_their_attributes_in_order() {
+        let m = TriMesh {
+            positions: vec![[0.0; 3], [1.0; 3], [2.0; 3]],
+            colors: Some(vec![[0; 3], [1; 3], [2; 3]]),
+            uncertainty: Some(vec![0.0, 0.1, 0.2]),
+            faces: vec![[0, 1, 2]],
+            ..TriMesh::default()
+        };
+        let s = m.select_points(&[true, false, true]);
+        assert_eq!(s.positions, vec![[0.0; 3], [2.0; 3]]);
+        assert_eq!(s.colors, Some(vec![[0; 3], [2; 3]]));
+        assert_eq!(s.uncertainty, Some(vec![0.0, 0.2]));
+        assert!(s.normals.is_none() && s.faces.is_empty());
     }
 }

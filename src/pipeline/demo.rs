@@ -281,8 +281,8 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
     //    weighted method's mesh (remeshing reproduces it byte for byte), so it is not
     //    evaluated twice.
     let t = Instant::now();
-    let gt = read_input(&gt_path, "ground truth")?;
-    let gt = prepare_ground_truth(&gt, &gt_path, &opts)?;
+    let gt_cloud = read_input(&gt_path, "ground truth")?;
+    let gt = prepare_ground_truth(&gt_cloud, &gt_path, &opts)?;
     let volume_path = p.out.join("weighted").join("volume.safetensors");
     let input = SweepInput {
         volume: &volume,
@@ -338,13 +338,14 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         ),
     ];
     // Without an observed-region cloud, the whole cloud pruned by a z-buffer from the
-    // keyframes' true poses (src/eval/observed.rs), written to OUT/observed_gt.ply.
+    // keyframes' true poses (src/eval/observed.rs), written to OUT/observed_gt.ply; none
+    // when the ground truth is a mesh (the z-buffer needs its points).
     let (observed_cloud, observed_path, observed_pruned) = match (observed_cloud, observed_path) {
         (Some(c), Some(o)) => (Some(c), Some(o), false),
+        _ if !gt_cloud.faces.is_empty() => (None, None, false),
         _ => {
-            let cloud = read_input(&gt_path, "ground truth")?;
             let pruned = prune_to_observed(
-                &cloud,
+                &gt_cloud,
                 &gt_path,
                 &traj_path,
                 &ds,

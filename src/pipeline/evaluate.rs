@@ -480,25 +480,7 @@ pub fn prune_to_observed(
         image_size,
         &crate::eval::observed::ZBufferParams::default(),
     );
-    let pick = |v: &Vec<[f32; 3]>| -> Vec<[f32; 3]> {
-        v.iter()
-            .zip(&keep)
-            .filter(|(_, &k)| k)
-            .map(|(p, _)| *p)
-            .collect()
-    };
-    let pruned = TriMesh {
-        positions: pick(&gt.positions),
-        normals: gt.normals.as_ref().map(pick),
-        colors: gt.colors.as_ref().map(|c| {
-            c.iter()
-                .zip(&keep)
-                .filter(|(_, &k)| k)
-                .map(|(c, _)| *c)
-                .collect()
-        }),
-        ..TriMesh::default()
-    };
+    let pruned = gt.select_points(&keep);
     if pruned.positions.is_empty() {
         return Err(EvaluateError::EmptyInput {
             path: gt_path.to_path_buf(),

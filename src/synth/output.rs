@@ -142,18 +142,7 @@ pub fn write_all(
         &k_full,
         [h, w],
     );
-    let keep = |i: usize| seen[i];
-    let observed = TriMesh {
-        positions: (0..n_points)
-            .filter(|&i| keep(i))
-            .map(|i| cloud.positions[i])
-            .collect(),
-        colors: cloud
-            .colors
-            .as_ref()
-            .map(|c| (0..n_points).filter(|&i| keep(i)).map(|i| c[i]).collect()),
-        ..TriMesh::default()
-    };
+    let observed = cloud.select_points(&seen);
     let observed_points = observed.positions.len();
     let p = truth_dir.join("observed.ply");
     write_ply_file(&p, &observed, PlyFormat::BinaryLittleEndian)?;
