@@ -666,8 +666,12 @@ fn sweep_remeshes_evaluates_and_plots() {
     // The whole plane at inf, the certain half (x ≤ 0.75 of 1.55) at 0.1, nothing at 0.001.
     assert!(f(full, &["accuracy", "rmse"]) < 0.02);
     assert!(f(full, &["recall"]) > 0.95, "{full}");
-    let ratio = f(half, &["est_points"]) / f(full, &["est_points"]);
-    assert!((ratio - 0.75 / 1.55).abs() < 0.03, "{ratio}");
+    // A sweep row whose mesh is the certain half of the plane (by its sample count).
+    let assert_certain_half = |row: &serde_json::Value| {
+        let ratio = f(row, &["est_points"]) / f(full, &["est_points"]);
+        assert!((ratio - 0.75 / 1.55).abs() < 0.03, "{ratio}");
+    };
+    assert_certain_half(half);
     assert!((f(half, &["recall"]) - 0.5).abs() < 0.05, "{half}");
     assert!(rows[2]["report"].is_null());
     assert_eq!(rows[2]["mesh_faces"], 0);
@@ -689,21 +693,13 @@ fn sweep_remeshes_evaluates_and_plots() {
     }
     // The scale-free bound: std ≤ 1 voxel keeps the same half.
     let (_, r) = run("std", "1");
-    let n = f(&r["rows"][0]["report"], &["est_points"]);
-    assert!(
-        (n / f(full, &["est_points"]) - 0.75 / 1.55).abs() < 0.03,
-        "{n}"
-    );
+    assert_certain_half(&r["rows"][0]["report"]);
     assert_eq!(r["bound_kind"], "std");
     // Relative: the reference std is the median over the surface voxels, 2 voxels (half
     // are at 0.1, half at 2; the upper median); 0.5 × 2 = 1 voxel keeps the same half.
     let (_, r) = run("std-rel", "0.5,inf");
     assert_eq!(r["bound_kind"], "std-rel");
-    let n = f(&r["rows"][0]["report"], &["est_points"]);
-    assert!(
-        (n / f(full, &["est_points"]) - 0.75 / 1.55).abs() < 0.03,
-        "{n}"
-    );
+    assert_certain_half(&r["rows"][0]["report"]);
     assert_eq!(
         r["rows"][1]["report"]["est_points"], full["est_points"],
         "inf keeps everything"
@@ -715,11 +711,7 @@ fn sweep_remeshes_evaluates_and_plots() {
     // sit between, clear of the f32 rounding of 0.02).
     let (_, r) = run("uncertainty-rel", "0.6,10,inf");
     assert_eq!(r["bound_kind"], "uncertainty-rel");
-    let n = f(&r["rows"][0]["report"], &["est_points"]);
-    assert!(
-        (n / f(full, &["est_points"]) - 0.75 / 1.55).abs() < 0.03,
-        "{n}"
-    );
+    assert_certain_half(&r["rows"][0]["report"]);
     assert_eq!(
         r["rows"][1]["report"]["est_points"], r["rows"][0]["report"]["est_points"],
         "10 × 0.02 = 0.2 < 0.5 adds nothing"

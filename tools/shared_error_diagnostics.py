@@ -29,6 +29,7 @@ Prints
    towards the room) within the wall's extent.
 """
 import json
+import os
 import sys
 
 import numpy as np
@@ -62,9 +63,13 @@ def read_ply_vertex_table(path):
         return np.frombuffer(f.read(n * np.dtype(props).itemsize), dtype=props, count=n)
 
 
-def read_ply_vertices(path):
-    data = read_ply_vertex_table(path)
+def xyz(data):
+    """The `x y z` columns of a vertex table as an N × 3 float array."""
     return np.stack([data["x"], data["y"], data["z"]], 1).astype(float)
+
+
+def read_ply_vertices(path):
+    return xyz(read_ply_vertex_table(path))
 
 
 def true_alignment(demo):
@@ -205,7 +210,7 @@ def error_by_uncertainty(demo):
     gt = read_ply_vertices(f"{demo}/sequence/mav0/pointcloud0/data.ply")
     reg = gt_regions(gt)
     data = read_ply_vertex_table(f"{demo}/weighted/mesh.ply")
-    v = np.stack([data["x"], data["y"], data["z"]], 1).astype(float)
+    v = xyz(data)
     u = data["uncertainty"].astype(float)
     dist, idx = cKDTree(gt).query(sc * v @ r.T + t)
     rv = reg[idx]
@@ -226,7 +231,6 @@ def error_by_uncertainty(demo):
 
 def observed_regions(demo):
     """Part 5: completeness per region over the observed cloud, and the wall's offset."""
-    import os
     r, sc, t = true_alignment(demo)
     gt = read_ply_vertices(f"{demo}/sequence/truth/observed.ply")
     reg = gt_regions(gt)
@@ -238,8 +242,7 @@ def observed_regions(demo):
     print(f"{'mesh':28s}" + "".join(f"{n:>26s}" for n in NAMES))
     for path in meshes:
         data = read_ply_vertex_table(path)
-        v = np.stack([data["x"], data["y"], data["z"]], 1).astype(float)
-        vw = sc * v @ r.T + t
+        vw = sc * xyz(data) @ r.T + t
         d, _ = cKDTree(vw).query(gt, distance_upper_bound=0.5)
         cells = []
         for k in range(4):

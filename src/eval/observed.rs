@@ -61,16 +61,12 @@ pub fn observed_by_zbuffer(
 ) -> Vec<bool> {
     let n = points.len();
     let [h, w] = image_size;
-    let (wf, hf) = (w as f64 - 0.5, h as f64 - 0.5);
     // The pixel and depth of point `x` in camera `cam_from_world`, when in the image.
     let project = |cam_from_world: &Se3, x: &[f32; 3]| -> Option<(f64, f64, f64)> {
         let q =
             cam_from_world.transform_point(&Vector3::new(x[0] as f64, x[1] as f64, x[2] as f64));
-        if q.z <= 0.0 || q.z.is_nan() {
-            return None;
-        }
-        let uv = k_full.project(&q);
-        (uv.x >= -0.5 && uv.y >= -0.5 && uv.x < wf && uv.y < hf).then_some((uv.x, uv.y, q.z))
+        let uv = k_full.project_in_image(&q, image_size)?;
+        Some((uv.x, uv.y, q.z))
     };
     world_from_cam
         .par_iter()

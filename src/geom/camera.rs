@@ -53,6 +53,22 @@ impl Intrinsics {
         }
     }
 
+    /// Projects a camera-frame point to pixels when it is in front of the camera
+    /// (`z > 0`) and inside an `[H, W]` image, i.e. in some pixel's nearest-neighbour
+    /// footprint: `−½ ≤ u < W − ½`, `−½ ≤ v < H − ½`.
+    pub fn project_in_image(
+        &self,
+        p: &Vector3<f64>,
+        image_size: [usize; 2],
+    ) -> Option<Vector2<f64>> {
+        if p.z <= 0.0 || p.z.is_nan() {
+            return None;
+        }
+        let uv = self.project(p);
+        let (wf, hf) = (image_size[1] as f64 - 0.5, image_size[0] as f64 - 0.5);
+        (uv.x >= -0.5 && uv.y >= -0.5 && uv.x < wf && uv.y < hf).then_some(uv)
+    }
+
     /// Projects a camera-frame point (z > 0 required by the caller) to pixels, no distortion.
     pub fn project(&self, p: &Vector3<f64>) -> Vector2<f64> {
         Vector2::new(self.fx * p.x / p.z + self.cx, self.fy * p.y / p.z + self.cy)
@@ -368,6 +384,25 @@ impl UndistortMap {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn project_in_image_keeps_the_pixel_footprints() {
+        // fx = fy = 1, principal point 0: (u, v) = (x/z, y/z); a 2 × 3 image spans
+        // u ∈ [−½, 2.5), v ∈ [−½, 1.5).
+        let k = Intrinsics::from_array([1.0, 1.0, 0.0, 0.0]);
+        let at =
+            |u: f64, v: f64, z: f64| k.project_in_image(&Vector3::new(u * z, v * z, z), [2, 3]);
+        assert_eq!(at(-0.5, -0.5, 2.0), Some(Vector2::new(-0.5, -0.5)));
+        assert!(at(2.49, 1.49, 1.0).is_some());
+        assert!(at(2.5, 0.0, 1.0).is_none() && at(0.0, 1.5, 1.0).is_none());
+        assert!(at(-0.51, 0.0, 1.0).is_none());
+        assert!(k
+            .project_in_image(&Vector3::new(0.0, 0.0, -1.0), [2, 3])
+            .is_none());
+        assert!(k
+            .project_in_image(&Vector3::new(0.0, 0.0, f64::NAN), [2, 3])
+            .is_none());
+    }
 
     fn cam() -> PinholeRadTan {
         PinholeRadTan::euroc_cam0()

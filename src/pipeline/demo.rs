@@ -195,13 +195,17 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
     let gt_path = dataset.join("mav0").join("pointcloud0").join("data.ply");
     let export = read_export(&frontend)?;
     let ds = EurocDataset::open(&dataset)?;
-    // Read before the long stages, so that a bad file fails fast.
-    let observed_path = match &p.observed_gt {
+    // The observed-region cloud given or found, read before the long stages so that a bad
+    // file fails fast.
+    let observed_given = match &p.observed_gt {
         Some(o) => Some(o.clone()),
         None => Some(dataset.join("truth").join("observed.ply")).filter(|o| o.is_file()),
     };
-    let observed_cloud = match &observed_path {
-        Some(o) => Some(read_input(o, "observed-region ground truth")?),
+    let observed_given = match observed_given {
+        Some(o) => {
+            let cloud = read_input(&o, "observed-region ground truth")?;
+            Some((o, cloud))
+        }
         None => None,
     };
 
@@ -292,22 +296,14 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         opts: &opts,
         trajectory: Some(trajectory.clone()),
     };
-    let (kind, default_k) = match p.fusion.bound {
-        BoundRule::MaxUncertaintyRel(k) => (BoundKind::UncertaintyRel, k),
-        BoundRule::MaxUncertainty(k) => (BoundKind::Uncertainty, k),
-        BoundRule::MaxStdRel(k) => (BoundKind::StdRel, k),
-        BoundRule::MaxStd(k) => (BoundKind::Std, k),
-    };
+    let (kind, default_k) = BoundKind::of(p.fusion.bound);
     let mut sweep = sweep_volume(&input, &p.sweep_bounds, kind, Vec::new(), progress)?;
     stage("sweep", t);
-    let default_k = Some(default_k);
-    let from_sweep = default_k.and_then(|k| {
-        sweep
-            .rows
-            .iter()
-            .find(|r| r.bound == k)
-            .and_then(|r| r.report.clone())
-    });
+    let from_sweep = sweep
+        .rows
+        .iter()
+        .find(|r| r.bound == default_k)
+        .and_then(|r| r.report.clone());
 
     // 5. Evaluation of the other meshes with the same alignment and options.
     let t = Instant::now();
@@ -340,10 +336,10 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
     // Without an observed-region cloud, the whole cloud pruned by a z-buffer from the
     // keyframes' true poses (src/eval/observed.rs), written to OUT/observed_gt.ply; none
     // when the ground truth is a mesh (the z-buffer needs its points).
-    let (observed_cloud, observed_path, observed_pruned) = match (observed_cloud, observed_path) {
-        (Some(c), Some(o)) => (Some(c), Some(o), false),
-        _ if !gt_cloud.faces.is_empty() => (None, None, false),
-        _ => {
+    let (observed, observed_pruned) = match observed_given {
+        Some(given) => (Some(given), false),
+        None if !gt_cloud.faces.is_empty() => (None, false),
+        None => {
             let pruned = prune_to_observed(
                 &gt_cloud,
                 &gt_path,
@@ -354,12 +350,12 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
             )?;
             let o = p.out.join("observed_gt.ply");
             write_ply_file(&o, &pruned, PlyFormat::BinaryLittleEndian)?;
-            (Some(pruned), Some(o), true)
+            (Some((o, pruned)), true)
         }
     };
-    let observed = match (&observed_cloud, &observed_path) {
-        (Some(cloud), Some(o)) => Some(prepare_ground_truth(cloud, o, &opts)?),
-        _ => None,
+    let observed = match &observed {
+        Some((o, cloud)) => Some((o, prepare_ground_truth(cloud, o, &opts)?)),
+        None => None,
     };
     let mut methods = Vec::new();
     let n_eval = meshes.len() as u64;
@@ -376,8 +372,8 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
                     .report,
             )
         };
-        let report_observed = match (&observed, &observed_path) {
-            (Some(gt), Some(gt_path)) if !mesh.faces.is_empty() => Some(
+        let report_observed = match &observed {
+            Some((gt_path, gt)) if !mesh.faces.is_empty() => Some(
                 evaluate_prepared(mesh, &path, gt, gt_path, &opts, Some(trajectory.clone()))?
                     .report,
             ),
@@ -428,7 +424,7 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         keyframes: export.n,
         edges: export.e,
         trajectory,
-        observed_gt: observed_path,
+        observed_gt: observed.map(|(o, _)| o.clone()),
         observed_gt_pruned: observed_pruned,
         methods,
         fusion: fusion_reports,

@@ -878,9 +878,19 @@ impl BoundKind {
         }
     }
 
+    /// The kind and value of `rule` (the inverse of [`BoundKind::rule`]).
+    pub fn of(rule: BoundRule) -> (BoundKind, f64) {
+        match rule {
+            BoundRule::MaxUncertainty(b) => (BoundKind::Uncertainty, b),
+            BoundRule::MaxUncertaintyRel(k) => (BoundKind::UncertaintyRel, k),
+            BoundRule::MaxStd(k) => (BoundKind::Std, k),
+            BoundRule::MaxStdRel(k) => (BoundKind::StdRel, k),
+        }
+    }
+
     /// The mesh bound at `b` for `volume` (see [`resolve_bound`]).
-    pub fn mesh_bound(self, volume: &Volume, b: f64) -> Result<MeshBound, EvaluateError> {
-        resolve_bound(volume, self.rule(b)).map_err(|e| EvaluateError::Invalid(e.to_string()))
+    pub fn mesh_bound(self, volume: &Volume, b: f64) -> crate::Result<MeshBound> {
+        resolve_bound(volume, self.rule(b))
     }
 }
 
@@ -1196,6 +1206,18 @@ mod tests {
     use super::*;
     use crate::io::euroc::{sensor_yaml_text, write_cam_csv, write_groundtruth_csv, CameraCalib};
     use nalgebra::{UnitQuaternion, Vector3};
+
+    #[test]
+    fn bound_kind_of_inverts_rule() {
+        for kind in [
+            BoundKind::Uncertainty,
+            BoundKind::UncertaintyRel,
+            BoundKind::Std,
+            BoundKind::StdRel,
+        ] {
+            assert_eq!(BoundKind::of(kind.rule(0.3)), (kind, 0.3));
+        }
+    }
 
     fn write(path: &Path, text: &str) {
         std::fs::write(path, text).unwrap();

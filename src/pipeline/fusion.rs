@@ -668,6 +668,16 @@ mod tests {
         fused_frames(weighting, &frames)
     }
 
+    /// Triangles of `vol` meshed at `--max-uncertainty-rel k`.
+    fn faces_at(vol: &Volume, k: f64) -> usize {
+        extract_mesh(
+            vol,
+            resolve_bound(vol, BoundRule::MaxUncertaintyRel(k)).unwrap(),
+        )
+        .faces
+        .len()
+    }
+
     /// Brute force: the median (upper, index n/2) of `f` over voxels with W > 0 and
     /// |D| ≤ s, by a full sort.
     fn brute_median(vol: &Volume, f: impl Fn(f32, f32) -> f64) -> f64 {
@@ -698,14 +708,7 @@ mod tests {
             MeshBound::MaxUncertainty(b) => assert!((b - 0.5 * r).abs() < 1e-12),
             b => panic!("{b:?}"),
         }
-        let keep = |k: f64| {
-            extract_mesh(
-                &vol,
-                resolve_bound(&vol, BoundRule::MaxUncertaintyRel(k)).unwrap(),
-            )
-            .faces
-            .len()
-        };
+        let keep = |k: f64| faces_at(&vol, k);
         // K = 1/3 asks for three typical observations' weight, which every voxel here holds
         // exactly (1/W = harmonic / 3).
         assert!(keep(0.34) > 0, "1/W = reference/3 passes K = 0.34");
@@ -743,14 +746,7 @@ mod tests {
         let vol = plane_volume(Weighting::Uniform, &[0.01, 0.02]);
         assert_eq!(reference_uncertainty(&vol).unwrap(), 1.0);
         // Uniform weights, two views: 1/W = 1/2, so K = 0.5 keeps the plane and 0.4 not.
-        let faces = |k: f64| {
-            extract_mesh(
-                &vol,
-                resolve_bound(&vol, BoundRule::MaxUncertaintyRel(k)).unwrap(),
-            )
-            .faces
-            .len()
-        };
+        let faces = |k: f64| faces_at(&vol, k);
         assert!(faces(0.5) > 0);
         assert_eq!(faces(0.4), 0);
 

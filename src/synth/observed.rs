@@ -45,21 +45,13 @@ pub fn observed_mask(
         .iter()
         .map(|w| (w.inverse(), w.translation))
         .collect();
-    let (hf, wf) = (image_size[0] as f64 - 0.5, image_size[1] as f64 - 0.5);
     points
         .par_iter()
         .map(|p| {
             let x = Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64);
             cams.iter().any(|(cam_from_world, centre)| {
                 let q = cam_from_world.transform_point(&x);
-                if q.z <= 0.0 || q.z.is_nan() {
-                    return false;
-                }
-                let uv = k_full.project(&q);
-                uv.x >= -0.5
-                    && uv.y >= -0.5
-                    && uv.x < wf
-                    && uv.y < hf
+                k_full.project_in_image(&q, image_size).is_some()
                     && scene.visible(centre, &x, OCCLUSION_TOL)
             })
         })
