@@ -62,6 +62,16 @@ pub struct Covariance {
     pub seconds_inverse: f64,
     /// `"dense-inverse"` or `"selected-inversion"`.
     pub method: String,
+    /// The a-posteriori variance of unit weight `σ̂₀² = rᵀ W r / (m − n) = 2 cost / (m − n)`
+    /// at this state (`m` weighted residual components, `n` parameters: 6 per free pose and
+    /// one per pixel with data); `None` when `m ≤ n`. The front end's weights are
+    /// information only up to a scale (DROID's `0.001 · weight`), so `σ̂₀² · H⁻¹` is the
+    /// covariance in physical units when the weights are proportional to the inverse noise
+    /// variances. **Not applied** to `pose_cov` and `disps_var`, which stay in the front end's
+    /// scale (the paper's bound is stated in it).
+    pub variance_factor: Option<f64>,
+    /// The redundancy `m − n`.
+    pub redundancy: i64,
 }
 
 /// Covariances at `state`, with the structure-exploiting method chosen by `params.solver`.
@@ -140,6 +150,7 @@ pub(crate) fn from_linearization(
 ) -> Result<Covariance, BaError> {
     let t0 = Instant::now();
     let hw = export.pixels();
+    let (variance_factor, redundancy) = variance_of_unit_weight(&lin, graph);
     let red = build_reduced(&mut lin, graph, pat, &export.ii, &export.jj);
     let dense = force_dense.unwrap_or_else(|| use_dense(params.solver, pat.p));
     let not_pd = |pivot: usize, frame: usize| BaError::NotPositiveDefinite {
@@ -230,7 +241,25 @@ pub(crate) fn from_linearization(
         seconds_linearize: 0.0,
         seconds_inverse,
         method: method.to_string(),
+        variance_factor,
+        redundancy,
     })
+}
+
+/// `(σ̂₀², m − n)` of a linearisation: `σ̂₀² = 2 cost / (m − n)` with `m` the weighted
+/// residual components and `n = 6 P + ` the pixels with a data term (pixels held only by η
+/// are not estimated from the data and count in neither).
+fn variance_of_unit_weight(lin: &Linearization, graph: &Graph) -> (Option<f64>, i64) {
+    let m: usize = lin.edges.iter().map(|e| e.components).sum();
+    let depths: usize = lin
+        .frames
+        .iter()
+        .map(|f| f.c_data.iter().filter(|&&c| c > 0.0).count())
+        .sum();
+    let n = 6 * graph.free_kf.len() + depths;
+    let redundancy = m as i64 - n as i64;
+    let factor = (redundancy > 0).then(|| 2.0 * lin.cost / redundancy as f64);
+    (factor, redundancy)
 }
 
 #[cfg(test)]
@@ -295,6 +324,41 @@ mod tests {
             }
         }
         assert_eq!(n_checked, export.n * hw);
+    }
+
+    /// Oracle: flow noise drawn with variance `s² / (weight_scale · w)` (the weights are the
+    /// inverse noise variances up to the scale `s²`) gives `σ̂₀² ≈ s²`; the redundancy is the
+    /// count of positive-weight components minus the parameters.
+    #[test]
+    fn variance_of_unit_weight_recovers_the_noise_scale() {
+        use rand::{Rng, SeedableRng};
+        let (mut export, truth) = random_problem(5, 8, 8, 10, 0.0, 0.0);
+        let params = BaParams::default();
+        let s = 0.004; // unit-weight std: 0.13 px at w = 1, 0.57 px at w = 0.05
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut weighted = 0usize;
+        for (t, &w) in export.target.iter_mut().zip(&export.weight) {
+            // Box–Muller.
+            let (u1, u2): (f64, f64) = (rng.random_range(1e-12..1.0), rng.random());
+            let g = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+            if w > 0.0 {
+                weighted += 1;
+                *t += (s / (params.weight_scale * w as f64).sqrt() * g) as f32;
+            }
+        }
+        export.poses = truth.poses.clone();
+        export.disps = truth.disps.iter().map(|&d| d as f32).collect();
+        let (state, _) = crate::ba::solve(&export, &params, &mut |_, _| {}).unwrap();
+        let cov = compute(&export, &state, &params).unwrap();
+        let n = 6 * 7 + 8 * 80; // every pixel of every frame is observed here
+        assert_eq!(cov.redundancy, weighted as i64 - n as i64);
+        let f = cov.variance_factor.unwrap();
+        // Redundancy ≈ 3 900: the estimate's relative std is √(2 / 3 900) ≈ 2.3 %.
+        assert!(
+            (f / (s * s) - 1.0).abs() < 0.1,
+            "σ̂₀² = {f:e}, s² = {:e}",
+            s * s
+        );
     }
 
     #[test]

@@ -255,3 +255,73 @@ fn remesh_refuses_a_broken_volume() {
     );
     assert!(!dir.path().join("mesh.ply").exists());
 }
+
+/// The BA's variance of unit weight calibrates σ_d (against the synthetic truth), and
+/// `--carve-sigma` reaches the volume as `K σ̂₀`.
+#[test]
+fn variance_of_unit_weight_calibrates_sigma_and_drives_sigma_carving() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let out = dir.path().join("rec");
+    let o = pvfusion()
+        .args(["-q", "reconstruct"])
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .args(["--save-depths", "--carve-sigma", "2"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    let f = report["covariance"]["variance_factor"].as_f64().unwrap();
+    assert!(report["covariance"]["redundancy"].as_i64().unwrap() > 0);
+    let k = report["fusion"]["carve_sigma_volume"].as_f64().unwrap();
+    assert!((k - 2.0 * f.sqrt()).abs() <= 1e-12 * k, "{k} vs {f}");
+    let vol = SafeTensorsFile::open(out.join("volume.safetensors")).unwrap();
+    let stored: f64 = vol.metadata()["carve_sigma"].parse().unwrap();
+    assert_eq!(stored, k);
+
+    // σ̂₀ σ_d/d against the actual log inverse-depth error (after removing the global
+    // scale): the robust ratio is near 1, where the raw σ_d is hundreds of times too large.
+    let d = SafeTensorsFile::open(out.join("depths.safetensors")).unwrap();
+    let truth = SafeTensorsFile::open(seq.join("truth/truth.safetensors")).unwrap();
+    let est = d.tensor("disps").unwrap().to_f64_vec();
+    let var = d.tensor("disps_var").unwrap().to_f64_vec();
+    let tru = truth.tensor("inv_depth").unwrap().to_f64_vec();
+    let median = |mut v: Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let ok: Vec<usize> = (0..est.len())
+        .filter(|&i| est[i] > 0.0 && tru[i] > 0.0 && var[i].is_finite())
+        .collect();
+    let offset = median(ok.iter().map(|&i| (est[i] / tru[i]).ln()).collect());
+    let ratio = |scale: f64| {
+        1.4826
+            * median(
+                ok.iter()
+                    .map(|&i| {
+                        ((est[i] / tru[i]).ln() - offset).abs() / (scale * var[i].sqrt() / est[i])
+                    })
+                    .collect(),
+            )
+    };
+    let calibrated = ratio(f.sqrt());
+    assert!(
+        (0.5..2.0).contains(&calibrated),
+        "calibrated ratio {calibrated}"
+    );
+    assert!(ratio(1.0) < 0.05, "raw ratio {}", ratio(1.0));
+
+    let o = pvfusion()
+        .args(["-q", "reconstruct"])
+        .arg(&seq)
+        .arg("--out")
+        .arg(dir.path().join("bad"))
+        .args(["--carve-sigma", "0"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--carve-sigma"), "{}", stderr(&o));
+}

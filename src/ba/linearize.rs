@@ -101,6 +101,8 @@ pub(crate) struct EdgeLin {
     pub cost: f64,
     /// Residual pairs kept by the depth guard with a positive weight.
     pub valid: usize,
+    /// Of their components, those with a positive weight (the observations `m` counts).
+    pub components: usize,
 }
 
 /// Everything the linearisation produces for one optimised depth map (source frame k).
@@ -193,6 +195,7 @@ pub(crate) fn linearize(
             adj: Matrix6::identity(),
             cost: 0.0,
             valid: 0,
+            components: 0,
         };
         export.e
     ];
@@ -313,6 +316,7 @@ fn linearize_edge(
     let mut gj = [0.0f64; 6];
     let mut cost = 0.0;
     let mut valid = 0usize;
+    let mut components = 0usize;
     let mut rows = 0usize;
     let disps = &state.disps[i * hw..(i + 1) * hw];
     let base = e * hw * 2;
@@ -340,6 +344,7 @@ fn linearize_edge(
             continue;
         };
         valid += 1;
+        components += usize::from(wx > 0.0) + usize::from(wy > 0.0);
         let rx = f64::from(tw[0]) - pt.proj[0];
         let ry = f64::from(tw[1]) - pt.proj[1];
         cost += 0.5 * (wx * rx * rx + wy * ry * ry);
@@ -402,6 +407,7 @@ fn linearize_edge(
         adj: geom.adj,
         cost,
         valid,
+        components,
     }
 }
 

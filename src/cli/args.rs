@@ -125,6 +125,11 @@ pub struct ReconstructArgs {
     /// Cap on a voxel's accumulated weight (off by default).
     #[arg(long, value_name = "W")]
     pub weight_cap: Option<f64>,
+    /// σ-aware carving (off by default; not the paper's fusion): a pixel writes free space
+    /// (sdf > τ) only where sdf ≥ K σ_z, σ_z scaled to physical units by the BA's variance
+    /// of unit weight. See docs/fusion.md.
+    #[arg(long, value_name = "K")]
+    pub carve_sigma: Option<f64>,
     /// Convex upsampling at the image border: renormalise over in-image neighbours, or
     /// DROID's zero padding.
     #[arg(long, default_value = "renormalize", value_parser = ["renormalize", "zero"])]
@@ -390,6 +395,10 @@ pub struct DemoArgs {
     /// The paper's bound on 1/W, meshed from the weighted volume for reference.
     #[arg(long, default_value_t = 0.1, value_name = "B")]
     pub paper_bound: f64,
+    /// σ-aware carving for the weighted volume (as `reconstruct --carve-sigma`; the
+    /// baselines stay plain TSDF fusion).
+    #[arg(long, value_name = "K")]
+    pub carve_sigma: Option<f64>,
     /// Sweep bounds on 1/W relative to one typical observation's 1/w (the default bound's
     /// quantity), comma-separated (`inf` keeps everything observed).
     #[arg(

@@ -231,6 +231,7 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         weighting: Weighting::Uniform,
         bound: BoundRule::MaxUncertainty(f64::INFINITY),
         filter: DepthFilter::None,
+        carve_sigma: None,
         ..p.fusion.clone()
     };
     let droid = FusionParams {
@@ -307,6 +308,10 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
 
     // 5. Evaluation of the other meshes with the same alignment and options.
     let t = Instant::now();
+    let carve = p
+        .fusion
+        .carve_sigma
+        .map_or(String::new(), |k| format!(" --carve-sigma {k}"));
     let labels = [
         (
             "raw baseline",
@@ -319,7 +324,7 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         (
             "uncertainty-weighted (default bound)",
             format!(
-                "--weighting {} --{}",
+                "--weighting {} --{}{carve}",
                 p.fusion.weighting.name(),
                 fusion::rule_desc(&p.fusion.bound)
             ),
@@ -327,7 +332,7 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         (
             "uncertainty-weighted, paper's bound",
             format!(
-                "--weighting {} --max-uncertainty {}",
+                "--weighting {} --max-uncertainty {}{carve}",
                 p.fusion.weighting.name(),
                 p.paper_bound
             ),
@@ -518,6 +523,16 @@ pub fn demo_text(r: &DemoResult) -> String {
             } else {
                 ""
             }
+        );
+    }
+    if let Some(k) = r.fusion.get(2).and_then(|f| f.carve_sigma_volume) {
+        let _ = writeln!(
+            s,
+            "uncertainty-weighted volume: σ-aware carving ({}; free space only at sdf ≥ {k:.4e} σ_z)",
+            r.methods
+                .get(2)
+                .and_then(|m| m.options.split(" --").find(|o| o.starts_with("carve-sigma")))
+                .map_or("carve-sigma".to_string(), |o| format!("--{o}"))
         );
     }
     if let Some(g) = r.accuracy_gain {

@@ -230,6 +230,11 @@ pub struct FusionParams {
     pub filter: DepthFilter,
     /// Optional cap on the accumulated weight.
     pub weight_cap: Option<f64>,
+    /// σ-aware carving (off by default): a pixel's free-space update (`sdf > τ`) is made
+    /// only where `sdf ≥ k σ̂_z`, `σ̂_z = σ̂₀ σ_z` the depth std in physical units (σ̂₀² the
+    /// BA's variance of unit weight, [`Covariance::variance_factor`]). Not the paper's
+    /// fusion; see docs/fusion.md.
+    pub carve_sigma: Option<f64>,
     /// The meshing bound.
     #[serde(serialize_with = "ser_bound")]
     pub bound: BoundRule,
@@ -272,6 +277,7 @@ impl Default for FusionParams {
             max_depth: None,
             filter: DepthFilter::None,
             weight_cap: None,
+            carve_sigma: None,
             bound: BoundRule::default(),
             colors: true,
             memory_budget: None,
@@ -286,6 +292,9 @@ pub struct FusionReport {
     pub voxel_size: f64,
     /// Truncation used.
     pub truncation: f64,
+    /// σ-aware carving: the factor applied to σ_z in the front end's scale (`k σ̂₀`);
+    /// `null` when off.
+    pub carve_sigma_volume: Option<f64>,
     /// Depth range used.
     pub depth_range: [f64; 2],
     /// Keyframes integrated.
@@ -414,6 +423,18 @@ pub fn fuse(
     vp.max_depth = range[1];
     vp.weighting = params.weighting;
     vp.weight_cap = params.weight_cap;
+    // The volume's factor applies to σ_z in the front end's scale: k σ̂₀.
+    vp.carve_sigma = match (params.carve_sigma, cov.variance_factor) {
+        (None, _) => None,
+        (Some(k), Some(f)) if f > 0.0 && f.is_finite() => Some(k * f.sqrt()),
+        (Some(_), f) => {
+            return Err(Error::Invalid(format!(
+                "--carve-sigma needs the BA's variance of unit weight, which is not \
+                 available (estimate {f:?}, redundancy m − n = {})",
+                cov.redundancy
+            )))
+        }
+    };
     let mut volume = Volume::new(vp)?;
     let k_full = Intrinsics::from_array(export.intrinsics).scaled(8.0);
     let remap = match (params.colors, dataset) {
@@ -427,6 +448,7 @@ pub fn fuse(
     let mut report = FusionReport {
         voxel_size: voxel,
         truncation: trunc,
+        carve_sigma_volume: vp.carve_sigma,
         depth_range: range,
         keyframes: 0,
         skipped_keyframes: Vec::new(),

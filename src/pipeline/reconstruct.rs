@@ -85,6 +85,11 @@ pub struct CovarianceSummary {
     pub seconds: f64,
     /// Statistics of σ_d over the optimised pixels.
     pub sigma: SigmaStats,
+    /// The BA's a-posteriori variance of unit weight σ̂₀² (not applied to σ_d; `null`
+    /// without redundancy): `σ̂₀ σ_d` is σ_d in physical units.
+    pub variance_factor: Option<f64>,
+    /// Its redundancy m − n.
+    pub redundancy: i64,
 }
 
 /// The content of `report.json`.
@@ -546,6 +551,8 @@ pub fn reconstruct(
             method: cov.method.clone(),
             seconds: cov.seconds,
             sigma: sigma_stats(&state, &cov),
+            variance_factor: cov.variance_factor,
+            redundancy: cov.redundancy,
         },
         stages,
         outputs,

@@ -13,7 +13,8 @@
 //!
 //! Metadata: `format = "pvfusion-volume"`, `version = "1"`, `voxel_size`, `truncation`,
 //! `max_depth` (`inf` allowed), `weighting` (`inv-sigma`/`inv-var`/`uniform`), `weight_cap`
-//! (`none` or a number), `alloc_stride`, `has_color` (`true`/`false`). Floats are written with
+//! (`none` or a number), `carve_sigma` (`none` or a number; optional, absent = `none`),
+//! `alloc_stride`, `has_color` (`true`/`false`). Floats are written with
 //! Rust's shortest round-trip formatting, so parameters re-load bit-exactly. Values are stored
 //! as f32, exactly as held in memory, so a re-loaded volume meshes to identical bytes.
 
@@ -73,6 +74,10 @@ impl Volume {
         meta.insert(
             "weight_cap".to_string(),
             p.weight_cap.map_or("none".to_string(), |c| c.to_string()),
+        );
+        meta.insert(
+            "carve_sigma".to_string(),
+            p.carve_sigma.map_or("none".to_string(), |c| c.to_string()),
         );
         meta.insert("alloc_stride".to_string(), p.alloc_stride.to_string());
         meta.insert("has_color".to_string(), self.has_color.to_string());
@@ -141,6 +146,11 @@ impl Volume {
             "none" => None,
             _ => Some(num("weight_cap")?),
         };
+        // Optional (volumes written before σ-aware carving existed have no key).
+        let carve_sigma = match meta.get("carve_sigma").map(String::as_str) {
+            None | Some("none") => None,
+            Some(_) => Some(num("carve_sigma")?),
+        };
         let sname = get("alloc_stride")?;
         let alloc_stride = sname
             .parse::<usize>()
@@ -162,6 +172,7 @@ impl Volume {
             max_depth: num("max_depth")?,
             weighting,
             weight_cap,
+            carve_sigma,
             alloc_stride,
         };
         params
@@ -303,6 +314,7 @@ mod tests {
     fn sample_volume() -> Volume {
         let mut params = VolumeParams::new(0.1, 0.4);
         params.weight_cap = Some(12.5);
+        params.carve_sigma = Some(0.37);
         params.weighting = Weighting::InvVar;
         let mut vol = Volume::new(params).unwrap();
         vol.set_has_color(true);

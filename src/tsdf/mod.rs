@@ -19,6 +19,7 @@
 //! skip unless 0 < z_m(u,v) ≤ max_depth and σ_z(u,v) finite and > 0
 //! sdf = z_m − p_c.z                         (projective z-difference, export units)
 //! skip if sdf < −τ;  sdf ← min(sdf, τ)
+//! with σ-aware carving (factor k): also skip if τ < sdf < k σ_z
 //! w   = 1/σ_z | 1/σ_z² | 1                  (Weighting)
 //! D ← (W D + w sdf) / (W + w),  C ← (W C + w rgb) / (W + w)
 //! Q ← Q + w² σ_z²,              W ← W + w
@@ -105,6 +106,11 @@ pub struct VolumeParams {
     pub weighting: Weighting,
     /// Optional cap on the accumulated weight `W` (off by default).
     pub weight_cap: Option<f64>,
+    /// σ-aware carving (off by default): a measurement updates a voxel in front of its
+    /// surface by more than `τ` (free space, `sdf > τ`) only when `sdf ≥ k σ_z`, with `k`
+    /// this value and `σ_z` the pixel's std as given to [`Volume::integrate`]. Voxels with
+    /// `τ < sdf < k σ_z` are left alone: the measurement cannot tell them from the surface.
+    pub carve_sigma: Option<f64>,
     /// Pixel stride of the block-allocation pass (default 2; 1 samples every pixel). Only the
     /// allocation is subsampled: every voxel of an allocated block is updated from its own
     /// nearest pixel.
@@ -121,6 +127,7 @@ impl VolumeParams {
             max_depth: f64::INFINITY,
             weighting: Weighting::InvSigma,
             weight_cap: None,
+            carve_sigma: None,
             alloc_stride: 2,
         }
     }
@@ -140,6 +147,11 @@ impl VolumeParams {
         if let Some(c) = self.weight_cap {
             if !(c.is_finite() && c > 0.0) {
                 return bad(format!("weight cap must be > 0, got {c}"));
+            }
+        }
+        if let Some(k) = self.carve_sigma {
+            if !(k.is_finite() && k > 0.0) {
+                return bad(format!("carve sigma factor must be > 0, got {k}"));
             }
         }
         if self.alloc_stride == 0 {
@@ -607,6 +619,7 @@ impl Volume {
             haz,
             tau: p.truncation as f32,
             cap: p.weight_cap.map(|c| c as f32),
+            carve: p.carve_sigma.unwrap_or(0.0) as f32,
             wd_f: wd as f32,
             ht_f: ht as f32,
             wd,
@@ -826,6 +839,8 @@ struct UpdateCtx<'a> {
     tau: f32,
     /// Weight cap.
     cap: Option<f32>,
+    /// σ-aware carving factor `k` (0 = off).
+    carve: f32,
     /// Image size as f32 and the row stride.
     wd_f: f32,
     ht_f: f32,
@@ -916,7 +931,12 @@ fn update_block<const CAP: bool>(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -
         let w_olds: [f32; BLOCK] = std::array::from_fn(|l| rw[l]);
         for l in 0..BLOCK {
             let sdf = zm[l] - hz[l];
-            let ok = (zm[l] > 0.0) & (sdf >= -c.tau);
+            let mut ok = (zm[l] > 0.0) & (sdf >= -c.tau);
+            if c.carve > 0.0 {
+                // σ_z = √(w² σ_z²) / w; the same f32 operations as the AVX2 kernel.
+                let sigma = qm[l].sqrt() / wm[l];
+                ok &= !((sdf > c.tau) & (sdf < c.carve * sigma));
+            }
             let sdf = sdf.min(c.tau);
             let w = wm[l];
             let w_old = w_olds[l];
@@ -1179,6 +1199,11 @@ pub(crate) mod tests {
                         if sdf < -p.truncation {
                             continue;
                         }
+                        if let Some(k) = p.carve_sigma {
+                            if sdf > p.truncation && sdf < k * sg {
+                                continue;
+                            }
+                        }
                         let sdf = sdf.min(p.truncation);
                         let w = p.weighting.weight(sg);
                         let vi = Block::index(lx, ly, lz);
@@ -1201,7 +1226,69 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn sigma_carving_leaves_the_free_space_near_an_uncertain_surface_alone() {
+        // Plane z = 2, σ_z = 0.09, τ = 0.12, voxels 0.05: along the optical axis the voxels
+        // at sdf = 2 − z ∈ {0.15, 0.2} lie in (τ, 2.5 σ_z = 0.225) and are skipped with
+        // carving; the band (sdf ≤ τ) and the far free space (sdf ≥ 0.25) are updated.
+        let column = |carve: Option<f64>| -> Vec<(i32, f32, f32)> {
+            let mut params = VolumeParams::new(0.05, 0.12);
+            params.alloc_stride = 1;
+            params.carve_sigma = carve;
+            let mut vol = Volume::new(params).unwrap();
+            let (w, h) = (64, 48);
+            let depth = vec![2.0f32; w * h];
+            let sigma = vec![0.09f32; w * h];
+            vol.integrate(&DepthFrame {
+                width: w,
+                height: h,
+                depth: &depth,
+                depth_sigma: &sigma,
+                color: None,
+                intrinsics: [50.0, 50.0, 31.5, 23.5],
+                cam_from_world: Se3::identity(),
+            })
+            .unwrap();
+            (32..=43)
+                .map(|gz: i32| {
+                    let b = vol.block([0, 0, gz.div_euclid(8)]).unwrap();
+                    let i = Block::index(0, 0, gz.rem_euclid(8) as usize);
+                    (gz, b.weight[i], b.sdf[i])
+                })
+                .collect()
+        };
+        for (gz, w, d) in column(None) {
+            let sdf = 2.0 - gz as f32 * 0.05;
+            assert_eq!(w > 0.0, sdf >= -0.12 - 1e-6, "plain, voxel {gz}");
+            if w > 0.0 {
+                assert!((d - sdf.min(0.12)).abs() < 1e-5, "plain, voxel {gz}: {d}");
+            }
+        }
+        for (gz, w, d) in column(Some(2.5)) {
+            let sdf = 2.0 - gz as f32 * 0.05;
+            let skipped = gz == 36 || gz == 37; // z = 1.8, 1.85
+            let expect = sdf >= -0.12 - 1e-6 && !skipped;
+            assert_eq!(w > 0.0, expect, "carving, voxel {gz}");
+            if w > 0.0 {
+                assert!((d - sdf.min(0.12)).abs() < 1e-5, "carving, voxel {gz}: {d}");
+            }
+        }
+        let mut params = VolumeParams::new(0.05, 0.12);
+        params.carve_sigma = Some(0.0);
+        assert!(Volume::new(params).is_err());
+    }
+
+    #[test]
     fn lane_wise_update_matches_the_per_voxel_f64_reference() {
+        lane_wise_update_matches_reference(None);
+    }
+
+    #[test]
+    fn lane_wise_update_with_sigma_carving_matches_the_reference() {
+        // σ ≈ 0.06–0.1, so 3 σ_z is past τ = 0.12: part of the free space is left alone.
+        lane_wise_update_matches_reference(Some(3.0));
+    }
+
+    fn lane_wise_update_matches_reference(carve_sigma: Option<f64>) {
         // A tilted plane with a bump, seen obliquely, two frames; inv-var weights and a cap
         // so that every branch of the kernel runs.
         let (w, h) = (96, 72);
@@ -1210,6 +1297,7 @@ pub(crate) mod tests {
         params.weighting = Weighting::InvVar;
         params.weight_cap = Some(3000.0);
         params.max_depth = 3.5;
+        params.carve_sigma = carve_sigma;
         let poses = [
             look_at(Vector3::new(0.1, -0.2, -0.3), Vector3::new(0.4, 0.3, 2.5)),
             look_at(Vector3::new(-0.3, 0.1, 0.2), Vector3::new(0.2, 0.2, 2.4)),
@@ -1291,12 +1379,18 @@ pub(crate) mod tests {
 
     /// Integrates the oracle test's scene with colour, a cap and every weighting, once with
     /// the AVX2 kernel (when the CPU has it) and once with the portable one.
-    fn fuse_test_scene(simd: bool, weighting: Weighting, cap: Option<f64>) -> Volume {
+    fn fuse_test_scene(
+        simd: bool,
+        weighting: Weighting,
+        cap: Option<f64>,
+        carve_sigma: Option<f64>,
+    ) -> Volume {
         let (w, h) = (96, 72);
         let k = [80.0, 80.0, 47.5, 35.5];
         let mut params = VolumeParams::new(0.03, 0.12);
         params.weighting = weighting;
         params.weight_cap = cap;
+        params.carve_sigma = carve_sigma;
         params.max_depth = 3.5;
         let mut vol = Volume::new(params).unwrap();
         vol.set_simd(simd);
@@ -1337,13 +1431,14 @@ pub(crate) mod tests {
 
     #[test]
     fn avx2_and_portable_kernels_are_bit_identical() {
-        for (weighting, cap) in [
-            (Weighting::InvSigma, None),
-            (Weighting::InvVar, Some(500.0)),
-            (Weighting::Uniform, Some(2.5)),
+        for (weighting, cap, carve) in [
+            (Weighting::InvSigma, None, None),
+            (Weighting::InvVar, Some(500.0), None),
+            (Weighting::Uniform, Some(2.5), None),
+            (Weighting::InvSigma, None, Some(3.0)),
         ] {
-            let a = fuse_test_scene(true, weighting, cap);
-            let b = fuse_test_scene(false, weighting, cap);
+            let a = fuse_test_scene(true, weighting, cap, carve);
+            let b = fuse_test_scene(false, weighting, cap, carve);
             assert_eq!(a.blocks().len(), b.blocks().len());
             let mut observed = 0;
             for (x, y) in a.blocks().iter().zip(b.blocks()) {

@@ -111,6 +111,23 @@ pub(super) unsafe fn update_block_avx2<const CAP: bool>(
         // Only the lanes that update need w and q; the others are not used.
         let wm = _mm256_mask_i32gather_ps::<4>(zero, mw, pix, upd);
         let qm = _mm256_mask_i32gather_ps::<4>(zero, mq, pix, upd);
+        let (upd, upd_bits) = if c.carve > 0.0 {
+            // σ-aware carving: drop τ < sdf < k σ_z, σ_z = √(w² σ_z²) / w.
+            let sigma = _mm256_div_ps(_mm256_sqrt_ps(qm), wm);
+            let lim = _mm256_mul_ps(_mm256_set1_ps(c.carve), sigma);
+            let near = _mm256_and_ps(
+                _mm256_cmp_ps::<_CMP_GT_OQ>(sdf, tau),
+                _mm256_cmp_ps::<_CMP_LT_OQ>(sdf, lim),
+            );
+            let upd = _mm256_andnot_ps(near, upd);
+            let bits = _mm256_movemask_ps(upd) as u32;
+            if bits == 0 {
+                continue;
+            }
+            (upd, bits)
+        } else {
+            (upd, upd_bits)
+        };
         // (3) Update by selects.
         let base = row_i * BLOCK;
         let ps = b_sdf.as_mut_ptr().add(base);

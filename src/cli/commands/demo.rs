@@ -22,7 +22,13 @@ pub fn run(a: &DemoArgs, quiet: bool) -> Result<ExitCode> {
     if a.paper_bound.is_nan() || a.paper_bound <= 0.0 {
         bail!("--paper-bound must be positive, got {}", a.paper_bound);
     }
+    if let Some(k) = a.carve_sigma {
+        if !(k > 0.0 && k.is_finite()) {
+            bail!("--carve-sigma must be positive, got {k}");
+        }
+    }
     let mut p = DemoParams::new(input, a.out.clone());
+    p.fusion.carve_sigma = a.carve_sigma;
     p.paper_bound = a.paper_bound;
     p.observed_gt = a.observed_gt.clone();
     p.sweep_bounds = parse_bounds(&a.sweep_bounds)

@@ -80,6 +80,11 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
             bail!("--weight-cap must be positive, got {c}");
         }
     }
+    if let Some(k) = a.carve_sigma {
+        if !(k > 0.0 && k.is_finite()) {
+            bail!("--carve-sigma must be positive, got {k}");
+        }
+    }
     let weighting = Weighting::from_name(&a.weighting).unwrap_or(Weighting::InvSigma);
     let fusion = FusionParams {
         upsample,
@@ -91,6 +96,7 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
         max_depth: auto_or_positive("--max-depth", &a.max_depth)?,
         filter,
         weight_cap: a.weight_cap,
+        carve_sigma: a.carve_sigma,
         bound: mesh_bound(&a.mesh, weighting)?,
         colors: !a.no_color,
         memory_budget: None,
