@@ -285,6 +285,8 @@ fn variance_of_unit_weight_calibrates_sigma_and_drives_sigma_carving() {
     // σ̂₀ σ_d/d against the actual log inverse-depth error (after removing the global
     // scale): the robust ratio is near 1, where the raw σ_d is hundreds of times too large.
     let d = SafeTensorsFile::open(out.join("depths.safetensors")).unwrap();
+    let meta_f: f64 = d.metadata()["variance_factor"].parse().unwrap();
+    assert_eq!(meta_f, f);
     let truth = SafeTensorsFile::open(seq.join("truth/truth.safetensors")).unwrap();
     let est = d.tensor("disps").unwrap().to_f64_vec();
     let var = d.tensor("disps_var").unwrap().to_f64_vec();

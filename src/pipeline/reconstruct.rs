@@ -591,6 +591,10 @@ pub fn write_trajectory(
 /// | `timestamps` | [N] | I64, the export's keyframe timestamps |
 /// | `depth` | [N, H, W] | F32: full-resolution depth after upsampling and the depth range (0 = invalid) |
 /// | `depth_sigma` | [N, H, W] | F32: its standard deviation σ_z = σ_d / d² (+∞ = invalid) |
+///
+/// Metadata: `format = "pvfusion-depths"`, `version = "1"`, `variance_factor` (the BA's
+/// variance of unit weight σ̂₀², not applied to any tensor: `σ̂₀ · σ` is a std in physical
+/// units; `none` without redundancy).
 pub fn write_depths(
     path: &Path,
     export: &FrontendExport,
@@ -602,6 +606,11 @@ pub fn write_depths(
     let mut meta = BTreeMap::new();
     meta.insert("format".to_string(), "pvfusion-depths".to_string());
     meta.insert("version".to_string(), "1".to_string());
+    meta.insert(
+        "variance_factor".to_string(),
+        cov.variance_factor
+            .map_or("none".to_string(), |f| f.to_string()),
+    );
     let specs = vec![
         TensorSpec::new("poses", Dtype::F64, &[n, 7]),
         TensorSpec::new("disps", Dtype::F64, &[n, h, w]),

@@ -242,6 +242,14 @@ pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
             100.0 * s.relative_percentiles[2],
             s.pixels
         );
+        if let Some(v) = r.covariance.variance_factor {
+            println!(
+                "  variance of unit weight {v:.3e} (redundancy {}): sigma_d in physical units is {:.3e} x the reported one (median relative {:.2}%)",
+                r.covariance.redundancy,
+                v.sqrt(),
+                100.0 * v.sqrt() * s.relative_percentiles[2]
+            );
+        }
         let f = &r.fusion;
         println!(
             "fusion: {} keyframes, voxel {:.4}, truncation {:.4}, {} blocks, {:.1} ms per keyframe; mesh at {} ({}): {} vertices, {} triangles",
