@@ -160,3 +160,34 @@ fn a_missing_observed_cloud_fails_before_any_work() {
     assert!(stderr(&o).contains("no-such-cloud.ply"), "{}", stderr(&o));
     assert!(!out.join("trajectory.txt").exists());
 }
+
+/// `--carve-sigma` reaches the weighted volume only; the baselines stay plain TSDF fusion.
+#[test]
+fn carve_sigma_applies_to_the_weighted_volume_only() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = crate::util::synth_tiny(dir.path());
+    let out = dir.path().join("demo");
+    let o = pvfusion()
+        .args(["-q", "demo", "--carve-sigma", "2", "--sweep-bounds", "inf"])
+        .arg("--dataset")
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let j: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("demo.json")).unwrap()).unwrap();
+    let fusion = j["fusion"].as_array().unwrap();
+    assert!(fusion[0]["carve_sigma_volume"].is_null());
+    assert!(fusion[1]["carve_sigma_volume"].is_null());
+    assert!(fusion[2]["carve_sigma_volume"].as_f64().unwrap() > 0.0);
+    let methods = j["methods"].as_array().unwrap();
+    assert!(!methods[0]["options"].as_str().unwrap().contains("carve"));
+    assert!(methods[2]["options"]
+        .as_str()
+        .unwrap()
+        .ends_with("--carve-sigma 2"));
+    let text = std::fs::read_to_string(out.join("demo.txt")).unwrap();
+    assert!(text.contains("σ-aware carving (--carve-sigma 2"), "{text}");
+}
