@@ -276,6 +276,7 @@ fn variance_of_unit_weight_calibrates_sigma_and_drives_sigma_carving() {
         serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     let f = report["covariance"]["variance_factor"].as_f64().unwrap();
     assert!(report["covariance"]["redundancy"].as_i64().unwrap() > 0);
+    assert_eq!(report["fusion"]["carve_sigma"].as_f64(), Some(2.0));
     let k = report["fusion"]["carve_sigma_volume"].as_f64().unwrap();
     assert!((k - 2.0 * f.sqrt()).abs() <= 1e-12 * k, "{k} vs {f}");
     let vol = SafeTensorsFile::open(out.join("volume.safetensors")).unwrap();

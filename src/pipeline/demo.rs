@@ -525,14 +525,14 @@ pub fn demo_text(r: &DemoResult) -> String {
             }
         );
     }
-    if let Some(k) = r.fusion.get(2).and_then(|f| f.carve_sigma_volume) {
+    if let Some((k, kv)) = r
+        .fusion
+        .get(2)
+        .and_then(|f| f.carve_sigma.zip(f.carve_sigma_volume))
+    {
         let _ = writeln!(
             s,
-            "uncertainty-weighted volume: σ-aware carving ({}; free space only at sdf ≥ {k:.4e} σ_z)",
-            r.methods
-                .get(2)
-                .and_then(|m| m.options.split(" --").find(|o| o.starts_with("carve-sigma")))
-                .map_or("carve-sigma".to_string(), |o| format!("--{o}"))
+            "uncertainty-weighted volume: σ-aware carving (--carve-sigma {k}; free space only at sdf ≥ {kv:.4e} σ_z)"
         );
     }
     if let Some(g) = r.accuracy_gain {

@@ -292,8 +292,11 @@ pub struct FusionReport {
     pub voxel_size: f64,
     /// Truncation used.
     pub truncation: f64,
-    /// σ-aware carving: the factor applied to σ_z in the front end's scale (`k σ̂₀`);
-    /// `null` when off.
+    /// σ-aware carving: the factor `K` asked for (physical standard deviations); `null`
+    /// when off.
+    pub carve_sigma: Option<f64>,
+    /// The factor it gives on σ_z in the front end's scale (`K σ̂₀`), as the volume stores
+    /// it; `null` when off.
     pub carve_sigma_volume: Option<f64>,
     /// Depth range used.
     pub depth_range: [f64; 2],
@@ -448,6 +451,7 @@ pub fn fuse(
     let mut report = FusionReport {
         voxel_size: voxel,
         truncation: trunc,
+        carve_sigma: params.carve_sigma,
         carve_sigma_volume: vp.carve_sigma,
         depth_range: range,
         keyframes: 0,
