@@ -431,11 +431,15 @@ pub fn fuse(
         (None, _) => None,
         (Some(k), Some(f)) if f > 0.0 && f.is_finite() => Some(k * f.sqrt()),
         (Some(_), f) => {
+            let why = match f {
+                None => "more weighted residuals than parameters".to_string(),
+                Some(f) => format!("a positive finite estimate, got {f}"),
+            };
             return Err(Error::Invalid(format!(
-                "--carve-sigma needs the BA's variance of unit weight, which is not \
-                 available (estimate {f:?}, redundancy m − n = {})",
+                "--carve-sigma needs the BA's variance of unit weight, which needs {why} \
+                 (redundancy m − n = {})",
                 cov.redundancy
-            )))
+            )));
         }
     };
     let mut volume = Volume::new(vp)?;

@@ -497,7 +497,28 @@ mod tests {
                     (dt, shape, v)
                 }),
             ),
+            (
+                "carve_sigma",
+                Box::new(|m| {
+                    m.insert("carve_sigma".into(), "two".into());
+                }),
+                Box::new(keep),
+            ),
         ];
+        // A volume written before σ-aware carving existed (no key) reads as carving off.
+        let keep_all = |n: &str, v: Vec<f32>| keep(n, v);
+        rewrite(
+            &good,
+            &bad,
+            &|m: &mut BTreeMap<String, String>| {
+                m.remove("carve_sigma");
+            },
+            &keep_all,
+        );
+        assert_eq!(
+            Volume::read_safetensors(&bad).unwrap().params().carve_sigma,
+            None
+        );
         for (field, me, te) in &cases {
             rewrite(&good, &bad, &**me, &**te);
             let e = Volume::read_safetensors(&bad).unwrap_err();
