@@ -251,12 +251,8 @@ pub(crate) fn from_linearization(
 /// are not estimated from the data and count in neither).
 fn variance_of_unit_weight(lin: &Linearization, graph: &Graph) -> (Option<f64>, i64) {
     let m: usize = lin.edges.iter().map(|e| e.components).sum();
-    let depths: usize = lin
-        .frames
-        .iter()
-        .map(|f| f.c_data.iter().filter(|&&c| c > 0.0).count())
-        .sum();
-    let n = 6 * graph.free_kf.len() + depths;
+    let pixels: usize = lin.frames.iter().map(|f| f.c_data.len()).sum();
+    let n = 6 * graph.free_kf.len() + pixels - lin.unobserved_pixels();
     let redundancy = m as i64 - n as i64;
     let factor = (redundancy > 0).then(|| 2.0 * lin.cost / redundancy as f64);
     (factor, redundancy)

@@ -133,6 +133,16 @@ pub(crate) struct Linearization {
     pub cost: f64,
 }
 
+impl Linearization {
+    /// Optimised pixels whose depth diagonal has no data term (held only by η).
+    pub fn unobserved_pixels(&self) -> usize {
+        self.frames
+            .iter()
+            .map(|f| f.c_data.iter().filter(|&&c| c <= 0.0).count())
+            .sum()
+    }
+}
+
 /// `η(p) = eta_scale · damping(k, p) + eta_eps`.
 #[inline]
 pub(crate) fn eta(export: &FrontendExport, params: &BaParams, k: usize, p: usize) -> f64 {

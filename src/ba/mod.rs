@@ -704,11 +704,7 @@ fn solve_impl(
             iteration: None,
         });
     }
-    let unobserved_pixels: usize = lin
-        .frames
-        .iter()
-        .map(|f| f.c_data.iter().filter(|&&c| c <= 0.0).count())
-        .sum();
+    let unobserved_pixels = lin.unobserved_pixels();
     if unobserved_pixels > 0 {
         warnings.push(format!(
             "{unobserved_pixels} optimised pixel(s) have no valid observation: their depth \

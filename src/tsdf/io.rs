@@ -506,14 +506,13 @@ mod tests {
             ),
         ];
         // A volume written before σ-aware carving existed (no key) reads as carving off.
-        let keep_all = |n: &str, v: Vec<f32>| keep(n, v);
         rewrite(
             &good,
             &bad,
             &|m: &mut BTreeMap<String, String>| {
                 m.remove("carve_sigma");
             },
-            &keep_all,
+            &keep,
         );
         assert_eq!(
             Volume::read_safetensors(&bad).unwrap().params().carve_sigma,

@@ -1007,15 +1007,13 @@ pub(crate) mod tests {
         Se3::new(rot, eye).inverse()
     }
 
-    #[test]
-    fn single_frame_of_a_plane_gives_exact_z_difference_and_weights() {
-        let mut params = VolumeParams::new(0.05, 0.2);
-        params.alloc_stride = 1;
-        let mut vol = Volume::new(params).unwrap();
+    /// Integrates a 64 × 48 view of the fronto-parallel plane at depth `z`, every pixel with
+    /// std `sigma`, from the identity pose.
+    fn integrate_plane(vol: &mut Volume, z: f32, sigma: f32) -> IntegrateStats {
         let (w, h) = (64, 48);
-        let depth = vec![2.0f32; w * h];
-        let sigma = vec![0.1f32; w * h];
-        let frame = DepthFrame {
+        let depth = vec![z; w * h];
+        let sigma = vec![sigma; w * h];
+        vol.integrate(&DepthFrame {
             width: w,
             height: h,
             depth: &depth,
@@ -1023,10 +1021,18 @@ pub(crate) mod tests {
             color: None,
             intrinsics: [50.0, 50.0, 31.5, 23.5],
             cam_from_world: Se3::identity(),
-        };
-        let st = vol.integrate(&frame).unwrap();
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn single_frame_of_a_plane_gives_exact_z_difference_and_weights() {
+        let mut params = VolumeParams::new(0.05, 0.2);
+        params.alloc_stride = 1;
+        let mut vol = Volume::new(params).unwrap();
+        let st = integrate_plane(&mut vol, 2.0, 0.1);
         assert!(st.new_blocks > 0 && st.updated_voxels > 0);
-        vol.integrate(&frame).unwrap();
+        integrate_plane(&mut vol, 2.0, 0.1);
         let mut seen = 0;
         for b in vol.blocks() {
             for lz in 0..8 {
@@ -1235,19 +1241,7 @@ pub(crate) mod tests {
             params.alloc_stride = 1;
             params.carve_sigma = carve;
             let mut vol = Volume::new(params).unwrap();
-            let (w, h) = (64, 48);
-            let depth = vec![2.0f32; w * h];
-            let sigma = vec![0.09f32; w * h];
-            vol.integrate(&DepthFrame {
-                width: w,
-                height: h,
-                depth: &depth,
-                depth_sigma: &sigma,
-                color: None,
-                intrinsics: [50.0, 50.0, 31.5, 23.5],
-                cam_from_world: Se3::identity(),
-            })
-            .unwrap();
+            integrate_plane(&mut vol, 2.0, 0.09);
             (32..=43)
                 .map(|gz: i32| {
                     let b = vol.block([0, 0, gz.div_euclid(8)]).unwrap();
@@ -1256,20 +1250,18 @@ pub(crate) mod tests {
                 })
                 .collect()
         };
-        for (gz, w, d) in column(None) {
-            let sdf = 2.0 - gz as f32 * 0.05;
-            assert_eq!(w > 0.0, sdf >= -0.12 - 1e-6, "plain, voxel {gz}");
-            if w > 0.0 {
-                assert!((d - sdf.min(0.12)).abs() < 1e-5, "plain, voxel {gz}: {d}");
-            }
-        }
-        for (gz, w, d) in column(Some(2.5)) {
-            let sdf = 2.0 - gz as f32 * 0.05;
-            let skipped = gz == 36 || gz == 37; // z = 1.8, 1.85
-            let expect = sdf >= -0.12 - 1e-6 && !skipped;
-            assert_eq!(w > 0.0, expect, "carving, voxel {gz}");
-            if w > 0.0 {
-                assert!((d - sdf.min(0.12)).abs() < 1e-5, "carving, voxel {gz}: {d}");
+        // Without carving nothing in front is skipped; with it, z = 1.8 and 1.85.
+        for (carve, skipped) in [(None, &[][..]), (Some(2.5), &[36, 37][..])] {
+            for (gz, w, d) in column(carve) {
+                let sdf = 2.0 - gz as f32 * 0.05;
+                let expect = sdf >= -0.12 - 1e-6 && !skipped.contains(&gz);
+                assert_eq!(w > 0.0, expect, "carve {carve:?}, voxel {gz}");
+                if w > 0.0 {
+                    assert!(
+                        (d - sdf.min(0.12)).abs() < 1e-5,
+                        "carve {carve:?}, voxel {gz}: {d}"
+                    );
+                }
             }
         }
         let mut params = VolumeParams::new(0.05, 0.12);

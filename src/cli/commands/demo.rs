@@ -8,6 +8,7 @@ use pvfusion::pipeline::evaluate::{parse_bounds, sweep_text};
 use pvfusion::synth::{Preset, SynthOptions};
 
 use crate::cli::args::DemoArgs;
+use crate::cli::commands::reconstruct::positive_or_none;
 use crate::cli::progress::StageBars;
 
 /// Runs the comparison and prints the table and the sweep.
@@ -22,13 +23,8 @@ pub fn run(a: &DemoArgs, quiet: bool) -> Result<ExitCode> {
     if a.paper_bound.is_nan() || a.paper_bound <= 0.0 {
         bail!("--paper-bound must be positive, got {}", a.paper_bound);
     }
-    if let Some(k) = a.carve_sigma {
-        if !(k > 0.0 && k.is_finite()) {
-            bail!("--carve-sigma must be positive, got {k}");
-        }
-    }
     let mut p = DemoParams::new(input, a.out.clone());
-    p.fusion.carve_sigma = a.carve_sigma;
+    p.fusion.carve_sigma = positive_or_none("--carve-sigma", a.carve_sigma)?;
     p.paper_bound = a.paper_bound;
     p.observed_gt = a.observed_gt.clone();
     p.sweep_bounds = parse_bounds(&a.sweep_bounds)

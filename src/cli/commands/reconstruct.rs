@@ -75,16 +75,6 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
     } else {
         DepthFilter::None
     };
-    if let Some(c) = a.weight_cap {
-        if !(c > 0.0 && c.is_finite()) {
-            bail!("--weight-cap must be positive, got {c}");
-        }
-    }
-    if let Some(k) = a.carve_sigma {
-        if !(k > 0.0 && k.is_finite()) {
-            bail!("--carve-sigma must be positive, got {k}");
-        }
-    }
     let weighting = Weighting::from_name(&a.weighting).unwrap_or(Weighting::InvSigma);
     let fusion = FusionParams {
         upsample,
@@ -95,8 +85,8 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
         min_depth: a.min_depth,
         max_depth: auto_or_positive("--max-depth", &a.max_depth)?,
         filter,
-        weight_cap: a.weight_cap,
-        carve_sigma: a.carve_sigma,
+        weight_cap: positive_or_none("--weight-cap", a.weight_cap)?,
+        carve_sigma: positive_or_none("--carve-sigma", a.carve_sigma)?,
         bound: mesh_bound(&a.mesh, weighting)?,
         colors: !a.no_color,
         memory_budget: None,
@@ -113,6 +103,14 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
         format,
         ascii: a.mesh.ascii,
     })
+}
+
+/// An optional value that, when given, must be a positive finite number.
+pub(crate) fn positive_or_none(name: &str, v: Option<f64>) -> Result<Option<f64>> {
+    match v {
+        Some(x) if !(x > 0.0 && x.is_finite()) => bail!("{name} must be positive, got {x}"),
+        _ => Ok(v),
+    }
 }
 
 /// `auto` → None, otherwise a positive finite number.
