@@ -144,16 +144,13 @@ impl VolumeParams {
         if !(self.max_depth > 0.0) {
             return bad(format!("max depth must be > 0, got {}", self.max_depth));
         }
-        if let Some(c) = self.weight_cap {
-            if !(c.is_finite() && c > 0.0) {
-                return bad(format!("weight cap must be > 0, got {c}"));
-            }
-        }
-        if let Some(k) = self.carve_sigma {
-            if !(k.is_finite() && k > 0.0) {
-                return bad(format!("carve sigma factor must be > 0, got {k}"));
-            }
-        }
+        // Optional factors: absent, or positive and finite.
+        let positive = |what: &str, v: Option<f64>| match v {
+            Some(x) if !(x.is_finite() && x > 0.0) => bad(format!("{what} must be > 0, got {x}")),
+            _ => Ok(()),
+        };
+        positive("weight cap", self.weight_cap)?;
+        positive("carve sigma factor", self.carve_sigma)?;
         if self.alloc_stride == 0 {
             return bad("allocation stride must be ≥ 1".into());
         }
