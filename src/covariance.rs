@@ -248,12 +248,20 @@ pub(crate) fn from_linearization(
 }
 
 /// `(σ̂₀², m − n)` of a linearisation: `σ̂₀² = 2 cost / (m − n)` with `m` the weighted
-/// residual components and `n = 6 P + ` the pixels with a data term (pixels held only by η
-/// are not estimated from the data and count in neither).
+/// residual components and `n` the parameters the data determine: `6 P +` the pixels with a
+/// data term (pixels held only by η are not estimated from the data and count in neither),
+/// less the data's null space that the fixed poses leave — the monocular scale with one
+/// fixed pose, the 6-DoF gauge and the scale with none (`n = rank J`; η holds those
+/// directions, it does not measure them).
 fn variance_of_unit_weight(lin: &Linearization, graph: &Graph) -> (Option<f64>, i64) {
     let m: usize = lin.edges.iter().map(|e| e.components).sum();
     let pixels: usize = lin.frames.iter().map(|f| f.c_data.len()).sum();
-    let n = 6 * graph.free_kf.len() + pixels - lin.unobserved_pixels();
+    let null_space = match graph.fixed_kf.len() {
+        0 => 7,
+        1 => 1,
+        _ => 0,
+    };
+    let n = 6 * graph.free_kf.len() + pixels - lin.unobserved_pixels() - null_space;
     let redundancy = m as i64 - n as i64;
     let factor = (redundancy > 0).then(|| 2.0 * lin.cost / redundancy as f64);
     (factor, redundancy)
@@ -347,8 +355,16 @@ mod tests {
         export.disps = truth.disps.iter().map(|&d| d as f32).collect();
         let (state, _) = crate::ba::solve(&export, &params, &mut |_, _| {}).unwrap();
         let cov = compute(&export, &state, &params).unwrap();
-        let n = 6 * 7 + 8 * 80; // every pixel of every frame is observed here
+        // Every pixel of every frame is observed here; one fixed pose leaves the scale free.
+        let n = 6 * 7 + 8 * 80 - 1;
         assert_eq!(cov.redundancy, weighted as i64 - n as i64);
+        // Two fixed poses fix the scale too: one parameter more is determined by the data.
+        let two = BaParams {
+            fix_poses: 2,
+            ..params
+        };
+        let cov2 = compute(&export, &state, &two).unwrap();
+        assert_eq!(cov2.redundancy, weighted as i64 - (6 * 6 + 8 * 80) as i64);
         let f = cov.variance_factor.unwrap();
         // Redundancy ≈ 3 060: the estimate's relative std is √(2 / 3 060) ≈ 2.6 %.
         assert!(

@@ -24,33 +24,48 @@ pub fn so3_exp(phi: &Vector3<f64>) -> UnitQuaternion<f64> {
     UnitQuaternion::from_scaled_axis(*phi)
 }
 
-/// SO(3) logarithm: the rotation vector (radians, |φ| ≤ π).
+/// SO(3) logarithm: the rotation vector (radians, |φ| ≤ π). nalgebra takes the angle as
+/// `2 atan2(|v|, |w|)`, which keeps full relative precision for small rotations.
 pub fn so3_log(q: &UnitQuaternion<f64>) -> Vector3<f64> {
     q.scaled_axis()
 }
 
 /// The left Jacobian `V(φ)` of SO(3), which maps τ to the translation of `Exp([τ, φ])`.
+///
+/// `V = I + a [φ]× + b [φ]×²` with `a = (1 − cos θ)/θ² = 2 sin²(θ/2)/θ²` (the half-angle form
+/// has no cancellation) and `b = (θ − sin θ)/θ³`, which cancels for small θ and is taken from
+/// its series `1/6 − θ²/120 + θ⁴/5040` below θ = 10⁻² (next term θ⁶/362880 < 3·10⁻¹⁸).
 pub fn so3_left_jacobian(phi: &Vector3<f64>) -> Matrix3<f64> {
     let theta2 = phi.norm_squared();
     let k = skew(phi);
-    if theta2 < 1e-10 {
-        return Matrix3::identity() + 0.5 * k + (1.0 / 6.0) * k * k;
-    }
     let theta = theta2.sqrt();
-    let a = (1.0 - theta.cos()) / theta2;
-    let b = (theta - theta.sin()) / (theta2 * theta);
+    let a = if theta2 < 1e-16 {
+        0.5 - theta2 / 24.0
+    } else {
+        let s = (0.5 * theta).sin();
+        2.0 * s * s / theta2
+    };
+    let b = if theta < 1e-2 {
+        1.0 / 6.0 - theta2 / 120.0 + theta2 * theta2 / 5040.0
+    } else {
+        (theta - theta.sin()) / (theta2 * theta)
+    };
     Matrix3::identity() + a * k + b * k * k
 }
 
-/// Inverse of [`so3_left_jacobian`].
+/// Inverse of [`so3_left_jacobian`]: `V⁻¹ = I − ½ [φ]× + c [φ]×²` with
+/// `c = (1 − (θ/2) / tan(θ/2)) / θ²`, which cancels for small θ and is taken from its series
+/// `1/12 + θ²/720 + θ⁴/30240` below θ = 10⁻² (next term θ⁶/1209600 < 10⁻¹⁸).
 pub fn so3_left_jacobian_inv(phi: &Vector3<f64>) -> Matrix3<f64> {
     let theta2 = phi.norm_squared();
     let k = skew(phi);
-    if theta2 < 1e-10 {
-        return Matrix3::identity() - 0.5 * k + (1.0 / 12.0) * k * k;
-    }
     let theta = theta2.sqrt();
-    let c = (1.0 - theta * theta.sin() / (2.0 * (1.0 - theta.cos()))) / theta2;
+    let c = if theta < 1e-2 {
+        1.0 / 12.0 + theta2 / 720.0 + theta2 * theta2 / 30240.0
+    } else {
+        let half = 0.5 * theta;
+        (1.0 - half / half.tan()) / theta2
+    };
     Matrix3::identity() - 0.5 * k + c * k * k
 }
 
@@ -384,6 +399,54 @@ mod tests {
             t.translation,
             Vector3::new(1e-7, -2e-7, 3e-7),
             epsilon = 1e-14
+        );
+    }
+
+    /// `Log(Exp(ξ)) = ξ` to full precision across the small-angle range where the closed
+    /// forms of `V` and `V⁻¹` cancel (θ − sin θ, 1 − (θ/2)/tan(θ/2)), and `V V⁻¹ = I`. The
+    /// previous closed form of `V⁻¹` lost 8·10⁻⁸ of the translation at θ = 10⁻⁵.
+    #[test]
+    fn small_rotations_keep_relative_precision() {
+        for &theta in &[
+            0.0, 1e-12, 1e-9, 1e-7, 1e-5, 1e-4, 1e-3, 5e-3, 1e-2, 2e-2, 0.3, 3.0,
+        ] {
+            let axis = Vector3::new(0.36, -0.48, 0.8);
+            let phi = axis * theta;
+            let xi = Vector6::new(0.7, -1.3, 0.4, phi.x, phi.y, phi.z);
+            let back = Se3::exp(&xi).log();
+            let rot_err = (Vector3::new(back[3], back[4], back[5]) - phi).norm();
+            assert!(
+                rot_err <= 4.0 * f64::EPSILON * theta.max(f64::MIN_POSITIVE),
+                "θ = {theta}: rotation error {rot_err:e}"
+            );
+            let trans_err =
+                (Vector3::new(back[0], back[1], back[2]) - Vector3::new(0.7, -1.3, 0.4)).norm();
+            assert!(
+                trans_err < 1e-14,
+                "θ = {theta}: translation error {trans_err:e}"
+            );
+            let prod = so3_left_jacobian(&phi) * so3_left_jacobian_inv(&phi);
+            let id_err = (prod - Matrix3::identity()).norm();
+            assert!(id_err < 1e-15, "θ = {theta}: V V⁻¹ − I = {id_err:e}");
+        }
+    }
+
+    /// Both branches of the series / closed-form switches agree at the switch (θ = 10⁻²).
+    #[test]
+    fn series_and_closed_forms_agree_at_the_switch() {
+        let theta: f64 = 1e-2;
+        let b_closed = (theta - theta.sin()) / theta.powi(3);
+        let b_series = 1.0 / 6.0 - theta * theta / 120.0 + theta.powi(4) / 5040.0;
+        assert!(
+            (b_closed - b_series).abs() < 1e-10,
+            "{b_closed} vs {b_series}"
+        );
+        let half = 0.5 * theta;
+        let c_closed = (1.0 - half / half.tan()) / (theta * theta);
+        let c_series = 1.0 / 12.0 + theta * theta / 720.0 + theta.powi(4) / 30240.0;
+        assert!(
+            (c_closed - c_series).abs() < 1e-10,
+            "{c_closed} vs {c_series}"
         );
     }
 

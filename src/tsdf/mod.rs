@@ -1545,6 +1545,195 @@ pub(crate) mod tests {
         assert!(checked > 20_000, "{checked}");
     }
 
+    /// Brute-force oracle for the block discovery and the single-frame update: every voxel
+    /// of a box around the frame's band is projected as the kernel does (nearest pixel
+    /// `⌊u + ½⌋`) in f64. Each one within the truncation band of its pixel's depth
+    /// (`|z_m − z| ≤ τ`) should lie in an allocated block and be updated ("checked"; the
+    /// ones that are not are returned with their pixels); conversely every voxel the kernel
+    /// updated must have a valid pixel with `z_m − z ≥ −τ` and hold `min(z_m − z, τ)`. Voxels
+    /// within 10⁻³ px of a rounding boundary or 10⁻⁴ of the band's edge are skipped (f32
+    /// kernel vs f64 oracle). Returns (checked, missed).
+    fn discovery_misses(
+        voxel: f64,
+        stride: usize,
+        depth_of: &dyn Fn(usize, usize) -> f32,
+        pose: Se3,
+    ) -> (usize, Vec<(usize, usize)>) {
+        let (w, h) = (96usize, 72usize);
+        let [fx, fy, cx, cy] = [80.0, 80.0, 47.5, 35.5];
+        let tau = 4.0 * voxel;
+        let mut params = VolumeParams::new(voxel, tau);
+        params.alloc_stride = stride;
+        params.weighting = Weighting::Uniform;
+        let depth: Vec<f32> = (0..w * h).map(|i| depth_of(i % w, i / w)).collect();
+        let sigma = vec![0.01f32; w * h];
+        let mut vol = Volume::new(params).unwrap();
+        vol.integrate(&DepthFrame {
+            width: w,
+            height: h,
+            depth: &depth,
+            depth_sigma: &sigma,
+            color: None,
+            intrinsics: [fx, fy, cx, cy],
+            cam_from_world: pose,
+        })
+        .unwrap();
+        // The box: every pixel corner's ray at its depth ± τ (and a margin), world frame.
+        let world_from_cam = pose.inverse();
+        let (mut lo, mut hi) = (
+            Vector3::repeat(f64::INFINITY),
+            Vector3::repeat(-f64::INFINITY),
+        );
+        for y in 0..h {
+            for x in 0..w {
+                let z = depth[y * w + x] as f64;
+                if !(z > 0.0 && z.is_finite()) {
+                    continue;
+                }
+                for (du, dv) in [(-0.5, -0.5), (0.5, -0.5), (-0.5, 0.5), (0.5, 0.5)] {
+                    for zz in [(z - tau).max(0.0), z + tau] {
+                        let pc = Vector3::new(
+                            (x as f64 + du - cx) / fx * zz,
+                            (y as f64 + dv - cy) / fy * zz,
+                            zz,
+                        );
+                        let pw = world_from_cam.transform_point(&pc);
+                        lo = lo.inf(&pw);
+                        hi = hi.sup(&pw);
+                    }
+                }
+            }
+        }
+        let g_lo = lo.map(|v| (v / voxel).floor() as i32 - 2);
+        let g_hi = hi.map(|v| (v / voxel).ceil() as i32 + 2);
+        let near_half = |f: f64| (f - f.round()).abs() < 1e-3; // u + ½ near an integer
+                                                               // The oracle's projection of voxel g: None when ambiguous (near a rounding boundary),
+                                                               // Some(None) outside the image or on an invalid pixel, else Some(Some((u, v, sdf))).
+        let project = |g: [i32; 3]| -> Option<Option<(usize, usize, f64)>> {
+            let pw = Vector3::new(g[0] as f64, g[1] as f64, g[2] as f64) * voxel;
+            let pc = pose.transform_point(&pw);
+            if pc.z <= 0.0 {
+                return Some(None);
+            }
+            let uf = fx * pc.x / pc.z + cx + 0.5;
+            let vf = fy * pc.y / pc.z + cy + 0.5;
+            if near_half(uf) || near_half(vf) {
+                return None;
+            }
+            let (u, v) = (uf.floor(), vf.floor());
+            if u < 0.0 || v < 0.0 || u >= w as f64 || v >= h as f64 {
+                return Some(None);
+            }
+            let (u, v) = (u as usize, v as usize);
+            let zm = depth[v * w + u] as f64;
+            Some((zm > 0.0 && zm.is_finite()).then_some((u, v, zm - pc.z)))
+        };
+        // Converse: what the kernel updated, the oracle updates too, with the same value.
+        let mut updated = 0usize;
+        for blk in vol.blocks() {
+            for i in 0..BLOCK_VOXELS {
+                if blk.weight[i] == 0.0 {
+                    continue;
+                }
+                updated += 1;
+                let l = [i % BLOCK, (i / BLOCK) % BLOCK, i / (BLOCK * BLOCK)];
+                let g: [i32; 3] =
+                    std::array::from_fn(|a| blk.coord[a] * BLOCK as i32 + l[a] as i32);
+                let Some(proj) = project(g) else { continue };
+                let (_, _, sdf) = proj.unwrap_or_else(|| panic!("voxel {g:?} updated off-image"));
+                assert!(
+                    sdf >= -tau - 1e-4,
+                    "voxel {g:?} updated behind the band: {sdf}"
+                );
+                let want = sdf.min(tau);
+                assert!(
+                    (blk.sdf[i] as f64 - want).abs() < 1e-4,
+                    "voxel {g:?}: {} vs {want}",
+                    blk.sdf[i]
+                );
+            }
+        }
+        assert!(updated > 0);
+        let (mut checked, mut missed) = (0usize, Vec::new());
+        for gz in g_lo.z..=g_hi.z {
+            for gy in g_lo.y..=g_hi.y {
+                for gx in g_lo.x..=g_hi.x {
+                    let Some(Some((u, v, sdf))) = project([gx, gy, gz]) else {
+                        continue;
+                    };
+                    if sdf.abs() > tau - 1e-4 {
+                        continue;
+                    }
+                    checked += 1;
+                    let g = [gx, gy, gz];
+                    let b = g.map(|c| c.div_euclid(BLOCK as i32));
+                    let l = g.map(|c| c.rem_euclid(BLOCK as i32) as usize);
+                    let updated = vol
+                        .block(b)
+                        .is_some_and(|blk| blk.weight[Block::index(l[0], l[1], l[2])] > 0.0);
+                    if !updated {
+                        missed.push((u, v));
+                    }
+                }
+            }
+        }
+        (checked, missed)
+    }
+
+    #[test]
+    fn block_discovery_covers_every_band_voxel_brute_force() {
+        // A tilted plane with a bump, and the same with a box in front (depth edges) and
+        // holes; seen obliquely; voxels of 1.2 and 0.5 pixel footprints; both strides.
+        let bumpy = |x: usize, y: usize| {
+            let (x, y) = (x as f32, y as f32);
+            let bump = 0.2 * (-((x - 50.0).powi(2) + (y - 30.0).powi(2)) / 200.0).exp();
+            2.0 + 0.01 * x - 0.005 * y - bump
+        };
+        let boxed = |x: usize, y: usize| {
+            if (x * 7 + y * 3).is_multiple_of(41) {
+                0.0
+            } else if (20..45).contains(&x) && (15..40).contains(&y) {
+                1.2 + 0.002 * x as f32
+            } else {
+                bumpy(x, y)
+            }
+        };
+        let pose = look_at(Vector3::new(0.1, -0.2, -0.3), Vector3::new(0.4, 0.3, 2.5));
+        // The pixel footprint is 0.015–0.04 over the scene's depths (1.2–3.2, f = 80).
+        for (name, scene) in [
+            ("bumpy", &bumpy as &dyn Fn(usize, usize) -> f32),
+            ("boxed", &boxed),
+        ] {
+            for voxel in [0.06, 0.03, 0.012] {
+                for stride in [1, 2] {
+                    let (checked, missed) = discovery_misses(voxel, stride, scene, pose);
+                    assert!(checked > 10_000, "{name} {voxel} {stride}: {checked}");
+                    // Sampling only the pixel-centre rays, at most half a block apart, misses
+                    // band voxels that project into the outer part of a pixel next to a block
+                    // face whose neighbouring rays fall in the next block: at the image
+                    // border, at depth edges, and more often when the sampled rays are
+                    // further apart than a voxel. Measured (docs/fusion.md): at most 0.21 %
+                    // with stride 1 and with stride 2 at voxels of at least one footprint;
+                    // 1.3–1.8 % with stride 2 at 0.012 (half a footprint).
+                    let bound = if stride == 2 && voxel < 0.02 {
+                        0.025
+                    } else {
+                        0.0025
+                    };
+                    let frac = missed.len() as f64 / checked as f64;
+                    assert!(
+                        frac <= bound,
+                        "{name}, voxel {voxel}, stride {stride}: {} of {checked} band voxels \
+                         missed ({:.3} %), e.g. at pixels {:?}",
+                        missed.len(),
+                        100.0 * frac,
+                        &missed[..missed.len().min(8)]
+                    );
+                }
+            }
+        }
+    }
+
     /// Integrates the oracle test's scene with colour, a cap and every weighting, once with
     /// the AVX2 kernel (when the CPU has it) and once with the portable one.
     fn fuse_test_scene(
