@@ -1575,18 +1575,21 @@ fn assert_same_outputs(a: &BTreeMap<PathBuf, Vec<u8>>, b: &BTreeMap<PathBuf, Vec
     }
 }
 
+/// A temporary file or staging folder, or anything inside one.
 fn is_temp(name: &Path) -> bool {
-    name.file_name()
-        .and_then(|n| n.to_str())
-        .is_some_and(|n| n.starts_with('.') && n.contains(".tmp-"))
+    name.components().any(|c| {
+        c.as_os_str()
+            .to_str()
+            .is_some_and(|n| n.starts_with('.') && n.contains(".tmp-"))
+    })
 }
 
 /// Run A completes; run B into the same folder is SIGKILLed while it writes its largest
-/// output (`volume.safetensors`, detected by its temporary file appearing). Every
-/// final-named file must then be byte-identical to run A's (B's identical inputs give
-/// identical files, so a renamed B output equals A's too), and the half-written file may
-/// exist only under its temporary name. A third, complete run removes the dead run's
-/// temporary file and reproduces A.
+/// output (`volume.safetensors`, detected by its temporary file appearing in B's staging
+/// folder). Every final-named file must then be byte-identical to run A's (B's identical
+/// inputs give identical files, so a renamed B output equals A's too), and the half-written
+/// file may exist only under its temporary name. A third, complete run removes the dead
+/// run's staging folder and reproduces A.
 #[test]
 fn sigkill_mid_write_keeps_previous_outputs_intact() {
     let dir = tempfile::tempdir().unwrap();
@@ -1621,7 +1624,9 @@ fn sigkill_mid_write_keeps_previous_outputs_intact() {
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
-    let tmp = out.join(format!(".volume.safetensors.tmp-{}", child.id()));
+    let tmp = out
+        .join(format!(".reconstruct.tmp-{}", child.id()))
+        .join(format!(".volume.safetensors.tmp-{}", child.id()));
     let t0 = std::time::Instant::now();
     let mut seen = false;
     while t0.elapsed() < std::time::Duration::from_secs(300) {
@@ -1679,6 +1684,55 @@ fn sigkill_mid_write_keeps_previous_outputs_intact() {
         c.keys().filter(|n| is_temp(n)).collect::<Vec<_>>()
     );
     assert_same_outputs(&a, &c, "run after the kill");
+}
+
+/// A run that cannot put one of its outputs in place (here `trajectory.txt` is a folder)
+/// fails with a one-line error naming it and changes nothing: the outputs are staged and
+/// moved in together, so the new mesh and volume do not land beside the previous report.
+#[test]
+fn a_run_that_fails_to_write_leaves_the_previous_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let out = dir.path().join("rec");
+    let o = pvfusion()
+        .args(["-q", "reconstruct"])
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    // The previous run's outputs, except its trajectory, which is now a folder; and a second
+    // run with other parameters, so that its mesh and volume would differ.
+    std::fs::remove_file(out.join("trajectory.txt")).unwrap();
+    std::fs::create_dir_all(out.join("trajectory.txt/keep")).unwrap();
+    let before = snapshot(&out);
+    let o = pvfusion()
+        .args(["-q", "reconstruct"])
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .args(["--weighting", "uniform", "--max-uncertainty", "inf"])
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("trajectory.txt") && err.contains("folder"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    let after = snapshot(&out);
+    assert!(
+        after == before,
+        "the failed run changed {:?}",
+        after
+            .keys()
+            .filter(|k| before.get(*k) != after.get(*k))
+            .chain(before.keys().filter(|k| !after.contains_key(*k)))
+            .collect::<Vec<_>>()
+    );
 }
 
 /// Every output (mesh, volume, trajectory, depths, previews, report without its wall times)

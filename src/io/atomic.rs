@@ -50,8 +50,8 @@ where
     result
 }
 
-/// Removes, once per folder and process, the temporary files `.<name>.tmp-<pid>` of the
-/// folder of `path` left by processes that no longer run (a run killed mid-write leaves
+/// Removes, once per folder and process, the temporary files and staging folders
+/// `.<name>.tmp-<pid>` of the folder of `path` left by processes that no longer run (a run killed mid-write leaves
 /// its temporary file behind). Liveness is read from `/proc/<pid>`; where `/proc` is absent
 /// nothing is removed. Best effort: errors are ignored. Sweeping each folder once keeps a
 /// writer of many files in one folder (synth's images) linear.
@@ -88,7 +88,105 @@ pub fn remove_stale_temps(path: &Path) {
             continue;
         };
         if pid != std::process::id() && !Path::new("/proc").join(pid.to_string()).exists() {
-            let _ = std::fs::remove_file(e.path());
+            // A staging folder ([`Staging`]) or a temporary file.
+            if e.file_type().is_ok_and(|t| t.is_dir()) {
+                let _ = std::fs::remove_dir_all(e.path());
+            } else {
+                let _ = std::fs::remove_file(e.path());
+            }
+        }
+    }
+}
+
+/// A set of outputs written together: every file is first written (atomically) into a
+/// staging folder `.<label>.tmp-<pid>` inside the output folder, and only when all of them
+/// are complete are they renamed into place, the last-named one (the report) last. A run
+/// that fails before [`Staging::commit`] leaves the output folder as it was — no new mesh
+/// beside a previous report — and removes its staging folder; a killed run's staging folder
+/// is removed by the next run into the same folder ([`remove_stale_temps`]). Same file
+/// system, so each rename is atomic and the commit takes microseconds, not the minutes of
+/// writing.
+#[derive(Debug)]
+pub struct Staging {
+    out: PathBuf,
+    dir: PathBuf,
+    committed: bool,
+}
+
+impl Staging {
+    /// Creates the staging folder in `out` (which must exist), after removing the staging
+    /// folders and temporary files of dead processes there.
+    pub fn new(out: &Path, label: &str) -> Result<Staging> {
+        remove_stale_temps(&out.join(label));
+        let dir = out.join(format!(".{label}.tmp-{}", std::process::id()));
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        }
+        std::fs::create_dir(&dir).map_err(|e| Error::io(&dir, e))?;
+        Ok(Staging {
+            out: out.to_path_buf(),
+            dir,
+            committed: false,
+        })
+    }
+
+    /// The folder to write the outputs into.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
+    /// Moves the staged outputs into the output folder, in the order given: file names, and
+    /// folder names ending in `/`, which replace the previous folder of that name whole.
+    pub fn commit(mut self, names: &[String]) -> Result<()> {
+        // What would make a rename fail half-way through is refused before the first one: a
+        // folder where a file goes, or a file that was not staged.
+        for name in names {
+            if name.ends_with('/') {
+                continue;
+            }
+            let (from, to) = (self.dir.join(name), self.out.join(name));
+            if !from.is_file() {
+                return Err(Error::Invalid(format!("{}: not written", from.display())));
+            }
+            if to.is_dir() {
+                return Err(Error::Invalid(format!(
+                    "{}: is a folder; cannot replace it with the new output",
+                    to.display()
+                )));
+            }
+        }
+        for name in names {
+            if let Some(folder) = name.strip_suffix('/') {
+                let (from, to) = (self.dir.join(folder), self.out.join(folder));
+                let old = self
+                    .out
+                    .join(format!(".{folder}.old.tmp-{}", std::process::id()));
+                let had = to.exists();
+                if had {
+                    std::fs::rename(&to, &old).map_err(|e| Error::io(&to, e))?;
+                }
+                std::fs::rename(&from, &to).map_err(|e| Error::io(&to, e))?;
+                if had {
+                    let _ = if old.is_dir() {
+                        std::fs::remove_dir_all(&old)
+                    } else {
+                        std::fs::remove_file(&old)
+                    };
+                }
+            } else {
+                let to = self.out.join(name);
+                std::fs::rename(self.dir.join(name), &to).map_err(|e| Error::io(&to, e))?;
+            }
+        }
+        self.committed = true;
+        std::fs::remove_dir_all(&self.dir).map_err(|e| Error::io(&self.dir, e))
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.dir);
         }
     }
 }
@@ -101,6 +199,68 @@ pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn names(dir: &Path) -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    }
+
+    /// A staged set that is dropped without commit (a failed run) leaves the folder as it
+    /// was; a commit moves every file in and replaces a folder output whole.
+    #[test]
+    fn staging_commits_all_or_nothing() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path();
+        write_bytes_atomic(&out.join("mesh.ply"), b"old mesh").unwrap();
+        write_bytes_atomic(&out.join("report.json"), b"old report").unwrap();
+        std::fs::create_dir(out.join("previews")).unwrap();
+        write_bytes_atomic(&out.join("previews/1_depth.png"), b"old 1").unwrap();
+        write_bytes_atomic(&out.join("previews/9_depth.png"), b"old 9").unwrap();
+        let before = names(out);
+        {
+            let st = Staging::new(out, "run").unwrap();
+            write_bytes_atomic(&st.dir().join("mesh.ply"), b"new mesh").unwrap();
+            // ... and the run fails before writing the rest: nothing changes.
+        }
+        assert_eq!(names(out), before);
+        assert_eq!(std::fs::read(out.join("mesh.ply")).unwrap(), b"old mesh");
+
+        let st = Staging::new(out, "run").unwrap();
+        write_bytes_atomic(&st.dir().join("mesh.ply"), b"new mesh").unwrap();
+        std::fs::create_dir(st.dir().join("previews")).unwrap();
+        write_bytes_atomic(&st.dir().join("previews/1_depth.png"), b"new 1").unwrap();
+        write_bytes_atomic(&st.dir().join("report.json"), b"new report").unwrap();
+        let outputs = ["mesh.ply", "previews/", "report.json"].map(String::from);
+        st.commit(&outputs).unwrap();
+        assert_eq!(names(out), ["mesh.ply", "previews", "report.json"]);
+        assert_eq!(std::fs::read(out.join("mesh.ply")).unwrap(), b"new mesh");
+        assert_eq!(
+            std::fs::read(out.join("report.json")).unwrap(),
+            b"new report"
+        );
+        // The previews folder is the new run's: the old keyframe 9 is gone.
+        assert_eq!(names(&out.join("previews")), ["1_depth.png"]);
+    }
+
+    /// A killed run's staging folder (its process gone) is removed by the next run.
+    #[test]
+    fn stale_staging_folders_are_removed() {
+        if !Path::new("/proc/self").exists() {
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let stale = dir.path().join(format!(".run.tmp-{}", u32::MAX - 1));
+        std::fs::create_dir(&stale).unwrap();
+        write_bytes_atomic(&stale.join("mesh.ply"), b"half").unwrap();
+        let st = Staging::new(dir.path(), "run").unwrap();
+        assert!(!stale.exists());
+        st.commit(&[]).unwrap();
+        assert!(names(dir.path()).is_empty());
+    }
 
     #[test]
     fn failed_write_keeps_previous_file_and_leaves_no_temp() {

@@ -3,8 +3,10 @@
 //! Stages, in order: read and validate the inputs, dense bundle adjustment
 //! ([`crate::ba::solve`]), marginal covariances at the final state
 //! ([`crate::covariance::compute`]), then the outputs. Every output is written atomically
-//! (temporary name in the output folder, then rename), so an interrupted run never leaves a
-//! half-written file under a final name.
+//! into a staging folder inside the output folder, and the outputs are renamed into place
+//! together once all are complete (report.json last; [`atomic::Staging`]): an interrupted or
+//! failed run never leaves a half-written file under a final name, nor a new mesh beside a
+//! previous run's report.
 //!
 //! Outputs in `--out`:
 //! * `trajectory.txt`: TUM format, one line per keyframe kept in the reconstruction,
@@ -501,10 +503,13 @@ pub fn reconstruct(
     }
 
     let t = Instant::now();
-    let mut outputs = fusion::write_mesh(out, &mesh, params.format, params.ascii)?;
-    fusion::write_volume(&out.join("volume.safetensors"), &volume)?;
+    // Every output is staged, then all are moved into `out` together (report.json last).
+    let staging = atomic::Staging::new(out, "reconstruct")?;
+    let stage = staging.dir();
+    let mut outputs = fusion::write_mesh(stage, &mesh, params.format, params.ascii)?;
+    fusion::write_volume(&stage.join("volume.safetensors"), &volume)?;
     outputs.push("volume.safetensors".to_string());
-    write_trajectory(&out.join("trajectory.txt"), &export, &state, &isolated)?;
+    write_trajectory(&stage.join("trajectory.txt"), &export, &state, &isolated)?;
     outputs.push("trajectory.txt".to_string());
     if params.save_depths {
         let range = fusion_report.depth_range;
@@ -518,14 +523,14 @@ pub fn reconstruct(
             )
         };
         write_depths(
-            &out.join("depths.safetensors"),
+            &stage.join("depths.safetensors"),
             &export,
             &state,
             &cov,
             &full,
         )?;
         outputs.push("depths.safetensors".to_string());
-        if write_previews(&out.join("previews"), &export, &full)? > 0 {
+        if write_previews(&stage.join("previews"), &export, &full)? > 0 {
             outputs.push("previews/".to_string());
         }
     }
@@ -560,7 +565,8 @@ pub fn reconstruct(
     };
     let json = serde_json::to_vec_pretty(&report)
         .map_err(|e| Error::Invalid(format!("report.json: {e}")))?;
-    atomic::write_bytes_atomic(&out.join("report.json"), &json)?;
+    atomic::write_bytes_atomic(&stage.join("report.json"), &json)?;
+    staging.commit(&report.outputs)?;
     Ok(report)
 }
 
