@@ -75,7 +75,6 @@ impl EdgeGeom {
 /// Projects coarse pixel `(u, v)` with inverse depth `d` through `G`; `None` when the guard
 /// `z < min_depth` drops the residual. `intr = [fx, fy, cx, cy]` (coarse pixels).
 #[inline]
-#[cfg_attr(not(test), allow(dead_code))]
 pub(crate) fn pixel_terms(
     g: &EdgeGeom,
     intr: &[f64; 4],
@@ -103,6 +102,10 @@ pub(crate) struct EdgeLin {
     pub valid: usize,
     /// Of their components, those with a positive weight (the observations `m` counts).
     pub components: usize,
+    /// Pixels (ascending) with a positive weight whose residual the depth guard dropped at
+    /// this state, so that an iteration can compare costs over the residuals both states
+    /// keep ([`common_set_costs`]).
+    pub guarded: Vec<u32>,
 }
 
 /// Everything the linearisation produces for one optimised depth map (source frame k).
@@ -206,6 +209,7 @@ pub(crate) fn linearize(
             cost: 0.0,
             valid: 0,
             components: 0,
+            guarded: Vec::new(),
         };
         export.e
     ];
@@ -327,6 +331,7 @@ fn linearize_edge(
     let mut cost = 0.0;
     let mut valid = 0usize;
     let mut components = 0usize;
+    let mut guarded = Vec::new();
     let mut rows = 0usize;
     let disps = &state.disps[i * hw..(i + 1) * hw];
     let base = e * hw * 2;
@@ -344,12 +349,16 @@ fn linearize_edge(
     {
         let wx = ws * f64::from(wp[0]);
         let wy = ws * f64::from(wp[1]);
-        let terms = if wx > 0.0 || wy > 0.0 {
+        let weighted = wx > 0.0 || wy > 0.0;
+        let terms = if weighted {
             pixel_terms_n(&geom, &intr, xn, yn, d, params.min_depth)
         } else {
             None
         };
         let Some(pt) = terms else {
+            if weighted {
+                guarded.push(p as u32);
+            }
             col.fill(0.0);
             continue;
         };
@@ -418,7 +427,92 @@ fn linearize_edge(
         cost,
         valid,
         components,
+        guarded,
     }
+}
+
+/// `½ (w_x r_x² + w_y r_y²)` of pixel `p` of edge `e` at `state` (0 if the guard drops it).
+fn residual_cost(
+    export: &FrontendExport,
+    state: &BaState,
+    params: &BaParams,
+    e: usize,
+    p: usize,
+) -> f64 {
+    let hw = export.pixels();
+    let (i, j) = (export.ii[e], export.jj[e]);
+    let geom = EdgeGeom::new(&state.poses[i], &state.poses[j]);
+    let q = (e * hw + p) * 2;
+    let (u, v) = ((p % export.w) as f64, (p / export.w) as f64);
+    let d = state.disps[i * hw + p];
+    pixel_terms(&geom, &export.intrinsics, u, v, d, params.min_depth).map_or(0.0, |pt| {
+        let wx = params.weight_scale * f64::from(export.weight[q]);
+        let wy = params.weight_scale * f64::from(export.weight[q + 1]);
+        let rx = f64::from(export.target[q]) - pt.proj[0];
+        let ry = f64::from(export.target[q + 1]) - pt.proj[1];
+        0.5 * (wx * rx * rx + wy * ry * ry)
+    })
+}
+
+/// How a step changed the set of residuals the depth guard keeps, and the costs over the
+/// residuals kept at both states.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub(crate) struct CommonSet {
+    /// Cost at the state before the step, without the residuals the step made the guard drop.
+    pub cost_before: f64,
+    /// Cost at the state after the step, without the residuals the step brought back.
+    pub cost_after: f64,
+    /// Residual pairs dropped by the step (kept before, guarded after).
+    pub dropped: usize,
+    /// Residual pairs brought back by the step (guarded before, kept after).
+    pub restored: usize,
+}
+
+/// The costs `½ Σ w r²` before and after a step over the residuals that the depth guard
+/// keeps at **both** states. The guard is a discontinuity of the objective: a step that
+/// moves points in front of `min_depth` removes their residuals, so comparing the two total
+/// costs would credit the step with the cost it merely stopped counting. `guarded_before`
+/// is [`EdgeLin::guarded`] of every edge at `before`; `after` is the linearisation at `after`.
+pub(crate) fn common_set_costs(
+    export: &FrontendExport,
+    params: &BaParams,
+    before: &BaState,
+    cost_before: f64,
+    guarded_before: &[Vec<u32>],
+    after: &BaState,
+    lin_after: &Linearization,
+) -> CommonSet {
+    let mut out = CommonSet {
+        cost_before,
+        cost_after: lin_after.cost,
+        ..CommonSet::default()
+    };
+    for (e, (gb, el)) in guarded_before.iter().zip(&lin_after.edges).enumerate() {
+        let ga = &el.guarded;
+        if gb == ga {
+            continue;
+        }
+        // Both ascending: a merge gives the pixels in one list only.
+        let (mut x, mut y) = (0, 0);
+        while x < gb.len() || y < ga.len() {
+            let (a, b) = (gb.get(x).copied(), ga.get(y).copied());
+            if a.is_some() && a == b {
+                x += 1;
+                y += 1;
+            } else if let Some(a) = a.filter(|&a| b.is_none_or(|b| a < b)) {
+                // Guarded before, kept after: not in the before cost.
+                out.cost_after -= residual_cost(export, after, params, e, a as usize);
+                out.restored += 1;
+                x += 1;
+            } else if let Some(b) = b {
+                // Kept before, guarded after: not in the after cost.
+                out.cost_before -= residual_cost(export, before, params, e, b as usize);
+                out.dropped += 1;
+                y += 1;
+            }
+        }
+    }
+    out
 }
 
 /// Cost `½ Σ w r²` at `state` without Jacobians (used by tests and diagnostics).

@@ -17,7 +17,12 @@
 //!
 //! Stopping: after `max_iters` iterations, or when the relative cost decrease
 //! `(cost_before − cost_after) / cost_before` falls below `rel_tol`. A step that *increases*
-//! the cost is rejected (the previous state is returned) and the loop stops.
+//! the cost is rejected (the previous state is returned) and the loop stops. Both costs are
+//! taken over the residuals that the depth guard (`z ≥ min_depth` in camera j) keeps at
+//! both states: the guard makes the objective discontinuous, and a step that moved points
+//! in front of `min_depth` would otherwise be credited with the cost it stopped counting
+//! (DROID applies no test at all). The report counts the residuals each step dropped and
+//! brought back.
 //!
 //! Slow convergence: a pixel seen by few or low-weight residuals has `C ≈ η` and its depth
 //! is damped, not anchored: η shrinks every step but adds no prior, so such depths creep for
@@ -155,6 +160,12 @@ pub struct IterationReport {
     /// Of which: linearisation at the updated state (gives `cost_after`; reused by the
     /// next iteration).
     pub seconds_linearize: f64,
+    /// Residual pairs the step made the depth guard drop (points moved in front of
+    /// `min_depth`) and bring back. When either is non-zero the step is accepted on the costs
+    /// over the residuals both states keep, not on the two totals (module docs).
+    pub guard_dropped: usize,
+    /// See `guard_dropped`.
+    pub guard_restored: usize,
 }
 
 /// Summary of a BA run.
@@ -787,11 +798,25 @@ fn solve_impl(
         check_finite_step(&graph, &dxi, &dd, it)?;
         let (next, max_pose_step, max_disp_step) =
             retract(&state, &graph, &dxi, &dd, hw, params.min_disp);
+        let guarded_before: Vec<Vec<u32>> = lin
+            .edges
+            .iter_mut()
+            .map(|e| std::mem::take(&mut e.guarded))
+            .collect();
         drop(lin);
         let t_lin = Instant::now();
         let next_lin = linearize::linearize(export, &next, params, &graph);
         let seconds_linearize = t_lin.elapsed().as_secs_f64();
         let cost_after = next_lin.cost;
+        let common = linearize::common_set_costs(
+            export,
+            params,
+            &state,
+            cost_before,
+            &guarded_before,
+            &next,
+            &next_lin,
+        );
         let rep = IterationReport {
             cost_before,
             cost_after,
@@ -801,6 +826,8 @@ fn solve_impl(
             seconds_schur,
             seconds_solve,
             seconds_linearize,
+            guard_dropped: common.dropped,
+            guard_restored: common.restored,
         };
         on_iter(it, &rep);
         iterations.push(rep);
@@ -811,21 +838,29 @@ fn solve_impl(
                 iteration: Some(it),
             });
         }
-        if cost_after > cost_before {
-            stop_reason = format!(
-                "iteration {it} increased the cost ({cost_before:.6e} → {cost_after:.6e}); \
-                 step rejected, previous state returned"
-            );
+        // Over the residuals kept at both states (the totals when the guard kept the same).
+        let (cb, ca) = (common.cost_before, common.cost_after);
+        if ca > cb {
+            stop_reason = if common.dropped + common.restored == 0 {
+                format!(
+                    "iteration {it} increased the cost ({cost_before:.6e} → {cost_after:.6e}); \
+                     step rejected, previous state returned"
+                )
+            } else {
+                format!(
+                    "iteration {it} increased the cost of the residuals kept at both states \
+                     ({cb:.6e} → {ca:.6e}; the step made the depth guard drop {} and bring \
+                     back {} residual pair(s), total {cost_before:.6e} → {cost_after:.6e}); \
+                     step rejected, previous state returned",
+                    common.dropped, common.restored
+                )
+            };
             lin = linearize::linearize(export, &state, params, &graph);
             break;
         }
         state = next;
         lin = next_lin;
-        let rel = if cost_before > 0.0 {
-            (cost_before - cost_after) / cost_before
-        } else {
-            0.0
-        };
+        let rel = if cb > 0.0 { (cb - ca) / cb } else { 0.0 };
         if rel < params.rel_tol {
             converged = true;
             stop_reason = format!(

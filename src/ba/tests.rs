@@ -554,3 +554,136 @@ fn invalid_parameters_are_refused_by_name() {
     }
     assert!(BaParams::default().validate().is_ok());
 }
+
+/// Oracle for [`super::linearize::common_set_costs`]: with a guard that drops about half the
+/// residuals, two different states keep different residual sets; the costs over the
+/// residuals kept at both, and the counts of those kept at one only, equal a brute-force sum
+/// over every residual.
+#[test]
+fn common_set_costs_equal_brute_force() {
+    use rand::{Rng, SeedableRng};
+    let (export, truth) = random_problem(9, 5, 6, 8, 0.3, 0.0);
+    let params = BaParams {
+        min_depth: 1.0,
+        ..BaParams::default()
+    };
+    let graph = Graph::new(&export, 1).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let before = truth.clone();
+    let mut after = truth.clone();
+    for d in &mut after.disps {
+        *d *= rng.random_range(0.6..1.6);
+    }
+    for pose in after.poses.iter_mut().skip(1) {
+        let xi = Vector6::from_fn(|_, _| rng.random_range(-0.03..0.03));
+        *pose = pose.retract_left(&xi);
+    }
+    let lin_b = linearize(&export, &before, &params, &graph);
+    let lin_a = linearize(&export, &after, &params, &graph);
+    let guarded_b: Vec<Vec<u32>> = lin_b.edges.iter().map(|e| e.guarded.clone()).collect();
+    let got = super::linearize::common_set_costs(
+        &export, &params, &before, lin_b.cost, &guarded_b, &after, &lin_a,
+    );
+    // Brute force over every residual pair with a positive weight.
+    let hw = export.pixels();
+    let cost_at = |s: &BaState, e: usize, p: usize| -> Option<f64> {
+        let (i, j) = (export.ii[e], export.jj[e]);
+        let q = (e * hw + p) * 2;
+        let wx = params.weight_scale * f64::from(export.weight[q]);
+        let wy = params.weight_scale * f64::from(export.weight[q + 1]);
+        if !(wx > 0.0 || wy > 0.0) {
+            return None;
+        }
+        let g = EdgeGeom::new(&s.poses[i], &s.poses[j]);
+        let (u, v) = ((p % export.w) as f64, (p / export.w) as f64);
+        pixel_terms(
+            &g,
+            &export.intrinsics,
+            u,
+            v,
+            s.disps[i * hw + p],
+            params.min_depth,
+        )
+        .map(|pt| {
+            let rx = f64::from(export.target[q]) - pt.proj[0];
+            let ry = f64::from(export.target[q + 1]) - pt.proj[1];
+            0.5 * (wx * rx * rx + wy * ry * ry)
+        })
+    };
+    let (mut cb, mut ca, mut dropped, mut restored, mut weighted) = (0.0, 0.0, 0, 0, 0);
+    for e in 0..export.e {
+        for p in 0..hw {
+            let q = (e * hw + p) * 2;
+            weighted += usize::from(export.weight[q] > 0.0 || export.weight[q + 1] > 0.0);
+            match (cost_at(&before, e, p), cost_at(&after, e, p)) {
+                (Some(b), Some(a)) => {
+                    cb += b;
+                    ca += a;
+                }
+                (Some(_), None) => dropped += 1,
+                (None, Some(_)) => restored += 1,
+                (None, None) => {}
+            }
+        }
+    }
+    // The test exercises both directions, and a kept set in between.
+    assert!(
+        dropped > 20 && restored > 20,
+        "{dropped} dropped, {restored} restored"
+    );
+    assert!(dropped + restored < weighted / 2, "{weighted}");
+    assert_eq!((got.dropped, got.restored), (dropped, restored));
+    assert!(
+        (got.cost_before - cb).abs() <= 1e-9 * cb,
+        "{} vs {cb}",
+        got.cost_before
+    );
+    assert!(
+        (got.cost_after - ca).abs() <= 1e-9 * ca,
+        "{} vs {ca}",
+        got.cost_after
+    );
+    // With the same state on both sides nothing changes.
+    let same = super::linearize::common_set_costs(
+        &export, &params, &before, lin_b.cost, &guarded_b, &before, &lin_b,
+    );
+    assert_eq!((same.dropped, same.restored), (0, 0));
+    assert_eq!(
+        (same.cost_before, same.cost_after),
+        (lin_b.cost, lin_b.cost)
+    );
+}
+
+/// A step whose total cost falls only because it moved points in front of the depth guard
+/// (their residuals stop counting) while the residuals kept at both states got worse is
+/// refused: the BA returns the previous state. Such steps are searched for among small
+/// problems with a strict guard; at least one must be found and every one refused.
+#[test]
+fn a_step_that_only_gains_by_dropping_residuals_is_refused() {
+    let mut found = 0;
+    for seed in 0..40u64 {
+        let (export, _) = random_problem(seed, 4, 5, 6, 1.5, 0.08);
+        let params = BaParams {
+            min_depth: 0.98,
+            max_iters: 8,
+            ..BaParams::default()
+        };
+        let Ok((_, report)) = solve(&export, &params, &mut |_, _| {}) else {
+            continue;
+        };
+        let Some(last) = report.iterations.last() else {
+            continue;
+        };
+        if report.stop_reason.contains("kept at both states") {
+            // Refused on the common set although the totals went down (or equal).
+            if last.cost_after <= last.cost_before {
+                assert!(last.guard_dropped > 0, "{report:?}");
+                found += 1;
+            }
+            assert!(!report.converged);
+            // The previous state is returned: its cost is the refused step's start.
+            assert_eq!(report.final_cost, last.cost_before);
+        }
+    }
+    assert!(found > 0, "no step gained only by dropping residuals");
+}
