@@ -42,3 +42,67 @@ fn bad_resolution_is_refused() {
     assert!(stderr(&o).contains("multiples of 8"), "{}", stderr(&o));
     assert!(!dir.path().join("s").exists());
 }
+
+/// `synth --out` never overwrites a dataset it did not write: a folder holding a front-end
+/// export and a `mav0/` without synth's `truth/` is refused with one line and left as it
+/// was. Its own previous output is replaced whole: a shorter sequence leaves no images of
+/// the longer one behind.
+#[test]
+fn synth_refuses_a_foreign_dataset_and_replaces_its_own() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq");
+    let run = |keyframes: &str| {
+        pvfusion()
+            .args(["-q", "synth", "--preset", "tiny", "--seed", "2"])
+            .args(["--keyframes", keyframes, "--out"])
+            .arg(&seq)
+            .output()
+            .unwrap()
+    };
+    let o = run("8");
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let pngs = |p: &std::path::Path| {
+        std::fs::read_dir(p.join("mav0/cam0/data"))
+            .unwrap()
+            .filter(|e| {
+                e.as_ref()
+                    .unwrap()
+                    .path()
+                    .extension()
+                    .is_some_and(|x| x == "png")
+            })
+            .count()
+    };
+    assert_eq!(pngs(&seq), 8);
+    let o = run("4");
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert_eq!(
+        pngs(&seq),
+        4,
+        "the longer sequence's images were left behind"
+    );
+    let rows = std::fs::read_to_string(seq.join("mav0/cam0/data.csv")).unwrap();
+    assert_eq!(rows.lines().filter(|l| !l.starts_with('#')).count(), 4);
+    let leftovers: Vec<_> = std::fs::read_dir(&seq)
+        .unwrap()
+        .map(|e| e.unwrap().file_name())
+        .filter(|n| n.to_string_lossy().contains(".tmp-"))
+        .collect();
+    assert!(leftovers.is_empty(), "{leftovers:?}");
+
+    // A "real" dataset: the same files without synth's truth/.
+    std::fs::remove_dir_all(seq.join("truth")).unwrap();
+    let before = crate::robustness::snapshot(&seq);
+    let o = run("4");
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+    assert!(
+        err.contains("synth did not write") && err.contains("frontend.safetensors"),
+        "{err}"
+    );
+    assert!(
+        crate::robustness::snapshot(&seq) == before,
+        "the dataset was changed"
+    );
+}

@@ -15,18 +15,23 @@ pub const EXIT_FAILURE: u8 = 2;
 
 /// Parses the command line, runs the subcommand and maps errors to exit code 2.
 pub fn main() -> ExitCode {
+    restore_sigpipe();
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
-            // clap prints help/version to stdout with exit 0, usage errors to stderr.
-            let code = if e.use_stderr() { EXIT_FAILURE } else { 0 };
-            let _ = e.print();
-            return ExitCode::from(code);
+            // clap prints help/version to stdout with exit 0; usage errors go to stderr as
+            // one line, like every other error.
+            if !e.use_stderr() {
+                let _ = e.print();
+                return ExitCode::SUCCESS;
+            }
+            eprintln!("{}", usage_error_line(&e.to_string()));
+            return ExitCode::from(EXIT_FAILURE);
         }
     };
     if let Some(n) = cli.global.threads {
         if let Err(e) = rayon::ThreadPoolBuilder::new()
-            .num_threads(n.max(1))
+            .num_threads(usize::from(n))
             .build_global()
         {
             eprintln!("error: cannot set up {n} threads: {e}");
@@ -40,6 +45,34 @@ pub fn main() -> ExitCode {
             ExitCode::from(EXIT_FAILURE)
         }
     }
+}
+
+/// A closed stdout (`pvfusion … | head -1`) ends the process by SIGPIPE, as for other Unix
+/// tools, instead of a panic of `println!` on the broken pipe (Rust ignores SIGPIPE by
+/// default). Outputs are staged and committed before the final lines are printed, so a
+/// process ended this way leaves no half-written output.
+fn restore_sigpipe() {
+    #[cfg(unix)]
+    // SAFETY: called first thing in `main`, before any other thread exists; SIG_DFL is a
+    // valid disposition for SIGPIPE.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+/// clap's usage error on one line: its first paragraph (the message and, for missing
+/// arguments, their names), joined, then a pointer to `--help`.
+pub fn usage_error_line(rendered: &str) -> String {
+    let first: Vec<&str> = rendered
+        .lines()
+        .take_while(|l| !l.trim().is_empty())
+        .map(str::trim)
+        .collect();
+    let mut msg = first.join(" ");
+    if !msg.starts_with("error:") {
+        msg = format!("error: {msg}");
+    }
+    format!("{msg} (see --help)")
 }
 
 /// The error and its causes on one line, joined with ": ". A cause whose text the message
@@ -69,6 +102,20 @@ mod tests {
         assert_eq!(one_line(&e), "outer: first second");
     }
     use clap::CommandFactory;
+
+    #[test]
+    fn usage_errors_fit_on_one_line() {
+        let e = Cli::try_parse_from(["pvfusion", "reconstruct", "some/dir"]).unwrap_err();
+        let line = usage_error_line(&e.to_string());
+        assert_eq!(line.lines().count(), 1, "{line}");
+        assert!(
+            line.starts_with("error: ") && line.contains("--out"),
+            "{line}"
+        );
+        let e = Cli::try_parse_from(["pvfusion", "--threads", "0", "check", "d"]).unwrap_err();
+        let line = usage_error_line(&e.to_string());
+        assert!(line.contains("--threads") && line.contains("0"), "{line}");
+    }
 
     #[test]
     fn cli_definition_is_consistent() {

@@ -41,8 +41,66 @@ fn mkdir(p: &Path) -> Result<()> {
     std::fs::create_dir_all(p).map_err(|e| Error::io(p, e))
 }
 
-/// Writes everything; returns the summary.
+/// What a sequence folder holds that `synth` writes (and replaces whole when it writes the
+/// folder again).
+const OUTPUTS: [&str; 3] = ["mav0/", "truth/", "frontend.safetensors"];
+
+/// Refuses an output folder that already holds files `synth` did not write: a dataset with a
+/// real front-end export must not be overwritten by a synthetic one. A previous synth
+/// output (it has `truth/sim3.json`) is replaced; other files beside it are left alone.
+pub fn check_out_dir(out: &Path) -> Result<()> {
+    if !out.exists() {
+        return Ok(());
+    }
+    if !out.is_dir() {
+        return Err(Error::Invalid(format!(
+            "{}: exists and is not a folder",
+            out.display()
+        )));
+    }
+    if out.join("truth").join("sim3.json").is_file() {
+        return Ok(());
+    }
+    let mut names: Vec<String> = std::fs::read_dir(out)
+        .map_err(|e| Error::io(out, e))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| !(n.starts_with('.') && n.contains(".tmp-")))
+        .collect();
+    if names.is_empty() {
+        return Ok(());
+    }
+    names.sort();
+    let shown = names.iter().take(4).cloned().collect::<Vec<_>>().join(", ");
+    let more = if names.len() > 4 { ", …" } else { "" };
+    Err(Error::Invalid(format!(
+        "{}: already holds files that synth did not write ({shown}{more}); choose a new or \
+         empty folder",
+        out.display()
+    )))
+}
+
+/// Writes everything into `out` (created if missing; refused when it holds files synth did
+/// not write, [`check_out_dir`]); returns the summary. The sequence is written into a staging
+/// folder and moved into place whole (`mav0/`, `truth/`, `frontend.safetensors`), so a
+/// previous synth output is replaced without leaving its images behind, and a failed run
+/// leaves the folder as it was.
 pub fn write_all(
+    sc: &SynthScene,
+    out: &Path,
+    progress: &dyn Fn(&str, u64, u64),
+) -> Result<SynthSummary> {
+    check_out_dir(out)?;
+    mkdir(out)?;
+    let staging = crate::io::atomic::Staging::new(out, "synth")?;
+    let mut summary = write_into(sc, staging.dir(), progress)?;
+    staging.commit(&OUTPUTS.map(String::from))?;
+    summary.frontend_path = out.join("frontend.safetensors");
+    Ok(summary)
+}
+
+/// [`write_all`] into `out` itself.
+fn write_into(
     sc: &SynthScene,
     out: &Path,
     progress: &dyn Fn(&str, u64, u64),
