@@ -372,3 +372,331 @@ fn filter_neighbours_selects_droids_kernel_set_and_is_reported() {
         .unwrap();
     assert_eq!(bad.status.code(), Some(2));
 }
+
+/// Option values and inputs a user gets wrong are refused before any work, each with one
+/// line naming the flag or file, exit code 2, and nothing written — instead of an empty
+/// mesh and exit 0, or a flag silently ignored.
+#[test]
+fn contradictory_or_meaningless_options_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    // The export of "another sequence": the same one with timestamps 1000 s later, which
+    // match none of seq's images.
+    let mut shifted = read_export(seq.join("frontend.safetensors")).unwrap();
+    for t in &mut shifted.timestamps {
+        *t += 1_000_000_000_000;
+    }
+    let other_export = dir.path().join("other.safetensors");
+    crate::util::write(&other_export, &shifted);
+    let file = dir.path().join("file.txt");
+    std::fs::write(&file, "not a folder").unwrap();
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (vec!["--min-depth".into(), "nan".into()], "--min-depth"),
+        (vec!["--min-depth=-1".into()], "--min-depth"),
+        (
+            vec![
+                "--min-depth".into(),
+                "1".into(),
+                "--max-depth".into(),
+                "0.5".into(),
+            ],
+            "--max-depth",
+        ),
+        (
+            vec![
+                "--filter".into(),
+                "droid".into(),
+                "--filter-count".into(),
+                "100".into(),
+            ],
+            "--filter-count",
+        ),
+        (
+            vec![
+                "--filter".into(),
+                "droid".into(),
+                "--filter-mean-factor".into(),
+                "nan".into(),
+            ],
+            "--filter-mean-factor",
+        ),
+        (
+            vec!["--filter-thresh".into(), "0.01".into()],
+            "--filter droid",
+        ),
+        (
+            vec!["--filter-neighbours".into(), "droid-quirk".into()],
+            "--filter droid",
+        ),
+        (
+            vec!["--ascii".into(), "--format".into(), "obj".into()],
+            "--ascii",
+        ),
+        (
+            vec!["--max-uncertainty".into(), "0".into()],
+            "--max-uncertainty",
+        ),
+        (
+            vec!["--max-uncertainty-rel".into(), "0".into()],
+            "--max-uncertainty-rel",
+        ),
+    ];
+    let out = dir.path().join("rec");
+    for (args, expect) in &cases {
+        let o = pvfusion()
+            .arg("reconstruct")
+            .arg(&seq)
+            .arg("--out")
+            .arg(&out)
+            .args(args)
+            .output()
+            .unwrap();
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
+        assert!(err.contains(expect), "{args:?}: {err}");
+        assert!(!out.exists(), "{args:?} wrote {}", out.display());
+    }
+    // --out is a file; the export of another sequence (its keyframes match no image).
+    for (extra, target, expect) in [
+        (None, &file, "is a file"),
+        (Some(&other_export), &out, "another sequence"),
+    ] {
+        let mut c = pvfusion();
+        c.arg("reconstruct").arg(&seq).arg("--out").arg(target);
+        if let Some(f) = extra {
+            c.arg("--frontend").arg(f);
+        }
+        let o = c.output().unwrap();
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{err}");
+        assert!(err.contains(expect), "{err}");
+        assert!(!out.exists());
+    }
+    // A depth range that keeps no depth: an error, not an empty mesh.
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .args(["--max-depth", "1e-6"])
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("no keyframe was fused"), "{err}");
+    assert!(!out.join("mesh.ply").exists());
+    // `--max-depth inf` means no limit.
+    let o = pvfusion()
+        .args(["-q", "reconstruct"])
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .args(["--max-depth", "inf"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+}
+
+/// Keyframes whose cam0 image is missing are fused grey and reported: a fault in
+/// report.json and a warning on stderr, not silence.
+#[test]
+fn keyframes_without_images_are_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let data = seq.join("mav0/cam0/data");
+    let mut pngs: Vec<_> = std::fs::read_dir(&data)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    pngs.sort();
+    std::fs::remove_file(&pngs[0]).unwrap();
+    std::fs::remove_file(&pngs[3]).unwrap();
+    let out = dir.path().join("rec");
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    assert!(
+        err.contains("keyframe_without_image") && err.contains("2 of 8"),
+        "{err}"
+    );
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    let f: Vec<_> = r["faults"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|f| f["kind"] == "keyframe_without_image")
+        .collect();
+    assert_eq!(f.len(), 1, "{}", r["faults"]);
+    assert_eq!(f[0]["frames"].as_array().unwrap().len(), 2);
+    assert_eq!(r["fusion"]["colored_keyframes"], 6);
+}
+
+/// remesh never overwrites reconstruct's mesh.ply by default; `-o` takes a .ply/.obj file
+/// (one bound) or a folder, and refuses what it cannot honour.
+#[test]
+fn remesh_names_its_outputs_and_refuses_bad_targets() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let rec = dir.path().join("rec");
+    let o = pvfusion()
+        .args(["-q", "reconstruct"])
+        .arg(&seq)
+        .arg("--out")
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let mesh = std::fs::read(rec.join("mesh.ply")).unwrap();
+    let vol = rec.join("volume.safetensors");
+    let o = pvfusion()
+        .args(["-q", "remesh"])
+        .arg(&vol)
+        .args(["--max-uncertainty", "inf"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(rec.join("mesh_unc_inf.ply").is_file());
+    assert!(
+        std::fs::read(rec.join("mesh.ply")).unwrap() == mesh,
+        "mesh.ply overwritten"
+    );
+    // The default bound, by default beside the volume: reconstruct's mesh, byte for byte.
+    let o = pvfusion()
+        .args(["-q", "remesh"])
+        .arg(&vol)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(std::fs::read(rec.join("mesh_uncrel_0.5.ply")).unwrap() == mesh);
+    // An existing folder takes the named files; a .obj file gives an OBJ.
+    let d = dir.path().join("d");
+    std::fs::create_dir(&d).unwrap();
+    let o = pvfusion()
+        .args(["-q", "remesh"])
+        .arg(&vol)
+        .arg("-o")
+        .arg(&d)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(d.join("mesh_uncrel_0.5.ply").is_file());
+    let obj = dir.path().join("m.obj");
+    let o = pvfusion()
+        .args(["-q", "remesh"])
+        .arg(&vol)
+        .arg("-o")
+        .arg(&obj)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(std::fs::read_to_string(&obj).unwrap().contains("\nf "));
+    for (args, expect) in [
+        (
+            vec![
+                "-o".to_string(),
+                dir.path().join("m.xyz").display().to_string(),
+            ],
+            "unknown mesh extension",
+        ),
+        (
+            vec![
+                "-o".into(),
+                dir.path().join("m.ply").display().to_string(),
+                "--format".into(),
+                "obj".into(),
+            ],
+            "--format",
+        ),
+        (
+            vec![
+                "--max-uncertainty".into(),
+                "1,inf".into(),
+                "-o".into(),
+                dir.path().join("two.ply").display().to_string(),
+            ],
+            "give a folder",
+        ),
+        (
+            vec!["-o".into(), "/nonexistent-pvf/x.ply".into()],
+            "does not exist",
+        ),
+    ] {
+        let o = pvfusion()
+            .arg("remesh")
+            .arg(&vol)
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
+        assert!(err.contains(expect), "{args:?}: {err}");
+    }
+    assert!(!dir.path().join("two.ply").exists());
+    // A mesh given where a volume is expected is named as such.
+    let o = pvfusion()
+        .arg("remesh")
+        .arg(rec.join("mesh.ply"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("PLY file"), "{}", stderr(&o));
+}
+
+/// A second run into the same folder leaves exactly what its report lists: the first run's
+/// mesh.obj, depths and previews (not written the second time) are removed, other files kept.
+#[test]
+fn a_rerun_leaves_only_its_own_outputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let out = dir.path().join("rec");
+    let run = |extra: &[&str]| {
+        let o = pvfusion()
+            .args(["-q", "reconstruct"])
+            .arg(&seq)
+            .arg("--out")
+            .arg(&out)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    };
+    run(&["--save-depths", "--format", "both"]);
+    assert!(out.join("mesh.obj").is_file() && out.join("previews").is_dir());
+    std::fs::write(out.join("notes.txt"), "mine").unwrap();
+    run(&[]);
+    let mut names: Vec<String> = std::fs::read_dir(&out)
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(
+        names,
+        [
+            "mesh.ply",
+            "notes.txt",
+            "report.json",
+            "trajectory.txt",
+            "volume.safetensors"
+        ]
+    );
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert_eq!(
+        r["outputs"],
+        serde_json::json!([
+            "mesh.ply",
+            "volume.safetensors",
+            "trajectory.txt",
+            "report.json"
+        ])
+    );
+}

@@ -183,8 +183,13 @@ pub struct BaReport {
     pub free_poses: usize,
     /// Number of optimised depth maps (source frames of at least one edge).
     pub optimized_frames: usize,
-    /// Non-fatal findings (excluded keyframes, weakly observed pixels, creeping depths…).
+    /// Non-fatal findings that may call for action (excluded keyframes, weakly observed
+    /// pixels, refused steps…).
     pub warnings: Vec<String>,
+    /// Information about the run that needs no action: inverse depths still moving at the
+    /// last iteration (weakly observed depths damped by η creep for many iterations while
+    /// the cost no longer changes; method.md §5).
+    pub notes: Vec<String>,
     /// Cost of the input state.
     pub initial_cost: f64,
     /// Cost of the returned state.
@@ -870,9 +875,10 @@ fn solve_impl(
             break;
         }
     }
+    let mut notes = Vec::new();
     if let Some(last) = iterations.last() {
         if last.max_disp_step > 1e-3 {
-            warnings.push(format!(
+            notes.push(format!(
                 "inverse depths still moving at the last iteration (largest step {:.3e}): \
                  weakly observed depths are damped by η but have no prior and converge slowly",
                 last.max_disp_step
@@ -887,6 +893,7 @@ fn solve_impl(
         free_poses: graph.free_kf.len(),
         optimized_frames: graph.frames.len(),
         warnings,
+        notes,
         initial_cost,
         final_cost: lin.cost,
         fixed_frames: graph.fixed_kf.clone(),

@@ -108,26 +108,30 @@ pub struct ReconstructArgs {
     /// Depths below this are dropped (export units).
     #[arg(long, default_value_t = 0.0, value_name = "Z")]
     pub min_depth: f64,
-    /// Depths above this are dropped (export units), or `auto` (4 × the median depth).
+    /// Depths above this are dropped (export units), `auto` (4 × the median depth) or `inf`.
     #[arg(long, default_value = "auto", value_name = "Z|auto")]
     pub max_depth: String,
     /// Pre-fusion filter: none, or DROID-SLAM's multi-view consistency filter (a baseline).
     #[arg(long, default_value = "none", value_parser = ["none", "droid"])]
     pub filter: String,
-    /// DROID filter: agreement threshold on the depth difference (export units).
-    #[arg(long, default_value_t = 0.005, value_name = "D")]
-    pub filter_thresh: f64,
-    /// DROID filter: neighbours (of the neighbour set) that must agree.
-    #[arg(long, default_value_t = 2, value_name = "N")]
-    pub filter_count: usize,
+    /// DROID filter: agreement threshold on the depth difference (export units) [default:
+    /// 0.005]. Only with --filter droid.
+    #[arg(long, value_name = "D")]
+    pub filter_thresh: Option<f64>,
+    /// DROID filter: neighbours (of the six compared) that must agree, 1–6 [default: 2].
+    /// Only with --filter droid.
+    #[arg(long, value_name = "N")]
+    pub filter_count: Option<usize>,
     /// DROID filter: the keyframes compared against — `symmetric`, i−3..i+3 (the kernel's
     /// evident intent), or `droid-quirk`, i−1, i−2, i−3, i+3, i+4, i+5 (what DROID-SLAM's
     /// CUDA kernel actually does, `ix + neigh_id`).
-    #[arg(long, default_value = "symmetric", value_parser = ["symmetric", "droid-quirk"])]
-    pub filter_neighbours: String,
-    /// DROID filter: keep inverse depths above this factor × the keyframe's mean.
-    #[arg(long, default_value_t = 0.5, value_name = "F")]
-    pub filter_mean_factor: f64,
+    /// [default: symmetric] Only with --filter droid.
+    #[arg(long, value_parser = ["symmetric", "droid-quirk"])]
+    pub filter_neighbours: Option<String>,
+    /// DROID filter: keep inverse depths above this factor × the keyframe's mean [default:
+    /// 0.5]. Only with --filter droid.
+    #[arg(long, value_name = "F")]
+    pub filter_mean_factor: Option<f64>,
     /// Cap on a voxel's accumulated weight (off by default).
     #[arg(long, value_name = "W")]
     pub weight_cap: Option<f64>,
@@ -192,7 +196,8 @@ pub struct RemeshArgs {
     #[arg(long, value_name = "B[,B...]", group = "bound")]
     pub max_uncertainty: Option<String>,
     /// The default rule (K = 0.5): 1/W at most K × the 1/w of one typical observation;
-    /// several as a comma list.
+    /// several as a comma list. (A volume fused with inv-var weights defaults to
+    /// --max-std-rel 1.)
     #[arg(long, value_name = "K[,K...]", group = "bound")]
     pub max_uncertainty_rel: Option<String>,
     /// Bound(s) on the fused SDF's std in voxels; several as a comma list.
@@ -201,13 +206,14 @@ pub struct RemeshArgs {
     /// Std at most K × the volume's reference std; several as a comma list.
     #[arg(long, value_name = "K[,K...]", group = "bound")]
     pub max_std_rel: Option<String>,
-    /// Output mesh file (one bound), or output folder (several bounds; files are named
-    /// mesh_<kind>_<bound>.<ext>). Default: mesh.<ext> beside the volume.
+    /// Output: a mesh file `.ply`/`.obj` (one bound), or a folder, existing or new, for
+    /// the meshes named mesh_<kind>_<bound>.<ext> (one or several bounds). Default: those
+    /// names beside the volume, so reconstruct's mesh.ply is never overwritten.
     #[arg(short = 'o', long, value_name = "FILE|DIR")]
     pub output: Option<PathBuf>,
-    /// Mesh file format (for several bounds or when -o has no extension).
-    #[arg(long, default_value = "ply", value_parser = ["ply", "obj"])]
-    pub format: String,
+    /// Mesh file format [default: ply, or the extension of -o FILE].
+    #[arg(long, value_parser = ["ply", "obj"])]
+    pub format: Option<String>,
     /// Write the PLY as ASCII instead of binary little-endian.
     #[arg(long)]
     pub ascii: bool,
@@ -226,7 +232,7 @@ pub struct EvaluateArgs {
         conflicts_with = "sweep"
     )]
     pub input: Option<PathBuf>,
-    /// Ground truth: point cloud or mesh (PLY), in metres.
+    /// Ground truth: point cloud or mesh (PLY or OBJ), in metres.
     #[arg(long, value_name = "GT.ply")]
     pub gt: PathBuf,
     /// Mesh sampling density, points per m² of the ground-truth frame (as the paper).

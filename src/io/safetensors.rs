@@ -610,6 +610,19 @@ impl SafeTensorsFile {
         })?);
         let n = u64::from_le_bytes(n8);
         let available = len - 8;
+        if (n > available || n > MAX_HEADER_BYTES) && map.get(8) != Some(&b'{') {
+            // Not a container whose length field was damaged, but another kind of file.
+            let message = if map.starts_with(b"ply") {
+                "the file is a PLY file (a mesh or cloud?), not a safetensors container"
+            } else {
+                "no JSON header after the 8-byte length: not a safetensors container"
+            };
+            return Err(ContainerError::WrongFormat {
+                path,
+                expected: "safetensors",
+                message: message.into(),
+            });
+        }
         if n > available || n > MAX_HEADER_BYTES {
             return Err(ContainerError::HeaderTooLarge {
                 path,
@@ -1262,6 +1275,17 @@ mod tests {
             SafeTensorsFile::open(&p),
             Err(ContainerError::HeaderTooLarge { .. })
         ));
+        // A PLY file where a container is expected: named as such.
+        let p = write_bytes(
+            d,
+            "mesh.safetensors",
+            b"ply\nformat binary_little_endian 1.0\n",
+        );
+        let e = SafeTensorsFile::open(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("PLY file") && e.contains("mesh.safetensors"),
+            "{e}"
+        );
         // Not JSON (a zip file): named as such.
         let p = write_bytes(d, "zip2.safetensors", b"PK\x03\x04\x14\0\0\0\0\0\0\0\0\0");
         assert!(matches!(

@@ -303,31 +303,48 @@ fn summarize(x: &FrontendExport) -> ExportSummary {
     }
 }
 
+/// The keyframes (indices) whose timestamp matches no cam0 image within
+/// [`IMAGE_MATCH_TOLERANCE_NS`].
+pub fn keyframes_without_image(ds: &EurocDataset, timestamps: &[i64]) -> Vec<usize> {
+    let stamps: Vec<u64> = ds.images().iter().map(|(t, _)| *t).collect();
+    timestamps
+        .iter()
+        .enumerate()
+        .filter(|(_, &t)| {
+            u64::try_from(t)
+                .ok()
+                .and_then(|t| nearest_within(&stamps, t, IMAGE_MATCH_TOLERANCE_NS))
+                .is_none()
+        })
+        .map(|(k, _)| k)
+        .collect()
+}
+
+/// The problem when fewer than half of the keyframes match a cam0 image (the export of
+/// another sequence, most likely); `reconstruct` refuses such a pair too.
+pub fn image_mismatch_problem(frontend: &Path, n: usize, unmatched: usize) -> Option<String> {
+    let matched = n - unmatched;
+    (n > 0 && matched * 2 < n).then(|| {
+        format!(
+            "{}: only {matched} of {n} keyframe timestamps match an image of cam0/data.csv: is this the export of another sequence?",
+            frontend.display()
+        )
+    })
+}
+
 /// Matches keyframes to cam0 images (nearest within 1 ms) and to ground-truth poses.
 fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckReport) {
-    let stamps: Vec<u64> = ds.images().iter().map(|(t, _)| *t).collect();
-    let mut unmatched = Vec::new();
-    for (k, &t) in x.timestamps.iter().enumerate() {
-        let Ok(t) = u64::try_from(t) else {
-            unmatched.push(k);
-            continue;
-        };
-        if nearest_within(&stamps, t, IMAGE_MATCH_TOLERANCE_NS).is_some() {
-            report.keyframes_with_image += 1;
-        } else {
-            unmatched.push(k);
-        }
-        if ds.world_from_cam_at(t, StampMatch::default()).is_some() {
-            report.keyframes_with_groundtruth += 1;
+    let unmatched = keyframes_without_image(ds, &x.timestamps);
+    report.keyframes_with_image = x.n - unmatched.len();
+    for &t in &x.timestamps {
+        if let Ok(t) = u64::try_from(t) {
+            if ds.world_from_cam_at(t, StampMatch::default()).is_some() {
+                report.keyframes_with_groundtruth += 1;
+            }
         }
     }
-    if x.n > 0 && report.keyframes_with_image * 2 < x.n {
-        report.problems.push(format!(
-            "{}: only {} of {} keyframe timestamps match an image of cam0/data.csv: is this the export of another sequence?",
-            report.frontend.display(),
-            report.keyframes_with_image,
-            x.n
-        ));
+    if let Some(p) = image_mismatch_problem(&report.frontend, x.n, unmatched.len()) {
+        report.problems.push(p);
     } else if !unmatched.is_empty() {
         report.warnings.push(format!(
             "{} keyframe(s) have no cam0 image (they will be grey): first keyframe {}",
@@ -342,6 +359,7 @@ fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckRepo
             x.n
         ));
     }
+    let stamps: Vec<u64> = ds.images().iter().map(|(t, _)| *t).collect();
     let [w, h] = ds.cam0().camera.resolution;
     // The first present image is decoded whole (a truncated body is found, not only a bad
     // header); the other keyframes' images have their header read.

@@ -314,6 +314,10 @@ pub struct FusionReport {
     pub empty_keyframes: Vec<usize>,
     /// Keyframes coloured from a cam0 image.
     pub colored_keyframes: usize,
+    /// Fused keyframes that had no cam0 image to colour them (no image within 1 ms of the
+    /// keyframe's timestamp, or its file missing) when colours were asked for: their voxels
+    /// are grey.
+    pub uncolored_keyframes: Vec<usize>,
     /// Valid pixels integrated over all keyframes.
     pub pixels: u64,
     /// Pixels removed by the filters.
@@ -468,6 +472,7 @@ pub fn fuse(
         skipped_keyframes: Vec::new(),
         empty_keyframes: Vec::new(),
         colored_keyframes: 0,
+        uncolored_keyframes: Vec::new(),
         pixels: 0,
         filtered_pixels: 0,
         blocks: 0,
@@ -521,6 +526,8 @@ pub fn fuse(
         };
         if color.is_some() {
             report.colored_keyframes += 1;
+        } else if remap.is_some() && dataset.is_some() {
+            report.uncolored_keyframes.push(k);
         }
         volume.integrate(&DepthFrame {
             width: up.width,

@@ -133,7 +133,9 @@ pub struct ReconstructReport {
 /// of the target camera at the start: it contributes nothing while so), `indefinite_system`
 /// (the BA's or the covariance's reduced system was not positive definite: the step is
 /// refused, or the keyframe of the failing pivot is left out and the BA rerun),
-/// `depth_map_filtered_out` (no pixel of the keyframe survived the filters: not fused).
+/// `depth_map_filtered_out` (no pixel of the keyframe survived the filters: not fused; when no
+/// keyframe at all is left the run fails), `keyframe_without_image` (no cam0 image to colour
+/// the keyframe: fused grey).
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct Fault {
     /// The kind (see above).
@@ -430,6 +432,19 @@ pub struct InputCounts {
     pub isolated_keyframes: Vec<usize>,
 }
 
+/// Every name `reconstruct` may write into `--out` (folders end in `/`). After a run, those
+/// it did not write this time are removed, so the folder holds exactly what `report.json`'s
+/// `outputs` lists (other files are left alone).
+pub const OUTPUT_NAMES: [&str; 7] = [
+    "mesh.ply",
+    "mesh.obj",
+    "volume.safetensors",
+    "trajectory.txt",
+    "depths.safetensors",
+    "previews/",
+    "report.json",
+];
+
 /// Runs the reconstruction; see the module docs for the outputs.
 pub fn reconstruct(
     dataset: &Path,
@@ -448,6 +463,20 @@ pub fn reconstruct(
     let export = read_export(frontend)?;
     // The dataset must at least be a readable EuRoC folder (images give colours later).
     let ds = crate::io::euroc::EurocDataset::open(dataset)?;
+    // The check's cross-check of the pair: an export whose keyframes mostly match no cam0
+    // image belongs to another sequence.
+    let unmatched = crate::pipeline::check::keyframes_without_image(&ds, &export.timestamps);
+    if let Some(p) =
+        crate::pipeline::check::image_mismatch_problem(frontend, export.n, unmatched.len())
+    {
+        return Err(Error::Invalid(p));
+    }
+    if out.is_file() {
+        return Err(Error::Invalid(format!(
+            "--out {}: is a file, expected a folder",
+            out.display()
+        )));
+    }
     std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
     progress("read", 1, 1);
     stages.push(StageTime::since("read", t));
@@ -489,6 +518,28 @@ pub fn reconstruct(
         progress,
     )?;
     stages.push(StageTime::since("fusion+mesh", t));
+    if fusion_report.keyframes == 0 {
+        let [lo, hi] = fusion_report.depth_range;
+        return Err(Error::Invalid(format!(
+            "{}: no keyframe was fused: every depth fell outside the depth range [{lo}, {hi}] \
+             or was removed by the filter (see --min-depth, --max-depth, --filter)",
+            frontend.display()
+        )));
+    }
+    if !fusion_report.uncolored_keyframes.is_empty() {
+        let mut f = Fault::new(
+            "keyframe_without_image",
+            format!(
+                "{} of {} fused keyframes have no cam0 image (none within 1 ms of the \
+                 keyframe's timestamp, or its file is missing)",
+                fusion_report.uncolored_keyframes.len(),
+                fusion_report.keyframes
+            ),
+            "fused without colour: their voxels are grey",
+        );
+        f.frames = fusion_report.uncolored_keyframes.clone();
+        faults.push(f);
+    }
     if !fusion_report.empty_keyframes.is_empty() {
         let mut f = Fault::new(
             "depth_map_filtered_out",
@@ -567,6 +618,25 @@ pub fn reconstruct(
         .map_err(|e| Error::Invalid(format!("report.json: {e}")))?;
     atomic::write_bytes_atomic(&stage.join("report.json"), &json)?;
     staging.commit(&report.outputs)?;
+    // A previous run's outputs that this run did not write (another --format, no
+    // --save-depths) would sit beside a report that does not describe them: removed.
+    for name in OUTPUT_NAMES {
+        if report.outputs.iter().any(|o| o == name) {
+            continue;
+        }
+        let p = out.join(name.trim_end_matches('/'));
+        let _ = if name.ends_with('/') {
+            if p.is_dir() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                Ok(())
+            }
+        } else if p.is_file() {
+            std::fs::remove_file(&p)
+        } else {
+            Ok(())
+        };
+    }
     Ok(report)
 }
 

@@ -63,23 +63,67 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
         },
     };
     let filter = if a.filter == "droid" {
-        if !(a.filter_thresh > 0.0 && a.filter_thresh.is_finite()) {
-            bail!("--filter-thresh must be positive");
+        let d = DroidFilterOptions::default();
+        let thresh = a.filter_thresh.unwrap_or(d.thresh);
+        if !(thresh > 0.0 && thresh.is_finite()) {
+            bail!("--filter-thresh must be positive, got {thresh}");
+        }
+        let min_count = a.filter_count.unwrap_or(d.min_count);
+        if !(1..=6).contains(&min_count) {
+            bail!(
+                "--filter-count must be 1–6 (each keyframe is compared with six neighbours), \
+                 got {min_count}"
+            );
+        }
+        let mean_factor = a.filter_mean_factor.unwrap_or(d.mean_factor);
+        if !(mean_factor.is_finite() && mean_factor >= 0.0) {
+            bail!("--filter-mean-factor must be finite and non-negative, got {mean_factor}");
         }
         DepthFilter::Droid(DroidFilterOptions {
-            thresh: a.filter_thresh,
-            min_count: a.filter_count,
-            mean_factor: a.filter_mean_factor,
-            neighbours: if a.filter_neighbours == "droid-quirk" {
+            thresh,
+            min_count,
+            mean_factor,
+            neighbours: if a.filter_neighbours.as_deref() == Some("droid-quirk") {
                 DroidNeighbours::DroidQuirk
             } else {
                 DroidNeighbours::Symmetric
             },
-            ..DroidFilterOptions::default()
+            ..d
         })
     } else {
+        let given = [
+            ("--filter-thresh", a.filter_thresh.is_some()),
+            ("--filter-count", a.filter_count.is_some()),
+            ("--filter-neighbours", a.filter_neighbours.is_some()),
+            ("--filter-mean-factor", a.filter_mean_factor.is_some()),
+        ];
+        if let Some((flag, _)) = given.iter().find(|(_, g)| *g) {
+            bail!("{flag} applies to DROID's filter only: add --filter droid");
+        }
         DepthFilter::None
     };
+    if !(a.min_depth.is_finite() && a.min_depth >= 0.0) {
+        bail!(
+            "--min-depth must be finite and non-negative, got {}",
+            a.min_depth
+        );
+    }
+    let max_depth = if a.max_depth.trim().eq_ignore_ascii_case("inf") {
+        Some(f64::INFINITY)
+    } else {
+        auto_or_positive("--max-depth", &a.max_depth)?
+    };
+    if let Some(m) = max_depth {
+        if m <= a.min_depth {
+            bail!(
+                "--max-depth {m} must be above --min-depth {}: no depth would be fused",
+                a.min_depth
+            );
+        }
+    }
+    if a.mesh.ascii && a.mesh.format == "obj" {
+        bail!("--ascii applies to PLY output; OBJ is always text (use --format ply or both)");
+    }
     let weighting = Weighting::from_name(&a.weighting).unwrap_or(Weighting::InvSigma);
     let fusion = FusionParams {
         upsample,
@@ -88,7 +132,7 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
         voxel_size: auto_or_positive("--voxel-size", &a.voxel_size)?,
         truncation: auto_or_positive("--truncation", &a.truncation)?,
         min_depth: a.min_depth,
-        max_depth: auto_or_positive("--max-depth", &a.max_depth)?,
+        max_depth,
         filter,
         weight_cap: positive_or_none("--weight-cap", a.weight_cap)?,
         carve_sigma: positive_or_none("--carve-sigma", a.carve_sigma)?,
@@ -129,15 +173,15 @@ fn auto_or_positive(name: &str, s: &str) -> Result<Option<f64>> {
     }
 }
 
-/// Parses one bound value: a non-negative number or `inf`.
+/// Parses one bound value: a positive number or `inf` (a bound of 0 keeps nothing).
 pub fn parse_bound_value(name: &str, s: &str) -> Result<f64> {
     let t = s.trim();
     if t.eq_ignore_ascii_case("inf") {
         return Ok(f64::INFINITY);
     }
     match t.parse::<f64>() {
-        Ok(v) if v >= 0.0 && !v.is_nan() => Ok(v),
-        _ => bail!("{name} `{s}`: expected a non-negative number or `inf`"),
+        Ok(v) if v > 0.0 && !v.is_nan() => Ok(v),
+        _ => bail!("{name} `{s}`: expected a positive number or `inf`"),
     }
 }
 
@@ -272,11 +316,22 @@ pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
                 f.std_voxels_percentiles, f.inv_weight_percentiles
             );
         }
+        if verbose > 0 {
+            for n in &ba.notes {
+                println!("note: {n}");
+            }
+        }
         for w in &ba.warnings {
-            println!("warning: {w}");
+            eprintln!("warning: {w}");
+        }
+        for fault in &r.faults {
+            eprintln!(
+                "warning: {}: {} ({})",
+                fault.kind, fault.detail, fault.action
+            );
         }
         if f.triangles == 0 && f.observed_voxels > 0 {
-            println!(
+            eprintln!(
                 "warning: the mesh is empty at {}: no observed surface passes the bound (with \
                  the default, no part holds the weight of two typical keyframes' views); \
                  `pvfusion remesh {} --max-uncertainty inf` meshes everything observed",

@@ -40,29 +40,80 @@ fn file_name(b: &BoundRule, ext: &str) -> String {
     }
 }
 
+/// Where each mesh goes: `-o FILE` (one bound; its extension gives the format), or the
+/// `mesh_<kind>_<bound>.<ext>` names inside `-o DIR` or, by default, beside the volume.
+fn targets(a: &RemeshArgs, bounds: &[BoundRule]) -> Result<Vec<(BoundRule, PathBuf)>> {
+    let ext_of = |p: &std::path::Path| {
+        p.extension()
+            .map(|e| e.to_string_lossy().to_ascii_lowercase())
+    };
+    let file = a
+        .output
+        .as_ref()
+        .filter(|p| !p.is_dir() && ext_of(p).is_some());
+    if let Some(path) = file {
+        let ext = ext_of(path).unwrap_or_default();
+        if ext != "ply" && ext != "obj" {
+            bail!(
+                "-o {}: unknown mesh extension `.{ext}`; expected .ply or .obj, or a folder",
+                path.display()
+            );
+        }
+        if let Some(f) = &a.format {
+            if *f != ext {
+                bail!("-o {} is a .{ext} file but --format is {f}", path.display());
+            }
+        }
+        if bounds.len() > 1 {
+            bail!(
+                "-o {}: several bounds write several meshes; give a folder",
+                path.display()
+            );
+        }
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            if !dir.is_dir() {
+                bail!(
+                    "-o {}: the folder {} does not exist",
+                    path.display(),
+                    dir.display()
+                );
+            }
+        }
+        return Ok(vec![(bounds[0], path.clone())]);
+    }
+    let ext = a.format.as_deref().unwrap_or("ply");
+    let dir = match &a.output {
+        Some(d) => {
+            if d.is_file() {
+                bail!(
+                    "-o {}: is a file without a mesh extension; give a .ply/.obj file or a folder",
+                    d.display()
+                );
+            }
+            std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("-o {}: {e}", d.display()))?;
+            d.clone()
+        }
+        None => a
+            .volume
+            .parent()
+            .map(|p| p.to_path_buf())
+            .unwrap_or_default(),
+    };
+    Ok(bounds
+        .iter()
+        .map(|b| (*b, dir.join(file_name(b, ext))))
+        .collect())
+}
+
 /// Writes one mesh per bound.
 pub fn run(a: &RemeshArgs, quiet: bool) -> Result<ExitCode> {
     let asked = bounds(a)?;
+    if a.ascii && a.format.as_deref() == Some("obj") {
+        bail!("--ascii applies to PLY output; OBJ is always text");
+    }
     let volume = read_volume(&a.volume)?;
     let bounds = asked.unwrap_or_else(|| vec![BoundRule::default_for(volume.params().weighting)]);
-    let ext = a.format.as_str();
-    let targets: Vec<(BoundRule, PathBuf)> = if bounds.len() == 1 {
-        let path = match &a.output {
-            Some(p) => p.clone(),
-            None => a.volume.with_file_name(format!("mesh.{ext}")),
-        };
-        vec![(bounds[0], path)]
-    } else {
-        let dir = a
-            .output
-            .clone()
-            .unwrap_or_else(|| a.volume.with_file_name("remesh"));
-        std::fs::create_dir_all(&dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
-        bounds
-            .iter()
-            .map(|b| (*b, dir.join(file_name(b, ext))))
-            .collect()
-    };
+    let targets = targets(a, &bounds)?;
     for (b, path) in targets {
         let bound = resolve_bound(&volume, b)
             .map_err(|e| anyhow::anyhow!("{}: {e}", a.volume.display()))?;
