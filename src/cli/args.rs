@@ -306,7 +306,7 @@ pub struct EvaluateSweepArgs {
     /// (1/W over the 1/w of one typical observation, reconstruct's default bound), `std`
     /// (the fused SDF's standard deviation, voxels) or `std-rel` (that std over the
     /// volume's reference std).
-    #[arg(long, value_enum, default_value_t = BoundKindArg::Uncertainty)]
+    #[arg(long, value_enum, default_value_t = BoundKindArg::Uncertainty, requires = "sweep")]
     pub bound_kind: BoundKindArg,
     /// Sweep: a baseline mesh (e.g. the raw, unweighted fusion) evaluated and marked.
     #[arg(long, value_name = "MESH", requires = "sweep")]

@@ -178,6 +178,12 @@ pub const DEMO_SCHEMA: &str = "pvfusion-demo/1";
 pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Result<DemoResult> {
     let mut stages = Vec::new();
     let mut stage = |name: &str, t: Instant| stages.push(StageTime::since(name, t));
+    if p.out.is_file() {
+        return Err(Error::Invalid(format!(
+            "--out {}: is a file, expected a folder",
+            p.out.display()
+        )));
+    }
     std::fs::create_dir_all(&p.out).map_err(|e| Error::io(&p.out, e))?;
 
     // 1. The sequence.

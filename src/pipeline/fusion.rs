@@ -77,9 +77,10 @@ impl BoundRule {
             && single_observation_uncertainty(weighting, 1.0, 1.0).is_none()
         {
             return Err(Error::Invalid(format!(
-                "--max-uncertainty-rel needs `inv-sigma` or `uniform` weights (`{}` weights do \
-                 not keep the observation count); use --max-uncertainty, --max-std or \
-                 --max-std-rel",
+                "a bound on 1/W relative to one typical observation (--max-uncertainty-rel, \
+                 --bound-kind uncertainty-rel) needs `inv-sigma` or `uniform` weights (`{}` \
+                 weights do not keep the observation count); bound 1/W itself or the fused \
+                 std instead",
                 weighting.name()
             )));
         }
@@ -414,6 +415,14 @@ pub fn resolve_geometry(
     let f_full = 8.0 * intrinsics[0].min(intrinsics[1]);
     let footprint = if f_full > 0.0 { median / f_full } else { 0.0 };
     let voxel = params.voxel_size.unwrap_or(relative_voxel.max(footprint));
+    if voxel < 0.1 * footprint {
+        return Err(Error::Invalid(format!(
+            "--voxel-size {voxel}: below a tenth of one pixel's footprint at the median depth \
+             ({footprint:.3e} export units): almost no voxel would be hit by a ray (auto \
+             chooses {:.3e})",
+            relative_voxel.max(footprint)
+        )));
+    }
     let trunc = params.truncation.unwrap_or(4.0 * voxel);
     let max_depth = params.max_depth.unwrap_or(4.0 * median);
     Ok((voxel, trunc, [params.min_depth, max_depth]))
