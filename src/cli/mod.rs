@@ -61,14 +61,20 @@ fn restore_sigpipe() {
 }
 
 /// clap's usage error on one line: its first paragraph (the message and, for missing
-/// arguments, their names), joined, then a pointer to `--help`.
+/// arguments, their names) and its `tip:` lines, joined, then a pointer to `--help`.
 pub fn usage_error_line(rendered: &str) -> String {
-    let first: Vec<&str> = rendered
+    let mut parts: Vec<&str> = rendered
         .lines()
         .take_while(|l| !l.trim().is_empty())
         .map(str::trim)
         .collect();
-    let mut msg = first.join(" ");
+    parts.extend(
+        rendered
+            .lines()
+            .map(str::trim)
+            .filter(|l| l.starts_with("tip:")),
+    );
+    let mut msg = parts.join(" ");
     if !msg.starts_with("error:") {
         msg = format!("error: {msg}");
     }
@@ -110,6 +116,12 @@ mod tests {
         assert_eq!(line.lines().count(), 1, "{line}");
         assert!(
             line.starts_with("error: ") && line.contains("--out"),
+            "{line}"
+        );
+        let e = Cli::try_parse_from(["pvfusion", "check", "d", "--jsn"]).unwrap_err();
+        let line = usage_error_line(&e.to_string());
+        assert!(
+            line.contains("--jsn") && line.contains("tip:") && line.contains("--json"),
             "{line}"
         );
         let e = Cli::try_parse_from(["pvfusion", "--threads", "0", "check", "d"]).unwrap_err();
