@@ -363,9 +363,25 @@ pub struct PreparedGroundTruth {
     tree: KdTree,
     density_per_m2: f64,
     seed: u64,
+    /// PCA normals of a cloud without normals, estimated by the first ICP that needs them
+    /// and reused by the next (a sweep runs one ICP per bound), with their neighbour count.
+    pca_normals: std::sync::OnceLock<(usize, Vec<[f64; 3]>)>,
 }
 
 impl PreparedGroundTruth {
+    /// The PCA normals of the ground-truth points with `k` neighbours: estimated once and
+    /// kept (a later call with another `k` estimates them again without keeping them).
+    fn pca_normals(&self, k: usize) -> std::borrow::Cow<'_, [[f64; 3]]> {
+        let (kept_k, n) = self
+            .pca_normals
+            .get_or_init(|| (k, icp::estimate_normals(&self.tree, &self.points, k)));
+        if *kept_k == k {
+            std::borrow::Cow::Borrowed(n)
+        } else {
+            std::borrow::Cow::Owned(icp::estimate_normals(&self.tree, &self.points, k))
+        }
+    }
+
     /// Samples (a mesh) or takes (a cloud) the ground-truth points and builds their kd-tree.
     pub fn new(gt: &TriMesh, opts: &EvalOptions) -> Result<Self, EvalError> {
         validate(gt, "ground-truth mesh")?;
@@ -414,6 +430,7 @@ impl PreparedGroundTruth {
             tree,
             density_per_m2: opts.density_per_m2,
             seed: opts.seed,
+            pca_normals: std::sync::OnceLock::new(),
         })
     }
 
@@ -494,15 +511,11 @@ pub fn evaluate_against(
     let icp_report = match &opts.icp {
         None => None,
         Some(io) => {
-            let pca;
             let (normals, source) = match &gt.normals {
-                Some(n) => (n, gt.normal_source),
-                None => {
-                    pca = icp::estimate_normals(&gt.tree, &gt.points, io.normal_neighbours);
-                    (&pca, "pca")
-                }
+                Some(n) => (std::borrow::Cow::Borrowed(n.as_slice()), gt.normal_source),
+                None => (gt.pca_normals(io.normal_neighbours), "pca"),
             };
-            let r = icp_point_to_plane(&est_points, &gt.tree, normals, &Se3::identity(), io)?;
+            let r = icp_point_to_plane(&est_points, &gt.tree, &normals, &Se3::identity(), io)?;
             est_points = icp::transform_all(&r.target_from_source, &est_points);
             let corr = sim3_of(&r.target_from_source);
             final_t = corr.compose(g);
@@ -675,6 +688,81 @@ mod tests {
         }
         let no_icp = evaluate(&mesh, &mesh, &EvalOptions { icp: None, ..opts }).unwrap();
         assert!(r.accuracy.rmse.unwrap() < no_icp.accuracy.rmse.unwrap());
+    }
+
+    /// A ground-truth cloud without normals: its PCA normals are estimated by the first ICP
+    /// and reused by the next (a sweep's bounds), with results identical to estimating them
+    /// each time; another neighbour count is estimated afresh.
+    #[test]
+    fn pca_normals_of_a_cloud_are_estimated_once() {
+        let (pos, faces) = icp::tests::room();
+        let mesh = TriMesh {
+            positions: pos
+                .iter()
+                .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
+                .collect(),
+            faces,
+            ..Default::default()
+        };
+        let opts = EvalOptions {
+            density_per_m2: 2000.0,
+            gt_from_est: Sim3 {
+                scale: 1.0,
+                rotation: UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 0.02)),
+                translation: Vector3::new(0.03, 0.0, -0.01),
+            },
+            icp: Some(IcpOptions::default()),
+            ..Default::default()
+        };
+        // The cloud: the room's samples, without normals.
+        let cloud = TriMesh {
+            positions: sample::sample_triangles(
+                &sample::positions_f64(&mesh),
+                &mesh.faces,
+                2000.0,
+                9,
+            )
+            .unwrap()
+            .points
+            .iter()
+            .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
+            .collect(),
+            ..Default::default()
+        };
+        let gt = PreparedGroundTruth::new(&cloud, &opts).unwrap();
+        assert!(gt.pca_normals.get().is_none());
+        let a = evaluate_against(&mesh, &gt, &opts).unwrap();
+        let k = IcpOptions::default().normal_neighbours;
+        assert_eq!(
+            gt.pca_normals.get().map(|(kk, n)| (*kk, n.len())),
+            Some((k, gt.len()))
+        );
+        let b = evaluate_against(&mesh, &gt, &opts).unwrap();
+        let fresh = evaluate_against(
+            &mesh,
+            &PreparedGroundTruth::new(&cloud, &opts).unwrap(),
+            &opts,
+        )
+        .unwrap();
+        assert_eq!(a.report.icp.as_ref().unwrap().normals, "pca");
+        for e in [&b, &fresh] {
+            assert_eq!(e.report.gt_from_est.matrix, a.report.gt_from_est.matrix);
+            assert_eq!(e.accuracy_distances, a.accuracy_distances);
+        }
+        let other = EvalOptions {
+            icp: Some(IcpOptions {
+                normal_neighbours: k + 5,
+                ..IcpOptions::default()
+            }),
+            ..opts
+        };
+        let c = evaluate_against(&mesh, &gt, &other).unwrap();
+        assert!(c.report.icp.as_ref().unwrap().converged);
+        assert_eq!(
+            gt.pca_normals.get().unwrap().0,
+            k,
+            "the first count stays kept"
+        );
     }
 
     #[test]
