@@ -5,7 +5,7 @@ use pvfusion::geom::Se3;
 use pvfusion::io::frontend::read_export;
 use pvfusion::io::safetensors::SafeTensorsFile;
 
-use crate::util::{pvfusion, stderr, stdout, synth_tiny};
+use crate::util::{faults_of, pvfusion, reconstruct_ok, stderr, stdout, synth_tiny};
 
 #[test]
 fn writes_trajectory_report_and_depths_with_consistent_covariance() {
@@ -487,15 +487,7 @@ fn contradictory_or_meaningless_options_are_refused() {
     assert!(err.contains("no keyframe was fused"), "{err}");
     assert!(!out.join("mesh.ply").exists());
     // `--max-depth inf` means no limit.
-    let o = pvfusion()
-        .args(["-q", "reconstruct"])
-        .arg(&seq)
-        .arg("--out")
-        .arg(&out)
-        .args(["--max-depth", "inf"])
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    reconstruct_ok(&seq, &out, &["--max-depth", "inf"]);
 }
 
 /// Keyframes whose cam0 image is missing are fused grey and reported: a fault in
@@ -528,12 +520,7 @@ fn keyframes_without_images_are_reported() {
     );
     let r: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
-    let f: Vec<_> = r["faults"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|f| f["kind"] == "keyframe_without_image")
-        .collect();
+    let f = faults_of(&r, "keyframe_without_image");
     assert_eq!(f.len(), 1, "{}", r["faults"]);
     assert_eq!(f[0]["frames"].as_array().unwrap().len(), 2);
     assert_eq!(r["fusion"]["colored_keyframes"], 6);
@@ -546,57 +533,34 @@ fn remesh_names_its_outputs_and_refuses_bad_targets() {
     let dir = tempfile::tempdir().unwrap();
     let seq = synth_tiny(dir.path());
     let rec = dir.path().join("rec");
-    let o = pvfusion()
-        .args(["-q", "reconstruct"])
-        .arg(&seq)
-        .arg("--out")
-        .arg(&rec)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    reconstruct_ok(&seq, &rec, &[]);
     let mesh = std::fs::read(rec.join("mesh.ply")).unwrap();
     let vol = rec.join("volume.safetensors");
-    let o = pvfusion()
-        .args(["-q", "remesh"])
-        .arg(&vol)
-        .args(["--max-uncertainty", "inf"])
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let remesh_ok = |args: &[&std::ffi::OsStr]| {
+        let o = pvfusion()
+            .args(["-q", "remesh"])
+            .arg(&vol)
+            .args(args)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(0), "{args:?}: {}", stderr(&o));
+    };
+    remesh_ok(&["--max-uncertainty".as_ref(), "inf".as_ref()]);
     assert!(rec.join("mesh_unc_inf.ply").is_file());
     assert!(
         std::fs::read(rec.join("mesh.ply")).unwrap() == mesh,
         "mesh.ply overwritten"
     );
     // The default bound, by default beside the volume: reconstruct's mesh, byte for byte.
-    let o = pvfusion()
-        .args(["-q", "remesh"])
-        .arg(&vol)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    remesh_ok(&[]);
     assert!(std::fs::read(rec.join("mesh_uncrel_0.5.ply")).unwrap() == mesh);
     // An existing folder takes the named files; a .obj file gives an OBJ.
     let d = dir.path().join("d");
     std::fs::create_dir(&d).unwrap();
-    let o = pvfusion()
-        .args(["-q", "remesh"])
-        .arg(&vol)
-        .arg("-o")
-        .arg(&d)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    remesh_ok(&["-o".as_ref(), d.as_os_str()]);
     assert!(d.join("mesh_uncrel_0.5.ply").is_file());
     let obj = dir.path().join("m.obj");
-    let o = pvfusion()
-        .args(["-q", "remesh"])
-        .arg(&vol)
-        .arg("-o")
-        .arg(&obj)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    remesh_ok(&["-o".as_ref(), obj.as_os_str()]);
     assert!(std::fs::read_to_string(&obj).unwrap().contains("\nf "));
     for (args, expect) in [
         (
@@ -658,21 +622,10 @@ fn a_rerun_leaves_only_its_own_outputs() {
     let dir = tempfile::tempdir().unwrap();
     let seq = synth_tiny(dir.path());
     let out = dir.path().join("rec");
-    let run = |extra: &[&str]| {
-        let o = pvfusion()
-            .args(["-q", "reconstruct"])
-            .arg(&seq)
-            .arg("--out")
-            .arg(&out)
-            .args(extra)
-            .output()
-            .unwrap();
-        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    };
-    run(&["--save-depths", "--format", "both"]);
+    reconstruct_ok(&seq, &out, &["--save-depths", "--format", "both"]);
     assert!(out.join("mesh.obj").is_file() && out.join("previews").is_dir());
     std::fs::write(out.join("notes.txt"), "mine").unwrap();
-    run(&[]);
+    let r = reconstruct_ok(&seq, &out, &[]);
     let mut names: Vec<String> = std::fs::read_dir(&out)
         .unwrap()
         .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
@@ -688,8 +641,6 @@ fn a_rerun_leaves_only_its_own_outputs() {
             "volume.safetensors"
         ]
     );
-    let r: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     assert_eq!(
         r["outputs"],
         serde_json::json!([

@@ -25,7 +25,8 @@ use pvfusion::io::trajectory::write_tum_ns_file;
 use pvfusion::mesh::TriMesh;
 
 use crate::util::{
-    copy_dir, mini_dataset, pvfusion, small_export, stderr, synth_tiny, MINI_STAMPS,
+    copy_dir, faults_of, mini_dataset, pvfusion, reconstruct_ok, small_export, stderr, synth_tiny,
+    MINI_STAMPS,
 };
 
 // ---------------------------------------------------------------------------------------
@@ -1580,7 +1581,7 @@ fn is_temp(name: &Path) -> bool {
     name.components().any(|c| {
         c.as_os_str()
             .to_str()
-            .is_some_and(|n| n.starts_with('.') && n.contains(".tmp-"))
+            .is_some_and(pvfusion::io::atomic::is_temp_name)
     })
 }
 
@@ -1597,15 +1598,7 @@ fn sigkill_mid_write_keeps_previous_outputs_intact() {
     let out = dir.path().join("rec");
     let bin = assert_cmd::cargo::cargo_bin("pvfusion");
     let run = || {
-        let o = std::process::Command::new(&bin)
-            .arg("-q")
-            .arg("reconstruct")
-            .arg(&seq)
-            .arg("--out")
-            .arg(&out)
-            .output()
-            .unwrap();
-        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        reconstruct_ok(&seq, &out, &[]);
     };
     run();
     let a = snapshot(&out);
@@ -1694,14 +1687,7 @@ fn a_run_that_fails_to_write_leaves_the_previous_outputs() {
     let dir = tempfile::tempdir().unwrap();
     let seq = synth_tiny(dir.path());
     let out = dir.path().join("rec");
-    let o = pvfusion()
-        .args(["-q", "reconstruct"])
-        .arg(&seq)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    reconstruct_ok(&seq, &out, &[]);
     // The previous run's outputs, except its trajectory, which is now a folder; and a second
     // run with other parameters, so that its mesh and volume would differ.
     std::fs::remove_file(out.join("trajectory.txt")).unwrap();
@@ -1770,33 +1756,6 @@ fn outputs_are_identical_across_thread_counts() {
 // ---------------------------------------------------------------------------------------
 // Numerical faults: handled, reported in report.json, a mesh from what is sound
 // ---------------------------------------------------------------------------------------
-
-/// Reconstructs `seq` (whose export was edited) into `dir/name`; returns the report.
-fn reconstruct_ok(seq: &Path, out: &Path, extra: &[&str]) -> serde_json::Value {
-    let o = pvfusion()
-        .arg("-q")
-        .arg("reconstruct")
-        .arg(seq)
-        .arg("--out")
-        .arg(out)
-        .args(extra)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
-    let mesh = pvfusion::io::ply::read_ply(&out.join("mesh.ply")).unwrap();
-    assert!(!mesh.faces.is_empty(), "empty mesh");
-    serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap()
-}
-
-/// The faults of `kind` in a report.
-fn faults_of<'a>(r: &'a serde_json::Value, kind: &str) -> Vec<&'a serde_json::Value> {
-    r["faults"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .filter(|f| f["kind"] == kind)
-        .collect()
-}
 
 fn usizes(v: &serde_json::Value) -> Vec<usize> {
     v.as_array()

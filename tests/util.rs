@@ -113,3 +113,31 @@ pub fn synth_tiny(dir: &Path) -> PathBuf {
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     seq
 }
+
+/// Reconstructs `seq` into `out` with `extra` options through the binary (`-q`), requires
+/// success and a non-empty mesh, and returns the report.
+pub fn reconstruct_ok(seq: &Path, out: &Path, extra: &[&str]) -> serde_json::Value {
+    let o = pvfusion()
+        .arg("-q")
+        .arg("reconstruct")
+        .arg(seq)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let mesh = pvfusion::io::ply::read_ply(&out.join("mesh.ply")).unwrap();
+    assert!(!mesh.faces.is_empty(), "empty mesh");
+    serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap()
+}
+
+/// The faults of `kind` in a report.
+pub fn faults_of<'a>(r: &'a serde_json::Value, kind: &str) -> Vec<&'a serde_json::Value> {
+    r["faults"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter(|f| f["kind"] == kind)
+        .collect()
+}

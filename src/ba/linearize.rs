@@ -431,27 +431,32 @@ fn linearize_edge(
     }
 }
 
-/// `½ (w_x r_x² + w_y r_y²)` of pixel `p` of edge `e` at `state` (0 if the guard drops it).
+/// `½ (w_x r_x² + w_y r_y²)` of pixel `p` of edge `e` (geometry `geom` of its two poses at
+/// `state`); 0 if the guard drops it.
 fn residual_cost(
     export: &FrontendExport,
     state: &BaState,
     params: &BaParams,
+    geom: &EdgeGeom,
     e: usize,
     p: usize,
 ) -> f64 {
     let hw = export.pixels();
-    let (i, j) = (export.ii[e], export.jj[e]);
-    let geom = EdgeGeom::new(&state.poses[i], &state.poses[j]);
     let q = (e * hw + p) * 2;
     let (u, v) = ((p % export.w) as f64, (p / export.w) as f64);
-    let d = state.disps[i * hw + p];
-    pixel_terms(&geom, &export.intrinsics, u, v, d, params.min_depth).map_or(0.0, |pt| {
+    let d = state.disps[export.ii[e] * hw + p];
+    pixel_terms(geom, &export.intrinsics, u, v, d, params.min_depth).map_or(0.0, |pt| {
         let wx = params.weight_scale * f64::from(export.weight[q]);
         let wy = params.weight_scale * f64::from(export.weight[q + 1]);
         let rx = f64::from(export.target[q]) - pt.proj[0];
         let ry = f64::from(export.target[q + 1]) - pt.proj[1];
         0.5 * (wx * rx * rx + wy * ry * ry)
     })
+}
+
+/// The geometry of edge `e` at `state`.
+fn edge_geom(export: &FrontendExport, state: &BaState, e: usize) -> EdgeGeom {
+    EdgeGeom::new(&state.poses[export.ii[e]], &state.poses[export.jj[e]])
 }
 
 /// How a step changed the set of residuals the depth guard keeps, and the costs over the
@@ -492,6 +497,7 @@ pub(crate) fn common_set_costs(
         if gb == ga {
             continue;
         }
+        let (g_before, g_after) = (edge_geom(export, before, e), edge_geom(export, after, e));
         // Both ascending: a merge gives the pixels in one list only.
         let (mut x, mut y) = (0, 0);
         while x < gb.len() || y < ga.len() {
@@ -501,12 +507,12 @@ pub(crate) fn common_set_costs(
                 y += 1;
             } else if let Some(a) = a.filter(|&a| b.is_none_or(|b| a < b)) {
                 // Guarded before, kept after: not in the before cost.
-                out.cost_after -= residual_cost(export, after, params, e, a as usize);
+                out.cost_after -= residual_cost(export, after, params, &g_after, e, a as usize);
                 out.restored += 1;
                 x += 1;
             } else if let Some(b) = b {
                 // Kept before, guarded after: not in the after cost.
-                out.cost_before -= residual_cost(export, before, params, e, b as usize);
+                out.cost_before -= residual_cost(export, before, params, &g_before, e, b as usize);
                 out.dropped += 1;
                 y += 1;
             }
@@ -531,31 +537,10 @@ pub(crate) fn cost_only(
             if !graph.edge_used[e] {
                 return 0.0;
             }
-            let i = export.ii[e];
-            let j = export.jj[e];
-            let geom = EdgeGeom::new(&state.poses[i], &state.poses[j]);
-            let mut cost = 0.0;
-            for v in 0..h {
-                for u in 0..w {
-                    let p = v * w + u;
-                    let q = (e * hw + p) * 2;
-                    let wx = params.weight_scale * f64::from(export.weight[q]);
-                    let wy = params.weight_scale * f64::from(export.weight[q + 1]);
-                    if let Some(pt) = pixel_terms(
-                        &geom,
-                        &export.intrinsics,
-                        u as f64,
-                        v as f64,
-                        state.disps[i * hw + p],
-                        params.min_depth,
-                    ) {
-                        let rx = f64::from(export.target[q]) - pt.proj[0];
-                        let ry = f64::from(export.target[q + 1]) - pt.proj[1];
-                        cost += 0.5 * (wx * rx * rx + wy * ry * ry);
-                    }
-                }
-            }
-            cost
+            let geom = edge_geom(export, state, e);
+            (0..hw)
+                .map(|p| residual_cost(export, state, params, &geom, e, p))
+                .sum::<f64>()
         })
         .collect();
     per_edge.iter().sum()

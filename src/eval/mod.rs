@@ -652,17 +652,22 @@ mod tests {
         assert!(raw.accuracy.rmse.unwrap() > 0.05 || raw.accuracy.beyond > 0);
     }
 
-    #[test]
-    fn icp_refines_inside_evaluate() {
+    /// The ICP tests' box room as an f32 mesh.
+    fn room_mesh() -> TriMesh {
         let (pos, faces) = icp::tests::room();
-        let mesh = TriMesh {
+        TriMesh {
             positions: pos
                 .iter()
                 .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
                 .collect(),
             faces,
             ..Default::default()
-        };
+        }
+    }
+
+    #[test]
+    fn icp_refines_inside_evaluate() {
+        let mesh = room_mesh();
         let off = Sim3 {
             scale: 1.0,
             rotation: UnitQuaternion::from_scaled_axis(Vector3::new(0.0, 0.0, 2f64.to_radians())),
@@ -695,15 +700,7 @@ mod tests {
     /// each time; another neighbour count is estimated afresh.
     #[test]
     fn pca_normals_of_a_cloud_are_estimated_once() {
-        let (pos, faces) = icp::tests::room();
-        let mesh = TriMesh {
-            positions: pos
-                .iter()
-                .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
-                .collect(),
-            faces,
-            ..Default::default()
-        };
+        let mesh = room_mesh();
         let opts = EvalOptions {
             density_per_m2: 2000.0,
             gt_from_est: Sim3 {
@@ -767,15 +764,7 @@ mod tests {
 
     #[test]
     fn report_is_independent_of_thread_count() {
-        let (pos, faces) = icp::tests::room();
-        let gt = TriMesh {
-            positions: pos
-                .iter()
-                .map(|p| [p[0] as f32, p[1] as f32, p[2] as f32])
-                .collect(),
-            faces,
-            ..Default::default()
-        };
+        let gt = room_mesh();
         // Estimate: the box lifted by 2 cm, so distances vary.
         let mut est = gt.clone();
         for p in est.positions.iter_mut().skip(12) {

@@ -78,24 +78,49 @@ pub fn remove_stale_temps(path: &Path) {
         return;
     };
     for e in entries.flatten() {
-        let file = e.file_name();
-        let Some(pid) = file
-            .to_str()
-            .filter(|f| f.starts_with('.'))
-            .and_then(|f| f.rsplit_once(".tmp-"))
-            .and_then(|(_, p)| p.parse::<u32>().ok())
-        else {
+        let Some(pid) = e.file_name().to_str().and_then(temp_owner) else {
             continue;
         };
         if pid != std::process::id() && !Path::new("/proc").join(pid.to_string()).exists() {
             // A staging folder ([`Staging`]) or a temporary file.
-            if e.file_type().is_ok_and(|t| t.is_dir()) {
-                let _ = std::fs::remove_dir_all(e.path());
-            } else {
-                let _ = std::fs::remove_file(e.path());
-            }
+            let _ = remove_path(&e.path());
         }
     }
+}
+
+/// The process id in a temporary name `.<name>.tmp-<pid>` ([`temp_path_for`], [`Staging`]),
+/// or `None` for any other name.
+pub fn temp_owner(file_name: &str) -> Option<u32> {
+    file_name
+        .strip_prefix('.')
+        .and_then(|f| f.rsplit_once(".tmp-"))
+        .and_then(|(_, p)| p.parse::<u32>().ok())
+}
+
+/// Whether a file name is a temporary name of this module (a file being written, or a
+/// staging folder).
+pub fn is_temp_name(file_name: &str) -> bool {
+    temp_owner(file_name).is_some()
+}
+
+/// Removes a file, or a folder with its content.
+pub fn remove_path(path: &Path) -> std::io::Result<()> {
+    if path.is_dir() {
+        std::fs::remove_dir_all(path)
+    } else {
+        std::fs::remove_file(path)
+    }
+}
+
+/// Creates the output folder `dir` (and its parents) unless it exists; refuses a file there.
+pub fn create_output_dir(dir: &Path) -> Result<()> {
+    if dir.is_file() {
+        return Err(Error::Invalid(format!(
+            "--out {}: is a file, expected a folder",
+            dir.display()
+        )));
+    }
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))
 }
 
 /// A set of outputs written together: every file is first written (atomically) into a
@@ -137,7 +162,16 @@ impl Staging {
 
     /// Moves the staged outputs into the output folder, in the order given: file names, and
     /// folder names ending in `/`, which replace the previous folder of that name whole.
-    pub fn commit(mut self, names: &[String]) -> Result<()> {
+    pub fn commit(self, names: &[String]) -> Result<()> {
+        self.commit_replacing(names, &[])
+    }
+
+    /// [`Staging::commit`], then removes the names of `known` (the outputs a run of this kind
+    /// may write; folders end in `/`) that this commit did not write, so that the output
+    /// folder holds exactly `names` of them — a previous run's outputs of another
+    /// configuration do not stay beside the new ones. A name is removed only if it is of
+    /// its kind (a folder for `…/`, a file otherwise); other files are left alone.
+    pub fn commit_replacing(mut self, names: &[String], known: &[&str]) -> Result<()> {
         // What would make a rename fail half-way through is refused before the first one: a
         // folder where a file goes, or a file that was not staged.
         for name in names {
@@ -167,11 +201,7 @@ impl Staging {
                 }
                 std::fs::rename(&from, &to).map_err(|e| Error::io(&to, e))?;
                 if had {
-                    let _ = if old.is_dir() {
-                        std::fs::remove_dir_all(&old)
-                    } else {
-                        std::fs::remove_file(&old)
-                    };
+                    let _ = remove_path(&old);
                 }
             } else {
                 let to = self.out.join(name);
@@ -179,7 +209,15 @@ impl Staging {
             }
         }
         self.committed = true;
-        std::fs::remove_dir_all(&self.dir).map_err(|e| Error::io(&self.dir, e))
+        std::fs::remove_dir_all(&self.dir).map_err(|e| Error::io(&self.dir, e))?;
+        for name in known.iter().filter(|k| !names.iter().any(|n| n == *k)) {
+            let folder = name.ends_with('/');
+            let p = self.out.join(name.trim_end_matches('/'));
+            if p.exists() && p.is_dir() == folder {
+                let _ = remove_path(&p);
+            }
+        }
+        Ok(())
     }
 }
 

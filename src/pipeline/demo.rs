@@ -178,13 +178,7 @@ pub const DEMO_SCHEMA: &str = "pvfusion-demo/1";
 pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Result<DemoResult> {
     let mut stages = Vec::new();
     let mut stage = |name: &str, t: Instant| stages.push(StageTime::since(name, t));
-    if p.out.is_file() {
-        return Err(Error::Invalid(format!(
-            "--out {}: is a file, expected a folder",
-            p.out.display()
-        )));
-    }
-    std::fs::create_dir_all(&p.out).map_err(|e| Error::io(&p.out, e))?;
+    crate::io::atomic::create_output_dir(&p.out)?;
 
     // 1. The sequence.
     let t = Instant::now();

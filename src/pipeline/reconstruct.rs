@@ -471,13 +471,7 @@ pub fn reconstruct(
     {
         return Err(Error::Invalid(p));
     }
-    if out.is_file() {
-        return Err(Error::Invalid(format!(
-            "--out {}: is a file, expected a folder",
-            out.display()
-        )));
-    }
-    std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+    atomic::create_output_dir(out)?;
     progress("read", 1, 1);
     stages.push(StageTime::since("read", t));
 
@@ -617,26 +611,9 @@ pub fn reconstruct(
     let json = serde_json::to_vec_pretty(&report)
         .map_err(|e| Error::Invalid(format!("report.json: {e}")))?;
     atomic::write_bytes_atomic(&stage.join("report.json"), &json)?;
-    staging.commit(&report.outputs)?;
     // A previous run's outputs that this run did not write (another --format, no
     // --save-depths) would sit beside a report that does not describe them: removed.
-    for name in OUTPUT_NAMES {
-        if report.outputs.iter().any(|o| o == name) {
-            continue;
-        }
-        let p = out.join(name.trim_end_matches('/'));
-        let _ = if name.ends_with('/') {
-            if p.is_dir() {
-                std::fs::remove_dir_all(&p)
-            } else {
-                Ok(())
-            }
-        } else if p.is_file() {
-            std::fs::remove_file(&p)
-        } else {
-            Ok(())
-        };
-    }
+    staging.commit_replacing(&report.outputs, &OUTPUT_NAMES)?;
     Ok(report)
 }
 

@@ -65,7 +65,7 @@ pub fn check_out_dir(out: &Path) -> Result<()> {
         .map_err(|e| Error::io(out, e))?
         .filter_map(|e| e.ok())
         .map(|e| e.file_name().to_string_lossy().into_owned())
-        .filter(|n| !(n.starts_with('.') && n.contains(".tmp-")))
+        .filter(|n| !crate::io::atomic::is_temp_name(n))
         .collect();
     if names.is_empty() {
         return Ok(());
