@@ -615,6 +615,123 @@ fn remesh_names_its_outputs_and_refuses_bad_targets() {
     assert!(stderr(&o).contains("PLY file"), "{}", stderr(&o));
 }
 
+/// `--color-by uncertainty`: reconstruct's mesh and remesh's meshes carry the uncertainty
+/// colour map of their per-vertex uncertainty (cold where certain, warm where not), the
+/// report and the summary say what the colours mean, and bad colour options are refused
+/// before any work.
+#[test]
+fn meshes_coloured_by_uncertainty() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let rec = dir.path().join("rec");
+    let r = reconstruct_ok(&seq, &rec, &["--color-by", "uncertainty"]);
+    let legend = &r["fusion"]["uncertainty_colors"];
+    assert_eq!(legend["quantity"], "1/W", "{legend}");
+    let reference = legend["reference"].as_f64().unwrap();
+    assert_eq!(
+        reference,
+        r["fusion"]["reference_uncertainty"].as_f64().unwrap()
+    );
+    assert_eq!(legend["range"], serde_json::json!([0.01, 1.0]));
+    // Every vertex's colour is the map of its own uncertainty.
+    let check = |path: &std::path::Path, range: [f64; 2]| {
+        let m = pvfusion::io::ply::read_ply(path).unwrap();
+        let u = m.uncertainty.as_deref().unwrap();
+        assert!(!u.is_empty());
+        let c = m.colors.as_deref().unwrap();
+        assert_eq!(
+            c,
+            &pvfusion::mesh::color::uncertainty_colors(u, reference, range)[..],
+            "{}",
+            path.display()
+        );
+        // Not a constant colour: the tiny scene spans cold and warm.
+        let warm = c.iter().filter(|x| x[0] > x[2]).count();
+        assert!(warm > 0 && warm < c.len(), "{warm} of {}", c.len());
+    };
+    check(&rec.join("mesh.ply"), [0.01, 1.0]);
+    // The image-coloured run of the same volume differs only in the colours.
+    let img = dir.path().join("img");
+    reconstruct_ok(&seq, &img, &[]);
+    let (a, b) = (
+        pvfusion::io::ply::read_ply(&rec.join("mesh.ply")).unwrap(),
+        pvfusion::io::ply::read_ply(&img.join("mesh.ply")).unwrap(),
+    );
+    assert_eq!(a.positions, b.positions);
+    assert_eq!(a.faces, b.faces);
+    assert_ne!(a.colors, b.colors);
+
+    // remesh: several bounds, a custom range, the legend on stdout.
+    let vol = img.join("volume.safetensors");
+    let o = pvfusion()
+        .arg("remesh")
+        .arg(&vol)
+        .args([
+            "--max-uncertainty-rel",
+            "0.5,inf",
+            "--color-by",
+            "uncertainty",
+        ])
+        .args(["--color-range", "0.05,2"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("colours: 1/W relative to the 1/w of one typical observation"),
+        "{}",
+        stdout(&o)
+    );
+    for b in ["0.5", "inf"] {
+        check(&img.join(format!("mesh_uncrel_{b}.ply")), [0.05, 2.0]);
+    }
+    // Refusals, one line each, exit code 2, nothing written.
+    let bad = dir.path().join("bad");
+    for (cmd, args, expect) in [
+        (
+            "remesh",
+            vec!["--color-range", "0.1,1"],
+            "--color-by uncertainty only",
+        ),
+        (
+            "remesh",
+            vec!["--color-by", "uncertainty", "--color-range", "1,0.1"],
+            "0 < LO < HI",
+        ),
+        (
+            "remesh",
+            vec!["--color-by", "uncertainty", "--color-range", "0.1"],
+            "expected LO,HI",
+        ),
+        ("reconstruct", vec!["--color-by", "heat"], "--color-by"),
+        (
+            "reconstruct",
+            vec![
+                "--color-by",
+                "uncertainty",
+                "--weighting",
+                "inv-var",
+                "--max-uncertainty",
+                "1",
+            ],
+            "inv-var",
+        ),
+    ] {
+        let mut c = pvfusion();
+        c.arg(cmd);
+        if cmd == "remesh" {
+            c.arg(&vol).arg("-o").arg(&bad);
+        } else {
+            c.arg(&seq).arg("--out").arg(&bad);
+        }
+        let o = c.args(&args).output().unwrap();
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: {err}");
+        assert!(err.contains(expect), "{args:?}: {err}");
+        assert!(!bad.exists(), "{args:?} wrote {}", bad.display());
+    }
+}
+
 /// A second run into the same folder leaves exactly what its report lists: the first run's
 /// mesh.obj, depths and previews (not written the second time) are removed, other files kept.
 #[test]

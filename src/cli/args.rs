@@ -184,6 +184,24 @@ pub struct MeshArgs {
     /// Write the PLY as ASCII instead of binary little-endian.
     #[arg(long)]
     pub ascii: bool,
+    /// Mesh colours.
+    #[command(flatten)]
+    pub color: ColorArgs,
+}
+
+/// How a written mesh is coloured, shared by `reconstruct` and `remesh`.
+#[derive(Debug, Args)]
+pub struct ColorArgs {
+    /// Vertex colours: from the cam0 images (`image`), or by the per-vertex uncertainty
+    /// (`uncertainty`: the bound's quantity, 1/W or the fused std, on a log scale relative to
+    /// the volume's reference; blue = certain … red = uncertain).
+    #[arg(long, value_name = "BY", default_value = "image", value_parser = ["image", "uncertainty"])]
+    pub color_by: String,
+    /// With `--color-by uncertainty`: the ratios to the reference at the blue and the red
+    /// end, `LO,HI` [default: 0.01,1 for 1/W (100 typical observations … one); 0.1,2 for the
+    /// std].
+    #[arg(long, value_name = "LO,HI")]
+    pub color_range: Option<String>,
 }
 
 /// `pvfusion remesh`.
@@ -217,6 +235,9 @@ pub struct RemeshArgs {
     /// Write the PLY as ASCII instead of binary little-endian.
     #[arg(long)]
     pub ascii: bool,
+    /// Mesh colours.
+    #[command(flatten)]
+    pub color: ColorArgs,
 }
 
 /// `pvfusion evaluate`.

@@ -14,6 +14,7 @@
 
 use super::metrics::Cap;
 use super::EvalError;
+use crate::mesh::color::ramp;
 use crate::mesh::TriMesh;
 
 /// Colour-scale parameters.
@@ -41,27 +42,6 @@ impl Default for ErrorCloudOptions {
 pub const GREY: [u8; 3] = [128, 128, 128];
 /// Dark grey for clamped points beyond the cap.
 pub const DARK_GREY: [u8; 3] = [64, 64, 64];
-
-const RAMP: [[f64; 3]; 5] = [
-    [0.0, 0.0, 255.0],
-    [0.0, 255.0, 255.0],
-    [0.0, 255.0, 0.0],
-    [255.0, 255.0, 0.0],
-    [255.0, 0.0, 0.0],
-];
-
-/// The ramp colour at `x ∈ [0, 1]` (clamped).
-pub fn ramp(x: f64) -> [u8; 3] {
-    let x = if x.is_nan() { 1.0 } else { x.clamp(0.0, 1.0) };
-    let s = x * 4.0;
-    let k = (s.floor() as usize).min(3);
-    let f = s - k as f64;
-    let mut c = [0u8; 3];
-    for (i, ci) in c.iter_mut().enumerate() {
-        *ci = (RAMP[k][i] + f * (RAMP[k + 1][i] - RAMP[k][i])).round() as u8;
-    }
-    c
-}
 
 /// Builds the coloured cloud from points (evaluation frame, m) and their accuracy
 /// distances (m, `+∞` when no neighbour was found within the search radius).
@@ -114,16 +94,6 @@ pub fn error_cloud(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn ramp_end_points_and_middle() {
-        assert_eq!(ramp(0.0), [0, 0, 255]);
-        assert_eq!(ramp(0.25), [0, 255, 255]);
-        assert_eq!(ramp(0.5), [0, 255, 0]);
-        assert_eq!(ramp(0.625), [128, 255, 0]);
-        assert_eq!(ramp(1.0), [255, 0, 0]);
-        assert_eq!(ramp(7.0), [255, 0, 0]);
-    }
 
     #[test]
     fn colours_grey_and_cap() {

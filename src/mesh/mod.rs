@@ -1,5 +1,6 @@
 //! Triangle meshes and point clouds as the library passes them around.
 
+pub mod color;
 pub mod marching_cubes;
 mod tables;
 

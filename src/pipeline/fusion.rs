@@ -187,6 +187,127 @@ fn bound_from_references(
     }
 }
 
+/// How the vertices of a written mesh are coloured.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
+pub enum MeshColors {
+    /// From the fused cam0 images, when the volume holds colour (see [`FusionParams::colors`]).
+    #[default]
+    Image,
+    /// By the per-vertex uncertainty (the bound's quantity), on a log scale relative to the
+    /// volume's reference of that quantity: [`crate::mesh::color::uncertainty_colors`] over
+    /// `range = [lo, hi]` × the reference (blue at `lo`, red at `hi`).
+    Uncertainty {
+        /// The ratios to the reference at the blue and red ends, `0 < lo < hi < ∞`;
+        /// `None`: [`default_color_range`] of the bound's quantity.
+        range: Option<[f64; 2]>,
+    },
+}
+
+/// The default colour range of [`MeshColors::Uncertainty`], as ratios to the reference:
+/// for `1/W` (relative to one typical observation's `1/w`) from the weight of 100 typical
+/// observations (blue) to one (red), so the default bound's 0.5 is orange; for the fused-SDF
+/// std (relative to the median voxel's near the surface) a tenth to twice the median.
+pub fn default_color_range(bound: &MeshBound) -> [f64; 2] {
+    match bound {
+        MeshBound::MaxUncertainty(_) => [0.01, 1.0],
+        MeshBound::MaxStd(_) => [0.1, 2.0],
+    }
+}
+
+/// What an uncertainty-coloured mesh's colours mean, for `report.json` and the summary.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct UncertaintyLegend {
+    /// The coloured quantity: `1/W` or `std` (voxels).
+    pub quantity: &'static str,
+    /// What the quantity is divided by, in its own units: one typical observation's `1/w`
+    /// ([`reference_uncertainty`]) or the volume's reference std ([`reference_std_voxels`]).
+    pub reference: f64,
+    /// The ratios to the reference at the blue and red ends (log scale in between).
+    pub range: [f64; 2],
+}
+
+impl UncertaintyLegend {
+    /// One line: `colours: 1/W ÷ 0.0123 (one typical observation), log scale, blue ≤ 0.01 … red ≥ 1`.
+    pub fn describe(&self) -> String {
+        let of = match self.quantity {
+            "1/W" => "the 1/w of one typical observation",
+            _ => "the volume's reference std",
+        };
+        format!(
+            "colours: {} relative to {of} ({:.4e}), log scale, blue ≤ {} … red ≥ {}",
+            self.quantity, self.reference, self.range[0], self.range[1]
+        )
+    }
+}
+
+/// Checks, before any work, that [`color_by_uncertainty`] can colour a mesh of a volume fused
+/// with `weighting` and meshed by `rule`: a valid range, and a defined reference (`1/W`
+/// needs `inv-sigma` or `uniform` weights).
+pub fn check_mesh_colors(colors: MeshColors, rule: BoundRule, weighting: Weighting) -> Result<()> {
+    let MeshColors::Uncertainty { range } = colors else {
+        return Ok(());
+    };
+    if let Some([lo, hi]) = range.filter(|[lo, hi]| !(*lo > 0.0 && hi > lo && hi.is_finite())) {
+        return Err(Error::Invalid(format!(
+            "--color-range {lo},{hi}: expected 0 < LO < HI < inf (ratios to the reference)"
+        )));
+    }
+    if matches!(
+        rule,
+        BoundRule::MaxUncertainty(_) | BoundRule::MaxUncertaintyRel(_)
+    ) && single_observation_uncertainty(weighting, 1.0, 1.0).is_none()
+    {
+        return Err(Error::Invalid(format!(
+            "--color-by uncertainty colours 1/W relative to one typical observation, which \
+             `{}` weights do not define; mesh with a std bound (--max-std-rel) to colour by \
+             the fused std",
+            weighting.name()
+        )));
+    }
+    Ok(())
+}
+
+/// Replaces `mesh`'s colours (a mesh extracted from `volume` at `bound`) by its per-vertex
+/// uncertainty over `range` (default [`default_color_range`]) × the volume's reference of the bound's quantity:
+/// `1/W` against [`reference_uncertainty`] (as `--max-uncertainty-rel`), the fused-SDF std
+/// against [`reference_std_voxels`] (as `--max-std-rel`). Fails when the range is not
+/// `0 < lo < hi < ∞`, when the reference is undefined (`1/W` of `inv-var` weights) or when
+/// the volume has no near-surface voxel.
+pub fn color_by_uncertainty(
+    volume: &Volume,
+    bound: &MeshBound,
+    mesh: &mut TriMesh,
+    range: Option<[f64; 2]>,
+) -> Result<UncertaintyLegend> {
+    let rule = match bound {
+        MeshBound::MaxUncertainty(b) => BoundRule::MaxUncertainty(*b),
+        MeshBound::MaxStd(k) => BoundRule::MaxStd(*k),
+    };
+    check_mesh_colors(
+        MeshColors::Uncertainty { range },
+        rule,
+        volume.params().weighting,
+    )?;
+    let (quantity, reference) = match bound {
+        MeshBound::MaxUncertainty(_) => ("1/W", reference_uncertainty(volume)?),
+        MeshBound::MaxStd(_) => ("std", reference_std_voxels(volume)),
+    };
+    if !(reference > 0.0 && reference.is_finite()) {
+        return Err(Error::Invalid(format!(
+            "cannot colour by uncertainty: the volume's reference {quantity} is {reference} \
+             (no observed voxel near the surface)"
+        )));
+    }
+    let range = range.unwrap_or_else(|| default_color_range(bound));
+    let u = mesh.uncertainty.as_deref().unwrap_or(&[]);
+    mesh.colors = Some(crate::mesh::color::uncertainty_colors(u, reference, range));
+    Ok(UncertaintyLegend {
+        quantity,
+        reference,
+        range,
+    })
+}
+
 /// Pre-fusion depth filter.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum DepthFilter {
@@ -245,8 +366,11 @@ pub struct FusionParams {
     /// The meshing bound.
     #[serde(serialize_with = "ser_bound")]
     pub bound: BoundRule,
-    /// Colour the mesh from the cam0 images.
+    /// Fuse colour from the cam0 images into the volume (and so into an image-coloured mesh).
     pub colors: bool,
+    /// How the written mesh is coloured: from the images (default) or by its uncertainty.
+    #[serde(serialize_with = "ser_mesh_colors")]
+    pub mesh_colors: MeshColors,
     /// Bytes the TSDF may take (`None`: no limit). Checked after every keyframe: the volume
     /// grows with the observed surface, which no estimate made before fusion knows.
     #[serde(skip)]
@@ -258,6 +382,17 @@ fn ser_weighting<S: serde::Serializer>(
     s: S,
 ) -> std::result::Result<S::Ok, S::Error> {
     s.serialize_str(w.name())
+}
+
+fn ser_mesh_colors<S: serde::Serializer>(
+    c: &MeshColors,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(&match c {
+        MeshColors::Image => "image".to_string(),
+        MeshColors::Uncertainty { range: None } => "uncertainty".to_string(),
+        MeshColors::Uncertainty { range: Some(r) } => format!("uncertainty {},{}", r[0], r[1]),
+    })
 }
 
 fn ser_bound<S: serde::Serializer>(b: &BoundRule, s: S) -> std::result::Result<S::Ok, S::Error> {
@@ -287,6 +422,7 @@ impl Default for FusionParams {
             carve_sigma: None,
             bound: BoundRule::default(),
             colors: true,
+            mesh_colors: MeshColors::Image,
             memory_budget: None,
         }
     }
@@ -346,6 +482,10 @@ pub struct FusionReport {
     pub vertices: usize,
     /// Mesh triangles.
     pub triangles: usize,
+    /// What the mesh's colours mean when it is coloured by uncertainty (`None`: image
+    /// colours or none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub uncertainty_colors: Option<UncertaintyLegend>,
 }
 
 /// Full-resolution maps of keyframe `k`: upsampled, converted and filtered. `None` when the
@@ -440,6 +580,7 @@ pub fn fuse(
     progress: &(dyn Fn(&str, u64, u64) + Sync),
 ) -> Result<(Volume, TriMesh, FusionReport)> {
     params.bound.check_weighting(params.weighting)?;
+    check_mesh_colors(params.mesh_colors, params.bound, params.weighting)?;
     let (voxel, trunc, range) = resolve_geometry(state, cov, export.intrinsics, params)?;
     let mut vp = VolumeParams::new(voxel, trunc);
     vp.max_depth = range[1];
@@ -495,6 +636,7 @@ pub fn fuse(
         reference_uncertainty: None,
         vertices: 0,
         triangles: 0,
+        uncertainty_colors: None,
     };
     let t0 = std::time::Instant::now();
     progress("fusion", 0, export.n as u64);
@@ -584,7 +726,10 @@ pub fn fuse(
         || report.reference_std_voxels,
     );
     report.bound = bound_desc(&bound);
-    let mesh = extract_mesh(&volume, bound);
+    let mut mesh = extract_mesh(&volume, bound);
+    if let MeshColors::Uncertainty { range } = params.mesh_colors {
+        report.uncertainty_colors = Some(color_by_uncertainty(&volume, &bound, &mut mesh, range)?);
+    }
     progress("mesh", 1, 1);
     report.vertices = mesh.positions.len();
     report.triangles = mesh.faces.len();
@@ -822,5 +967,88 @@ mod tests {
         let vol = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
         assert_eq!(reference_uncertainty(&vol).unwrap(), f64::INFINITY);
         assert_eq!(reference_std_voxels(&vol), f64::INFINITY);
+    }
+
+    /// A plane at z = 2 seen by three frames; the left half of the image has σ 0.01, the
+    /// right half σ 0.1 (inv-sigma weights: W ten times smaller on the right).
+    fn two_sided_plane(weighting: Weighting) -> Volume {
+        let sigma: Vec<f32> = (0..64 * 48)
+            .map(|i| if i % 64 < 32 { 0.01 } else { 0.1 })
+            .collect();
+        fused_frames(weighting, &vec![(2.0, sigma); 3])
+    }
+
+    #[test]
+    fn uncertainty_colours_follow_the_mesh_uncertainty_and_the_reference() {
+        let vol = two_sided_plane(Weighting::InvSigma);
+        let bound = resolve_bound(&vol, BoundRule::MaxUncertainty(f64::INFINITY)).unwrap();
+        let mut mesh = extract_mesh(&vol, bound);
+        let image_colors = mesh.colors.clone();
+        let legend = color_by_uncertainty(&vol, &bound, &mut mesh, None).unwrap();
+        assert_eq!(legend.quantity, "1/W");
+        assert_eq!(legend.reference, reference_uncertainty(&vol).unwrap());
+        assert_eq!(legend.range, [0.01, 1.0]);
+        let u = mesh.uncertainty.as_deref().unwrap();
+        let c = mesh.colors.as_deref().unwrap();
+        assert_ne!(mesh.colors, image_colors);
+        assert_eq!(
+            c,
+            &crate::mesh::color::uncertainty_colors(u, legend.reference, [0.01, 1.0])[..]
+        );
+        // The left half (x < 0 in the world: σ = 0.01) is colder than the right half.
+        let warmth = |keep: &dyn Fn(f32) -> bool| {
+            let v: Vec<f64> = mesh
+                .positions
+                .iter()
+                .zip(c)
+                .filter(|(p, _)| p[2] > 1.9 && p[2] < 2.1 && keep(p[0]))
+                .map(|(_, c)| c[0] as f64 - c[2] as f64)
+                .collect();
+            assert!(!v.is_empty());
+            v.iter().sum::<f64>() / v.len() as f64
+        };
+        let (left, right) = (warmth(&|x| x < -0.3), warmth(&|x| x > 0.3));
+        assert!(left < right - 100.0, "left {left}, right {right}");
+        // A std bound colours the fused std against the std reference, with its own range.
+        let std_bound = resolve_bound(&vol, BoundRule::MaxStd(f64::INFINITY)).unwrap();
+        let mut m2 = extract_mesh(&vol, std_bound);
+        let l2 = color_by_uncertainty(&vol, &std_bound, &mut m2, Some([0.5, 4.0])).unwrap();
+        assert_eq!(l2.quantity, "std");
+        assert_eq!(l2.reference, reference_std_voxels(&vol));
+        assert_eq!(l2.range, [0.5, 4.0]);
+    }
+
+    #[test]
+    fn uncertainty_colours_refuse_bad_ranges_and_undefined_references() {
+        let vol = two_sided_plane(Weighting::InvSigma);
+        let bound = MeshBound::MaxUncertainty(f64::INFINITY);
+        for r in [
+            [0.0, 1.0],
+            [1.0, 1.0],
+            [2.0, 1.0],
+            [0.1, f64::INFINITY],
+            [f64::NAN, 1.0],
+        ] {
+            let mut m = extract_mesh(&vol, bound);
+            let e = color_by_uncertainty(&vol, &bound, &mut m, Some(r)).unwrap_err();
+            assert!(e.to_string().contains("--color-range"), "{e}");
+        }
+        // 1/W of inv-var weights has no one-observation reference: refused up front.
+        let colors = MeshColors::Uncertainty { range: None };
+        let e = check_mesh_colors(colors, BoundRule::MaxUncertainty(1.0), Weighting::InvVar)
+            .unwrap_err();
+        assert!(e.to_string().contains("inv-var"), "{e}");
+        check_mesh_colors(colors, BoundRule::MaxStdRel(1.0), Weighting::InvVar).unwrap();
+        check_mesh_colors(
+            MeshColors::Image,
+            BoundRule::MaxUncertainty(1.0),
+            Weighting::InvVar,
+        )
+        .unwrap();
+        // An empty volume has no reference.
+        let empty = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
+        let mut m = extract_mesh(&empty, bound);
+        let e = color_by_uncertainty(&empty, &bound, &mut m, None).unwrap_err();
+        assert!(e.to_string().contains("no observed voxel"), "{e}");
     }
 }

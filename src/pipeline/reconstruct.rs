@@ -769,7 +769,7 @@ pub fn write_previews(
             let (x, y) = ((idx % u.width) as u32, (idx / u.width) as u32);
             if *z > 0.0 {
                 let t = 1.0 - ((z - lo) / span).clamp(0.0, 1.0);
-                depth_img.put_pixel(x, y, image::Rgb(ramp(t)));
+                depth_img.put_pixel(x, y, image::Rgb(crate::mesh::color::ramp(t as f64)));
                 let rel = (s / z).max(1e-12);
                 let g = (255.0 * ((rel.log10() + 3.0) / 3.0).clamp(0.0, 1.0)) as u8;
                 sigma_img.put_pixel(x, y, image::Rgb([g, g, g]));
@@ -794,20 +794,6 @@ pub fn write_previews(
         written += 1;
     }
     Ok(written)
-}
-
-/// A blue → cyan → yellow → red colour ramp, `t ∈ [0, 1]`.
-fn ramp(t: f32) -> [u8; 3] {
-    let t = t.clamp(0.0, 1.0);
-    let (r, g, b) = if t < 0.33 {
-        (0.0, t / 0.33, 1.0)
-    } else if t < 0.66 {
-        let u = (t - 0.33) / 0.33;
-        (u, 1.0, 1.0 - u)
-    } else {
-        (1.0, 1.0 - (t - 0.66) / 0.34, 0.0)
-    };
-    [(255.0 * r) as u8, (255.0 * g) as u8, (255.0 * b) as u8]
 }
 
 #[cfg(test)]

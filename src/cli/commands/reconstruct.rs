@@ -6,13 +6,15 @@ use anyhow::{bail, Result};
 use pvfusion::ba::{BaParams, SolverChoice};
 use pvfusion::filter::{DroidFilterOptions, DroidNeighbours};
 use pvfusion::pipeline::check::default_frontend;
-use pvfusion::pipeline::fusion::{BoundRule, DepthFilter, FusionParams, MeshFormat};
+use pvfusion::pipeline::fusion::{
+    check_mesh_colors, BoundRule, DepthFilter, FusionParams, MeshColors, MeshFormat,
+};
 use pvfusion::pipeline::memory;
 use pvfusion::pipeline::reconstruct::{reconstruct, ReconstructParams};
 use pvfusion::tsdf::Weighting;
 use pvfusion::upsample::{Padding, UpsampleOptions, VariancePropagation};
 
-use crate::cli::args::{MeshArgs, ReconstructArgs};
+use crate::cli::args::{ColorArgs, MeshArgs, ReconstructArgs};
 use crate::cli::progress::StageBars;
 
 /// Validates the arguments into library parameters.
@@ -138,8 +140,10 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
         carve_sigma: positive_or_none("--carve-sigma", a.carve_sigma)?,
         bound: mesh_bound(&a.mesh, weighting)?,
         colors: !a.no_color,
+        mesh_colors: mesh_colors(&a.mesh.color)?,
         memory_budget: None,
     };
+    check_mesh_colors(fusion.mesh_colors, fusion.bound, fusion.weighting)?;
     let format = match a.mesh.format.as_str() {
         "obj" => MeshFormat::Obj,
         "both" => MeshFormat::Both,
@@ -237,6 +241,31 @@ pub fn mesh_bound(m: &MeshArgs, weighting: Weighting) -> Result<BoundRule> {
     Ok(rule)
 }
 
+/// The mesh colouring of `--color-by` / `--color-range`.
+pub fn mesh_colors(c: &ColorArgs) -> Result<MeshColors> {
+    let range = match &c.color_range {
+        None => None,
+        Some(_) if c.color_by != "uncertainty" => {
+            bail!("--color-range applies to --color-by uncertainty only")
+        }
+        Some(s) => {
+            let v: Vec<&str> = s.split(',').map(str::trim).collect();
+            let parsed: Vec<f64> = v.iter().filter_map(|x| x.parse::<f64>().ok()).collect();
+            match parsed[..] {
+                [lo, hi] if v.len() == 2 && lo > 0.0 && hi > lo && hi.is_finite() => Some([lo, hi]),
+                _ => bail!(
+                    "--color-range `{s}`: expected LO,HI with 0 < LO < HI (ratios to the \
+                     reference, e.g. 0.01,1)"
+                ),
+            }
+        }
+    };
+    Ok(match c.color_by.as_str() {
+        "uncertainty" => MeshColors::Uncertainty { range },
+        _ => MeshColors::Image,
+    })
+}
+
 /// Runs the pipeline and prints a short summary.
 pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
     let mut p = params(a)?;
@@ -318,6 +347,9 @@ pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
             f.vertices,
             f.triangles
         );
+        if let Some(l) = &f.uncertainty_colors {
+            println!("  mesh {}", l.describe());
+        }
         if verbose > 0 {
             println!(
                 "  fused std (voxels) p5/p25/p50/p75/p95: {:?}; 1/W: {:?}",

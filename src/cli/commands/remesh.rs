@@ -5,9 +5,12 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Result};
 use pvfusion::mesh::marching_cubes::extract_mesh;
-use pvfusion::pipeline::fusion::{read_volume, resolve_bound, rule_desc, BoundRule};
+use pvfusion::pipeline::fusion::{
+    check_mesh_colors, color_by_uncertainty, read_volume, resolve_bound, rule_desc, BoundRule,
+    MeshColors,
+};
 
-use super::reconstruct::{bound_option, parse_bound_value};
+use super::reconstruct::{bound_option, mesh_colors, parse_bound_value};
 use crate::cli::args::RemeshArgs;
 
 /// Every bound asked for, in order; `None` when none was given (the default rule of the
@@ -111,13 +114,23 @@ pub fn run(a: &RemeshArgs, quiet: bool) -> Result<ExitCode> {
     if a.ascii && a.format.as_deref() == Some("obj") {
         bail!("--ascii applies to PLY output; OBJ is always text");
     }
+    let colors = mesh_colors(&a.color)?;
     let volume = read_volume(&a.volume)?;
     let bounds = asked.unwrap_or_else(|| vec![BoundRule::default_for(volume.params().weighting)]);
+    let in_volume = |e: pvfusion::Error| anyhow::anyhow!("{}: {e}", a.volume.display());
+    for b in &bounds {
+        check_mesh_colors(colors, *b, volume.params().weighting).map_err(in_volume)?;
+    }
     let targets = targets(a, &bounds)?;
     for (b, path) in targets {
-        let bound = resolve_bound(&volume, b)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", a.volume.display()))?;
-        let mesh = extract_mesh(&volume, bound);
+        let bound = resolve_bound(&volume, b).map_err(in_volume)?;
+        let mut mesh = extract_mesh(&volume, bound);
+        let legend = match colors {
+            MeshColors::Uncertainty { range } => {
+                Some(color_by_uncertainty(&volume, &bound, &mut mesh, range).map_err(in_volume)?)
+            }
+            MeshColors::Image => None,
+        };
         let is_obj = path
             .extension()
             .is_some_and(|e| e.eq_ignore_ascii_case("obj"));
@@ -139,6 +152,9 @@ pub fn run(a: &RemeshArgs, quiet: bool) -> Result<ExitCode> {
                 mesh.faces.len(),
                 rule_desc(&b)
             );
+            if let Some(l) = legend {
+                println!("  {}", l.describe());
+            }
         }
     }
     Ok(ExitCode::SUCCESS)
