@@ -35,6 +35,9 @@ pub struct MemoryEstimate {
     pub per_keyframe: u64,
     /// The sum of the above.
     pub total: u64,
+    /// The part of `export` that is DEFLATE (`np.savez_compressed`) entries inflated whole
+    /// on first read ([`MemoryEstimate::with_inflated`]); 0 when the export is read in place.
+    pub inflated: u64,
 }
 
 /// Estimates the memory a reconstruction needs for an export of N keyframes, E edges,
@@ -63,6 +66,7 @@ pub fn estimate(n: usize, e: usize, h: usize, w: usize) -> MemoryEstimate {
         reduced_system,
         per_keyframe,
         total,
+        inflated: 0,
     }
 }
 
@@ -192,6 +196,7 @@ impl MemoryEstimate {
     pub fn with_inflated(mut self, bytes: u64) -> Self {
         self.export = self.export.saturating_add(bytes);
         self.total = self.total.saturating_add(bytes);
+        self.inflated = self.inflated.saturating_add(bytes);
         self
     }
 }
@@ -259,9 +264,21 @@ pub fn check_budget(
         .copied()
         .max_by_key(|(_, b)| *b)
         .unwrap_or(("export", 0));
+    // A compressed export's inflated entries are what an uncompressed one avoids.
+    let remedy = if est.inflated > 0 {
+        let fits = est.total - est.inflated.min(est.total) <= budget.bytes;
+        format!(
+            "{} of it are np.savez_compressed entries inflated whole; the same export written \
+             with np.savez or as safetensors is read in place{}; or raise --max-memory",
+            human_bytes(est.inflated),
+            if fits { " and fits the budget" } else { "" }
+        )
+    } else {
+        "raise --max-memory or use a smaller export".to_string()
+    };
     Err(format!(
         "{}: a reconstruction needs an estimated {} ({name}: {}) but the memory budget is {} ({}); \
-         raise --max-memory or use a smaller export",
+         {remedy}",
         what.display(),
         human_bytes(est.total),
         human_bytes(largest),
@@ -382,6 +399,37 @@ mod tests {
             source: "--max-memory".into(),
         };
         assert!(check_budget(std::path::Path::new("x"), &est, &big).is_ok());
+        assert!(!e.contains("savez"), "{e}");
+    }
+
+    #[test]
+    fn budget_refusal_of_a_compressed_export_says_an_uncompressed_one_would_do() {
+        let est = estimate(300, 3000, 48, 64);
+        let compressed = est.with_inflated(2 << 30);
+        assert_eq!(compressed.inflated, 2 << 30);
+        let p = std::path::Path::new("x.npz");
+        // The budget holds the export read in place but not inflated.
+        let b = Budget {
+            bytes: est.total,
+            source: "--max-memory".into(),
+        };
+        let e = check_budget(p, &compressed, &b).unwrap_err();
+        assert!(
+            e.contains("2.00 GiB of it are np.savez_compressed entries"),
+            "{e}"
+        );
+        assert!(e.contains("read in place and fits the budget"), "{e}");
+        // Neither fits: the hint stays, without the promise.
+        let tiny = Budget {
+            bytes: 1 << 20,
+            source: "--max-memory".into(),
+        };
+        let e = check_budget(p, &compressed, &tiny).unwrap_err();
+        assert!(
+            e.contains("np.savez_compressed") && !e.contains("fits the budget"),
+            "{e}"
+        );
+        assert_eq!(e.lines().count(), 1);
     }
 
     #[test]
