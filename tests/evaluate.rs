@@ -207,6 +207,81 @@ fn plane_offset_by_delta_scores_delta_with_align_none() {
     assert_eq!(r2["completeness"], r["completeness"]);
 }
 
+/// `evaluate` splits the accuracy by the estimate's `uncertainty` property: a PLY mesh whose
+/// left half is 1 cm off with uncertainty 1 and right half 5 cm off with uncertainty 10.
+#[test]
+fn accuracy_is_split_by_the_meshs_uncertainty() {
+    let dir = tempfile::tempdir().unwrap();
+    let (est, gt) = (dir.path().join("est.ply"), dir.path().join("gt.ply"));
+    let (a, b) = (plane(0.01), plane(0.05));
+    let w = a.positions.iter().map(|p| p[0]).fold(0.0f32, f32::max);
+    let mut m = a.clone();
+    m.positions
+        .extend(b.positions.iter().map(|p| [p[0] + w, p[1], p[2]]));
+    let n = a.positions.len() as u32;
+    m.faces
+        .extend(b.faces.iter().map(|f| [f[0] + n, f[1] + n, f[2] + n]));
+    m.uncertainty = Some(
+        (0..m.positions.len())
+            .map(|i| if (i as u32) < n { 1.0 } else { 10.0 })
+            .collect(),
+    );
+    write_mesh(&est, &m);
+    let mut g = grid_cloud(0.005);
+    g.positions.extend(
+        grid_cloud(0.005)
+            .positions
+            .iter()
+            .map(|p| [p[0] + w, p[1], p[2]]),
+    );
+    write_mesh(&gt, &g);
+    let report = dir.path().join("r.json");
+    let run = |extra: &[&str]| {
+        pvfusion()
+            .arg("evaluate")
+            .arg(&est)
+            .arg("--gt")
+            .arg(&gt)
+            .args(["--align", "none", "--density", "2000"])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let o = run(&[
+        "--uncertainty-bins",
+        "2",
+        "--json",
+        report.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = stdout(&o);
+    assert!(
+        out.contains("accuracy by the estimate's uncertainty (2 bins"),
+        "{out}"
+    );
+    assert!(out.contains("Spearman"), "{out}");
+    let r = json(&report);
+    let bins = r["accuracy_by_uncertainty"]["bins"].as_array().unwrap();
+    assert_eq!(bins.len(), 2);
+    let rmse = |i: usize| bins[i]["accuracy"]["rmse"].as_f64().unwrap();
+    assert!((rmse(0) - 0.01).abs() < 1e-3 && (rmse(1) - 0.05).abs() < 1e-3);
+    assert_eq!(bins[1]["uncertainty"], serde_json::json!([10.0, 10.0]));
+    assert!(f(&r, &["accuracy_by_uncertainty", "spearman"]) > 0.8);
+    // Off: no section, no field.
+    let o = run(&[
+        "--uncertainty-bins",
+        "0",
+        "--json",
+        report.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(!stdout(&o).contains("accuracy by the estimate's uncertainty"));
+    assert!(json(&report).get("accuracy_by_uncertainty").is_none());
+    let o = run(&["--uncertainty-bins", "5000"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--uncertainty-bins"), "{}", stderr(&o));
+}
+
 #[test]
 fn drop_and_clamp_differ_beyond_the_cap() {
     // Estimate: a cloud of 4 points, 1 cm, 2 cm, 3 cm above the GT grid and one 1 m away.

@@ -299,6 +299,10 @@ pub struct EvaluateArgs {
     /// Threshold of precision, recall and F-score, m.
     #[arg(long, default_value_t = 0.05, value_name = "M")]
     pub tau: f64,
+    /// Split the accuracy into N bins of equal count by the estimate's per-vertex
+    /// `uncertainty` (pvfusion's meshes carry one), with Spearman's ρ; 0 = off.
+    #[arg(long, default_value_t = 4, value_name = "N")]
+    pub uncertainty_bins: usize,
     /// Write the report as JSON (schema in docs/evaluation.md).
     #[arg(long, value_name = "FILE", conflicts_with = "sweep")]
     pub json: Option<PathBuf>,

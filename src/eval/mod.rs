@@ -6,6 +6,7 @@
 //! monocular system); the ground truth in `gt` (metres). `gt_from_est` (Sim(3)) maps the
 //! first into the second; every distance is in ground-truth metres.
 
+pub mod by_uncertainty;
 pub mod error_cloud;
 pub mod icp;
 pub mod knn;
@@ -15,6 +16,7 @@ pub mod plot;
 pub mod sample;
 pub mod umeyama;
 
+pub use by_uncertainty::{accuracy_by_uncertainty, AccuracyByUncertainty, UncertaintyBin};
 pub use error_cloud::{error_cloud, ErrorCloudOptions};
 pub use icp::{icp_point_to_plane, IcpOptions, IcpResult};
 pub use knn::{nearest_distances, KdTree};
@@ -247,6 +249,10 @@ pub struct EvalReport {
     pub icp: Option<IcpReport>,
     /// The final transform applied to the estimate: `correction · initial`.
     pub gt_from_est: TransformReport,
+    /// The accuracy split by the estimate's per-point uncertainty, when it has one
+    /// ([`by_uncertainty`]; `None` without an uncertainty or with `uncertainty_bins = 0`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub accuracy_by_uncertainty: Option<AccuracyByUncertainty>,
 }
 
 /// Evaluation parameters.
@@ -264,6 +270,9 @@ pub struct EvalOptions {
     pub icp: Option<IcpOptions>,
     /// Metric parameters.
     pub metrics: MetricOptions,
+    /// Bins of equal count for [`EvalReport::accuracy_by_uncertainty`] (default 4,
+    /// quartiles; 0 = off).
+    pub uncertainty_bins: usize,
 }
 
 impl Default for EvalOptions {
@@ -274,6 +283,7 @@ impl Default for EvalOptions {
             gt_from_est: Sim3::identity(),
             icp: None,
             metrics: MetricOptions::default(),
+            uncertainty_bins: 4,
         }
     }
 }
@@ -485,12 +495,27 @@ pub fn evaluate_against(
             [q[0], q[1], q[2]]
         })
         .collect();
+    // Each point's uncertainty: a cloud's own, a mesh sample's face mean.
+    let vertex_u = est
+        .uncertainty
+        .as_deref()
+        .filter(|u| opts.uncertainty_bins > 0 && u.len() == est.positions.len());
+    let mut point_u: Option<Vec<f64>> = None;
     let mut est_points = if est.faces.is_empty() {
+        point_u = vertex_u.map(|u| u.iter().map(|&x| x as f64).collect());
         est_vertices
     } else {
-        let points =
-            sample::sample_triangles(&est_vertices, &est.faces, opts.density_per_m2, opts.seed)?
-                .points;
+        let s =
+            sample::sample_triangles(&est_vertices, &est.faces, opts.density_per_m2, opts.seed)?;
+        if let Some(u) = vertex_u {
+            let face_u: Vec<f64> = est
+                .faces
+                .iter()
+                .map(|f| f.iter().map(|&v| u[v as usize] as f64).sum::<f64>() / 3.0)
+                .collect();
+            point_u = Some(s.faces.iter().map(|&f| face_u[f as usize]).collect());
+        }
+        let points = s.points;
         if points.is_empty() {
             let area_m2 = est
                 .faces
@@ -539,6 +564,9 @@ pub fn evaluate_against(
     let completeness_distances = knn::nearest_distances_bounded_in(&est_tree, &gt.points, radius);
     drop(est_tree);
     let m = metrics::compute_metrics(&accuracy_distances, &completeness_distances, &opts.metrics);
+    let by_u = point_u.as_deref().and_then(|u| {
+        accuracy_by_uncertainty(u, &accuracy_distances, opts.uncertainty_bins, &opts.metrics)
+    });
     let report = EvalReport {
         schema: "pvfusion-eval/1".into(),
         est_points: est_points.len(),
@@ -558,6 +586,7 @@ pub fn evaluate_against(
         initial_gt_from_est: g.into(),
         icp: icp_report,
         gt_from_est: (&final_t).into(),
+        accuracy_by_uncertainty: by_u,
     };
     Ok(Evaluation {
         report,
@@ -612,6 +641,95 @@ mod tests {
         assert_eq!(back.metrics_options, r.metrics_options);
         let (a, b) = (back.accuracy.rmse.unwrap(), r.accuracy.rmse.unwrap());
         assert!((a - b).abs() <= 1e-15 * b);
+    }
+
+    #[test]
+    fn accuracy_by_uncertainty_separates_a_certain_and_an_uncertain_part() {
+        // Ground truth: the plane z = 0 over [0, 2] × [0, 1]. Estimate: its left half 1 cm
+        // off with vertex uncertainty 1, its right half 5 cm off with uncertainty 10.
+        let gt = TriMesh {
+            positions: vec![
+                [0.0, 0.0, 0.0],
+                [2.0, 0.0, 0.0],
+                [2.0, 1.0, 0.0],
+                [0.0, 1.0, 0.0],
+            ],
+            faces: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        };
+        let mut est = plane(1.0, 0.01);
+        let right = plane(1.0, 0.05);
+        est.positions
+            .extend(right.positions.iter().map(|p| [p[0] + 1.0, p[1], p[2]]));
+        est.faces.extend([[4, 5, 6], [4, 6, 7]]);
+        est.uncertainty = Some(vec![1.0, 1.0, 1.0, 1.0, 10.0, 10.0, 10.0, 10.0]);
+        let opts = EvalOptions {
+            density_per_m2: 1e5,
+            uncertainty_bins: 2,
+            ..Default::default()
+        };
+        let r = evaluate(&est, &gt, &opts).unwrap();
+        let b = r.accuracy_by_uncertainty.as_ref().unwrap();
+        assert_eq!(b.points, r.est_points);
+        assert_eq!(b.excluded, 0);
+        assert_eq!(b.bins.len(), 2);
+        assert_eq!(b.bins[0].uncertainty, [1.0, 1.0]);
+        assert_eq!(b.bins[1].uncertainty, [10.0, 10.0]);
+        let (lo, hi) = (
+            b.bins[0].accuracy.rmse.unwrap(),
+            b.bins[1].accuracy.rmse.unwrap(),
+        );
+        assert!(
+            (lo - 0.01).abs() < 1e-3 && (hi - 0.05).abs() < 1e-3,
+            "{lo} {hi}"
+        );
+        assert!(b.spearman.unwrap() > 0.8, "{:?}", b.spearman);
+        // The bins partition the whole estimate's accuracy.
+        let n: usize = b.bins.iter().map(|x| x.accuracy.points).sum();
+        assert_eq!(n, r.accuracy.points);
+        // A cloud uses its points' own values; off, absent or mismatched → None.
+        let cloud = TriMesh {
+            faces: Vec::new(),
+            ..est.clone()
+        };
+        let c = evaluate(&cloud, &gt, &opts).unwrap();
+        let cb = c.accuracy_by_uncertainty.unwrap();
+        assert_eq!(cb.points, 8);
+        assert_eq!(cb.bins[0].accuracy.points, 4);
+        let off = EvalOptions {
+            uncertainty_bins: 0,
+            ..opts.clone()
+        };
+        assert!(evaluate(&est, &gt, &off)
+            .unwrap()
+            .accuracy_by_uncertainty
+            .is_none());
+        let mut bad = est.clone();
+        bad.uncertainty = Some(vec![1.0; 3]);
+        assert!(evaluate(&bad, &gt, &opts)
+            .unwrap()
+            .accuracy_by_uncertainty
+            .is_none());
+        bad.uncertainty = None;
+        assert!(evaluate(&bad, &gt, &opts)
+            .unwrap()
+            .accuracy_by_uncertainty
+            .is_none());
+        // The JSON carries it and reads back; a report without it reads as None.
+        let json = serde_json::to_value(&r).unwrap();
+        assert_eq!(
+            json["accuracy_by_uncertainty"]["bins"]
+                .as_array()
+                .unwrap()
+                .len(),
+            2
+        );
+        let mut old = json.clone();
+        old.as_object_mut()
+            .unwrap()
+            .remove("accuracy_by_uncertainty");
+        let back: EvalReport = serde_json::from_value(old).unwrap();
+        assert!(back.accuracy_by_uncertainty.is_none());
     }
 
     #[test]

@@ -175,6 +175,8 @@ pub struct EvaluateParams {
     /// ([`prune_to_observed`]); the front-end export that gives the intrinsics and image
     /// size. Needs [`AlignSpec::Trajectory`] (the keyframes and their true poses).
     pub observed_only: Option<PathBuf>,
+    /// Bins of equal count for the accuracy by uncertainty (default 4; 0 = off).
+    pub uncertainty_bins: usize,
 }
 
 impl Default for EvaluateParams {
@@ -186,6 +188,7 @@ impl Default for EvaluateParams {
             icp: None,
             metrics: MetricOptions::default(),
             observed_only: None,
+            uncertainty_bins: 4,
         }
     }
 }
@@ -576,6 +579,7 @@ pub fn eval_options(params: &EvaluateParams, gt_from_est: Sim3) -> EvalOptions {
         gt_from_est,
         icp: params.icp,
         metrics: params.metrics,
+        uncertainty_bins: params.uncertainty_bins,
     }
 }
 
@@ -895,6 +899,48 @@ pub fn report_text(r: &EvalReport, est: &Path, gt: &Path) -> String {
         "precision {:.4}, recall {:.4}, F-score {:.4} at τ = {} m",
         r.precision, r.recall, r.fscore, m.tau
     );
+    if let Some(b) = &r.accuracy_by_uncertainty {
+        let _ = writeln!(s);
+        let _ = writeln!(
+            s,
+            "accuracy by the estimate's uncertainty ({} bins of equal count{}; {} points{}):",
+            b.bins.len(),
+            if r.est_sampled {
+                ", a sample's is its face's mean vertex value"
+            } else {
+                ""
+            },
+            b.points,
+            if b.excluded > 0 {
+                format!(", {} without a finite uncertainty left out", b.excluded)
+            } else {
+                String::new()
+            }
+        );
+        let _ = writeln!(
+            s,
+            "  {:<25} {:>10} {:>12} {:>12} {:>10}",
+            "uncertainty", "points", "RMSE", "median", "within τ"
+        );
+        for bin in &b.bins {
+            let _ = writeln!(
+                s,
+                "  {:<25} {:>10} {:>12} {:>12} {:>10.4}",
+                format!("{:.3e} … {:.3e}", bin.uncertainty[0], bin.uncertainty[1]),
+                bin.accuracy.points,
+                opt_m(bin.accuracy.rmse),
+                opt_m(bin.accuracy.median),
+                bin.accuracy.fraction_below_tau
+            );
+        }
+        let _ = writeln!(
+            s,
+            "  Spearman ρ(uncertainty, accuracy distance) = {}",
+            b.spearman
+                .map(|x| format!("{x:.3}"))
+                .unwrap_or_else(|| "—".into())
+        );
+    }
     s
 }
 

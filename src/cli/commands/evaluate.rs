@@ -90,6 +90,10 @@ pub fn params(a: &EvaluateArgs) -> Result<EvaluateParams> {
             ),
             _ => None,
         },
+        uncertainty_bins: match a.uncertainty_bins {
+            n @ 0..=1000 => n,
+            n => bail!("--uncertainty-bins {n}: at most 1000"),
+        },
     })
 }
 
