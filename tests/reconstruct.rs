@@ -615,6 +615,52 @@ fn remesh_names_its_outputs_and_refuses_bad_targets() {
     assert!(stderr(&o).contains("PLY file"), "{}", stderr(&o));
 }
 
+/// A `--voxel-size` far below one pixel's footprint is refused before the BA (from the
+/// front end's depths, at a twentieth), one just below a tenth after it (from the BA's).
+#[test]
+fn a_voxel_below_a_pixels_footprint_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let export = read_export(seq.join("frontend.safetensors")).unwrap();
+    let mut z: Vec<f64> = export
+        .disps
+        .iter()
+        .filter(|d| **d > 0.0)
+        .map(|d| 1.0 / *d as f64)
+        .collect();
+    z.sort_by(f64::total_cmp);
+    let f = 8.0 * export.intrinsics[0].min(export.intrinsics[1]);
+    let footprint = z[z.len() / 2] / f;
+    for (fraction, when) in [
+        (0.01, "before the bundle adjustment"),
+        (0.07, "after the bundle adjustment"),
+    ] {
+        let out = dir.path().join(format!("rec-{fraction}"));
+        let o = pvfusion()
+            .arg("reconstruct")
+            .arg(&seq)
+            .arg("--out")
+            .arg(&out)
+            .args(["--voxel-size", &format!("{}", fraction * footprint)])
+            .output()
+            .unwrap();
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{fraction}: {err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        assert!(
+            err.contains("pixel's footprint") && err.contains(when),
+            "{fraction}: {err}"
+        );
+        if fraction < 0.05 {
+            assert!(err.contains("frontend.safetensors"), "{err}");
+        }
+        let left: Vec<_> = std::fs::read_dir(&out)
+            .map(|d| d.flatten().map(|e| e.file_name()).collect())
+            .unwrap_or_default();
+        assert!(left.is_empty(), "{fraction}: left {left:?}");
+    }
+}
+
 /// `--color-by uncertainty`: reconstruct's mesh and remesh's meshes carry the uncertainty
 /// colour map of their per-vertex uncertainty (cold where certain, warm where not), the
 /// report and the summary say what the colours mean, and bad colour options are refused

@@ -529,6 +529,63 @@ pub fn keyframe_maps(
     Ok(Some((up, dropped)))
 }
 
+/// The median of the positive finite `depths` (export units), the auto voxel size of
+/// [`resolve_geometry`] and the footprint of one full-resolution pixel at that median.
+fn voxel_scales(depths: &[f32], intrinsics: [f64; 4]) -> Result<(f64, f64, f64)> {
+    let (relative_voxel, _) = auto_params(depths)?;
+    let median = relative_voxel * 200.0;
+    let f_full = 8.0 * intrinsics[0].min(intrinsics[1]);
+    let footprint = if f_full > 0.0 { median / f_full } else { 0.0 };
+    Ok((median, relative_voxel.max(footprint), footprint))
+}
+
+/// Refuses a voxel below `fraction` of one pixel's `footprint`; `when` says which depths
+/// gave the footprint.
+fn check_voxel(voxel: f64, footprint: f64, auto: f64, fraction: f64, when: &str) -> Result<()> {
+    if voxel < fraction * footprint {
+        return Err(Error::Invalid(format!(
+            "--voxel-size {voxel}: below {} of one pixel's footprint at the median depth \
+             ({footprint:.3e} export units, {when}): almost no voxel would be hit by a ray \
+             (auto chooses {auto:.3e})",
+            if fraction == 0.1 {
+                "a tenth".to_string()
+            } else if fraction == 0.05 {
+                "a twentieth".to_string()
+            } else {
+                format!("{fraction} times")
+            }
+        )));
+    }
+    Ok(())
+}
+
+/// The voxel-size check of [`resolve_geometry`] made before the BA, from the front end's
+/// depths, so that a hopeless `--voxel-size` fails at once: refused below a twentieth of a
+/// pixel's footprint (half the limit after the BA, which moves the median depth by far less
+/// than a factor 2). `Ok` for the auto voxel.
+pub fn precheck_voxel(export: &FrontendExport, params: &FusionParams) -> Result<()> {
+    let Some(voxel) = params.voxel_size else {
+        return Ok(());
+    };
+    let depths: Vec<f32> = export
+        .disps
+        .iter()
+        .filter(|d| d.is_finite() && **d > 0.0)
+        .map(|d| 1.0 / d)
+        .collect();
+    match voxel_scales(&depths, export.intrinsics) {
+        Ok((_, auto, footprint)) => check_voxel(
+            voxel,
+            footprint,
+            auto,
+            0.05,
+            "from the front end's depths, before the bundle adjustment",
+        ),
+        // No usable depth: the BA and the fusion report that themselves.
+        Err(_) => Ok(()),
+    }
+}
+
 /// Chooses the voxel size, truncation and depth range from the BA's coarse depths.
 ///
 /// Auto voxel size: `s = max(median(z) / 200, median(z) / f)` with `f` the smaller focal
@@ -536,7 +593,9 @@ pub fn keyframe_maps(
 /// [`auto_params`], but never finer than the footprint of one full-resolution pixel at the
 /// median depth — a voxel smaller than a pixel's footprint is hit by no ray of many
 /// keyframes and only adds noise. (512-pixel-wide maps have `f` ≈ 300 > 200, so the
-/// footprint only matters for small images such as synth `tiny`.)
+/// footprint only matters for small images such as synth `tiny`.) A given `--voxel-size`
+/// below a tenth of that footprint is refused ([`precheck_voxel`] refuses the hopeless ones
+/// before the BA).
 pub fn resolve_geometry(
     state: &BaState,
     cov: &Covariance,
@@ -550,19 +609,9 @@ pub fn resolve_geometry(
         .filter(|(d, v)| v.is_finite() && **d > 0.0)
         .map(|(d, _)| (1.0 / d) as f32)
         .collect();
-    let (relative_voxel, _) = auto_params(&depths)?;
-    let median = relative_voxel * 200.0;
-    let f_full = 8.0 * intrinsics[0].min(intrinsics[1]);
-    let footprint = if f_full > 0.0 { median / f_full } else { 0.0 };
-    let voxel = params.voxel_size.unwrap_or(relative_voxel.max(footprint));
-    if voxel < 0.1 * footprint {
-        return Err(Error::Invalid(format!(
-            "--voxel-size {voxel}: below a tenth of one pixel's footprint at the median depth \
-             ({footprint:.3e} export units): almost no voxel would be hit by a ray (auto \
-             chooses {:.3e})",
-            relative_voxel.max(footprint)
-        )));
-    }
+    let (median, auto, footprint) = voxel_scales(&depths, intrinsics)?;
+    let voxel = params.voxel_size.unwrap_or(auto);
+    check_voxel(voxel, footprint, auto, 0.1, "after the bundle adjustment")?;
     let trunc = params.truncation.unwrap_or(4.0 * voxel);
     let max_depth = params.max_depth.unwrap_or(4.0 * median);
     Ok((voxel, trunc, [params.min_depth, max_depth]))
@@ -1050,5 +1099,24 @@ mod tests {
         let mut m = extract_mesh(&empty, bound);
         let e = color_by_uncertainty(&empty, &bound, &mut m, None).unwrap_err();
         assert!(e.to_string().contains("no observed voxel"), "{e}");
+    }
+
+    #[test]
+    fn voxel_check_limits_and_scales() {
+        // Median depth 2 (the upper median of 1, 2, 4), f = 8 × 50: footprint 0.005, auto
+        // max(2/200, 0.005) = 0.01.
+        let (median, auto, footprint) =
+            voxel_scales(&[1.0, 4.0, 2.0, 0.0], [50.0, 60.0, 0.0, 0.0]).unwrap();
+        assert_eq!((median, auto, footprint), (2.0, 0.01, 0.005));
+        assert!(check_voxel(0.0005, footprint, auto, 0.1, "x").is_ok());
+        let e = check_voxel(0.000499, footprint, auto, 0.1, "after").unwrap_err();
+        assert!(
+            e.to_string().contains("a tenth") && e.to_string().contains("after"),
+            "{e}"
+        );
+        assert!(check_voxel(0.00025, footprint, auto, 0.05, "x").is_ok());
+        let e = check_voxel(0.000249, footprint, auto, 0.05, "before").unwrap_err();
+        assert!(e.to_string().contains("a twentieth"), "{e}");
+        assert!(voxel_scales(&[0.0, f32::NAN], [50.0, 50.0, 0.0, 0.0]).is_err());
     }
 }

@@ -461,6 +461,8 @@ pub fn reconstruct(
     let t = Instant::now();
     progress("read", 0, 1);
     let export = read_export(frontend)?;
+    fusion::precheck_voxel(&export, &params.fusion)
+        .map_err(|e| Error::Invalid(format!("{}: {e}", frontend.display())))?;
     // The dataset must at least be a readable EuRoC folder (images give colours later).
     let ds = crate::io::euroc::EurocDataset::open(dataset)?;
     // The check's cross-check of the pair: an export whose keyframes mostly match no cam0
