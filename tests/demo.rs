@@ -97,6 +97,32 @@ fn tiny_weighted_fusion_is_more_accurate_than_the_raw_baseline() {
             "{key}: {obs} vs {all}"
         );
     }
+    // The default mesh's own uncertainty ranks its error: its most certain quartile is more
+    // accurate than its least certain one (measured 0.026 vs 0.091 m on tiny s1), and the
+    // table says so.
+    let w = d["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|m| m["key"] == "weighted")
+        .unwrap();
+    let bins = w["report"]["accuracy_by_uncertainty"]["bins"]
+        .as_array()
+        .unwrap();
+    assert_eq!(bins.len(), 4);
+    let q = |i: usize| bins[i]["accuracy"]["rmse"].as_f64().unwrap();
+    assert!(q(0) < q(3), "quartiles {} .. {}", q(0), q(3));
+    assert!(
+        w["report"]["accuracy_by_uncertainty"]["spearman"]
+            .as_f64()
+            .unwrap()
+            > 0.0,
+        "{w}"
+    );
+    assert!(
+        text.contains("by quartile of its own uncertainty"),
+        "{text}"
+    );
     // Without truth/observed.ply (a real dataset), the demo prunes the whole cloud with a
     // z-buffer from the true keyframe poses; its completeness agrees with the exact one.
     std::fs::remove_file(out.join("sequence/truth/observed.ply")).unwrap();

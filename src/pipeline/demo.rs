@@ -536,5 +536,27 @@ pub fn demo_text(r: &DemoResult) -> String {
             -100.0 * g
         );
     }
+    // Does the default mesh's own uncertainty say which parts to believe?
+    if let Some(b) = r
+        .methods
+        .iter()
+        .find(|d| d.key == "weighted")
+        .and_then(|d| d.report.as_ref())
+        .and_then(|x| x.accuracy_by_uncertainty.as_ref())
+    {
+        let q: Vec<String> = b.bins.iter().map(|x| m(x.accuracy.rmse)).collect();
+        let _ = writeln!(
+            s,
+            "uncertainty-weighted (default bound), accuracy RMSE m by {} of its own uncertainty, \
+             most certain first: {} (Spearman ρ {})",
+            if b.bins.len() == 4 {
+                "quartile".to_string()
+            } else {
+                format!("{}-quantile", b.bins.len())
+            },
+            q.join(" / "),
+            b.spearman.map_or_else(|| "-".into(), |x| format!("{x:.2}"))
+        );
+    }
     s
 }
