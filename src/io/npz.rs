@@ -17,10 +17,14 @@
 //! the data start, so [`TensorView::row`] decodes one slice of the first axis (one keyframe
 //! of `upmask`) without reading the rest. DEFLATE entries (`np.savez_compressed`) cannot be
 //! sliced: only their `.npy` preamble is inflated at open time; the whole entry is inflated on
-//! the first [`TensorSource::view`] of that tensor and then kept in memory (cached) for the
-//! life of the [`NpzFile`]. The declared uncompressed size is checked against the maximum
-//! DEFLATE ratio before anything is allocated. CRC-32 is verified for inflated entries (by
-//! the zip reader) but not for STORED entries read in place.
+//! the first [`TensorSource::view`] of that tensor and then kept (cached) for the life of the
+//! [`NpzFile`]: in memory when its data is smaller than [`SPILL_MIN_BYTES`], otherwise
+//! streamed into an unlinked temporary file — beside the archive, or in the system's temp
+//! folder when that one is not writable — and memory-mapped, so that a large compressed
+//! `upmask` costs disk, not memory, and its rows are released after use like a STORED
+//! entry's ([`TensorSource::release`]). The declared uncompressed size is checked against the
+//! maximum DEFLATE ratio before anything is allocated. CRC-32 is verified for inflated
+//! entries (by the zip reader) but not for STORED entries read in place.
 //!
 //! Entries whose name does not end in `.npy` and directories are ignored.
 //!
@@ -59,6 +63,26 @@ const MAX_NPY_HEADER: u64 = 1 << 20;
 /// Upper bound of the DEFLATE compression ratio (the format's theoretical maximum is about
 /// 1032:1), used to refuse a declared size that no real stream could inflate to.
 const MAX_DEFLATE_RATIO: u64 = 1100;
+
+/// DEFLATE entries with at least this many data bytes are inflated into a memory-mapped
+/// temporary file instead of memory (64 MiB: a few hundred keyframes of `upmask` and more).
+pub const SPILL_MIN_BYTES: u64 = 64 << 20;
+
+/// An inflated DEFLATE entry: in memory, or in an unlinked temporary file, mapped.
+#[derive(Debug)]
+enum Inflated {
+    Heap(Vec<u8>),
+    Spilled(Mmap),
+}
+
+impl Inflated {
+    fn bytes(&self) -> &[u8] {
+        match self {
+            Inflated::Heap(v) => v,
+            Inflated::Spilled(m) => m,
+        }
+    }
+}
 
 /// Element type of an `.npy` entry.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -333,12 +357,14 @@ fn read_npy_header(r: &mut impl Read, entry_len: u64) -> Result<NpyHeader, Strin
 enum Storage {
     /// Absolute byte range of the array data in the mapped file.
     Mapped { begin: usize, end: usize },
-    /// DEFLATE entry `index` of the archive, inflated on first use.
+    /// DEFLATE entry `index` of the archive, inflated on first use; `compressed` is the
+    /// absolute byte range of its compressed stream in the mapped file.
     Deflated {
         index: usize,
+        compressed: (usize, usize),
         preamble_len: u64,
         data_len: u64,
-        cache: OnceLock<Vec<u8>>,
+        cache: OnceLock<Inflated>,
     },
 }
 
@@ -354,6 +380,8 @@ struct NpzEntry {
 pub struct NpzFile {
     path: PathBuf,
     map: Mmap,
+    /// DEFLATE entries with at least this many data bytes are spilled to a temporary file.
+    spill_min: u64,
     metadata: BTreeMap<String, String>,
     entries: BTreeMap<String, NpzEntry>,
 }
@@ -377,8 +405,19 @@ fn zip_err(path: &Path, e: impl std::fmt::Display) -> ContainerError {
 }
 
 impl NpzFile {
-    /// Opens and maps `path`, reading the zip directory and every `.npy` preamble.
+    /// Opens and maps `path`, reading the zip directory and every `.npy` preamble; DEFLATE
+    /// entries of [`SPILL_MIN_BYTES`] or more are later inflated into a temporary file.
     pub fn open(path: impl AsRef<Path>) -> Result<Self, ContainerError> {
+        Self::open_with_spill(path, SPILL_MIN_BYTES)
+    }
+
+    /// [`NpzFile::open`] with another spill threshold: DEFLATE entries with at least
+    /// `spill_min_bytes` of data are inflated into a temporary file (0: every one; `u64::MAX`:
+    /// none).
+    pub fn open_with_spill(
+        path: impl AsRef<Path>,
+        spill_min_bytes: u64,
+    ) -> Result<Self, ContainerError> {
         let path = path.as_ref().to_path_buf();
         let len = file_len(&path)?;
         if len < 22 {
@@ -458,6 +497,10 @@ impl NpzFile {
                     let h = read_npy_header(&mut f, size).map_err(bad)?;
                     let storage = Storage::Deflated {
                         index,
+                        compressed: (
+                            data_start as usize,
+                            data_start.saturating_add(csize).min(len) as usize,
+                        ),
                         preamble_len: h.preamble_len,
                         data_len: size - h.preamble_len,
                         cache: OnceLock::new(),
@@ -539,6 +582,7 @@ impl NpzFile {
         Ok(NpzFile {
             path,
             map,
+            spill_min: spill_min_bytes,
             metadata,
             entries,
         })
@@ -569,6 +613,7 @@ impl NpzFile {
             Storage::Mapped { begin, end } => &self.map[*begin..*end],
             Storage::Deflated {
                 index,
+                compressed,
                 preamble_len,
                 data_len,
                 cache,
@@ -576,8 +621,11 @@ impl NpzFile {
                 if cache.get().is_none() {
                     let v = self.inflate(name, *index, *preamble_len, *data_len)?;
                     let _ = cache.set(v);
+                    // The compressed stream is not read again: drop its pages from the
+                    // resident set (they were all touched by the inflation).
+                    release_map_range(&self.map, compressed.0, compressed.1);
                 }
-                cache.get().map(Vec::as_slice).unwrap_or(&[])
+                cache.get().map(Inflated::bytes).unwrap_or(&[])
             }
         };
         Ok(Some(TensorView::new(
@@ -594,7 +642,7 @@ impl NpzFile {
         index: usize,
         preamble_len: u64,
         data_len: u64,
-    ) -> Result<Vec<u8>, ContainerError> {
+    ) -> Result<Inflated, ContainerError> {
         let bad = |message: String| ContainerError::BadTensor {
             path: self.path.clone(),
             tensor: name.to_string(),
@@ -607,23 +655,58 @@ impl NpzFile {
             .map_err(|e| zip_err(&self.path, e))?;
         std::io::copy(&mut (&mut f).take(preamble_len), &mut std::io::sink())
             .map_err(|e| bad(e.to_string()))?;
-        let cap = usize::try_from(data_len).map_err(|_| bad("entry too large".into()))?;
-        let mut v = Vec::with_capacity(cap);
-        (&mut f)
-            .take(data_len)
-            .read_to_end(&mut v)
-            .map_err(|e| bad(format!("inflating: {e}")))?;
+        let spill = data_len > 0 && data_len >= self.spill_min;
+        let (inflated, got) = if spill {
+            // Beside the archive (its disk), else the system's temp folder; unlinked at once.
+            let dir = self
+                .path
+                .parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .unwrap_or(Path::new("."));
+            let file = tempfile::tempfile_in(dir)
+                .or_else(|_| tempfile::tempfile())
+                .map_err(|e| {
+                    bad(format!(
+                        "cannot create a temporary file to inflate into: {e}"
+                    ))
+                })?;
+            let mut w = std::io::BufWriter::with_capacity(1 << 20, &file);
+            let got = std::io::copy(&mut (&mut f).take(data_len), &mut w)
+                .map_err(|e| bad(format!("inflating into a temporary file: {e}")))?;
+            w.flush()
+                .map_err(|e| bad(format!("inflating into a temporary file: {e}")))?;
+            drop(w);
+            if got != data_len {
+                return Err(bad(format!(
+                    "inflated {got} data bytes, expected {data_len}"
+                )));
+            }
+            // SAFETY: a read-only map of an unlinked temporary file that only this process
+            // can reach and that is never written again.
+            let map = unsafe { Mmap::map(&file) }
+                .map_err(|e| bad(format!("cannot map the inflated data: {e}")))?;
+            (Inflated::Spilled(map), got)
+        } else {
+            let cap = usize::try_from(data_len).map_err(|_| bad("entry too large".into()))?;
+            let mut v = Vec::with_capacity(cap);
+            (&mut f)
+                .take(data_len)
+                .read_to_end(&mut v)
+                .map_err(|e| bad(format!("inflating: {e}")))?;
+            let got = v.len() as u64;
+            (Inflated::Heap(v), got)
+        };
         // Drain to the end so that the zip reader verifies the CRC-32.
         let mut rest = Vec::new();
         f.read_to_end(&mut rest)
             .map_err(|e| bad(format!("inflating: {e}")))?;
-        if v.len() as u64 != data_len || !rest.is_empty() {
+        if got != data_len || !rest.is_empty() {
             return Err(bad(format!(
                 "inflated {} data bytes, expected {data_len}",
-                v.len() as u64 + rest.len() as u64
+                got + rest.len() as u64
             )));
         }
-        Ok(v)
+        Ok(inflated)
     }
 }
 
@@ -645,8 +728,9 @@ impl TensorSource for NpzFile {
     fn view(&self, name: &str) -> Result<Option<TensorView<'_>>, ContainerError> {
         self.tensor(name)
     }
-    /// STORED entries are released from the map; DEFLATE entries live in their inflated
-    /// cache, which is not released (`false`).
+    /// STORED entries are released from the archive's map and spilled DEFLATE entries from
+    /// their temporary file's; DEFLATE entries inflated into memory are not released
+    /// (`false`).
     fn release(&self, name: &str, row: Option<usize>) -> bool {
         let Some(e) = self.entries.get(name) else {
             return false;
@@ -656,13 +740,20 @@ impl TensorSource for NpzFile {
                 Some((b, end)) => release_map_range(&self.map, b, end),
                 None => false,
             },
-            Storage::Deflated { .. } => false,
+            Storage::Deflated { cache, .. } => match cache.get() {
+                Some(Inflated::Spilled(m)) => match row_range(0, m.len(), &e.shape, row) {
+                    Some((b, end)) => release_map_range(m, b, end),
+                    None => false,
+                },
+                _ => false,
+            },
         }
     }
+    /// DEFLATE entries below the spill threshold (inflated into memory).
     fn inflated_on_read(&self, name: &str) -> bool {
         matches!(
             self.entries.get(name).map(|e| &e.storage),
-            Some(Storage::Deflated { .. })
+            Some(Storage::Deflated { data_len, .. }) if *data_len == 0 || *data_len < self.spill_min
         )
     }
 }
@@ -1133,5 +1224,95 @@ mod tests {
         std::fs::write(&p, &bytes).unwrap();
         let e = NpzFile::open(&p).unwrap_err().to_string();
         assert!(e.contains("tensor 'a'") && e.contains("impossible"), "{e}");
+    }
+
+    #[test]
+    fn large_deflate_entries_spill_to_a_mapped_temporary_file() {
+        // Threshold 0: every DEFLATE entry of the compressed fixture is spilled; the bytes are
+        // those of the in-memory path, rows can be released, and nothing is left on disk.
+        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/frontend");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.npz");
+        std::fs::copy(src.join("tiny_compressed.npz"), &path).unwrap();
+        let heap = NpzFile::open(&path).unwrap();
+        let spilled = NpzFile::open_with_spill(&path, 0).unwrap();
+        for name in heap.names() {
+            assert!(heap.inflated_on_read(name), "{name}");
+            assert!(!spilled.inflated_on_read(name), "{name}");
+            let (a, b) = (
+                heap.tensor(name).unwrap().unwrap(),
+                spilled.tensor(name).unwrap().unwrap(),
+            );
+            assert_eq!(a.bytes(), b.bytes(), "{name}");
+            assert_eq!(a.shape(), b.shape(), "{name}");
+            assert!(matches!(
+                spilled.entries[name].storage,
+                Storage::Deflated { ref cache, .. } if matches!(cache.get(), Some(Inflated::Spilled(_)))
+            ));
+        }
+        assert!(
+            !heap.release("upmask", Some(0)),
+            "in-memory entries are not released"
+        );
+        if cfg!(unix) {
+            assert!(spilled.release("upmask", Some(0)));
+            assert!(spilled.release("upmask", None));
+        }
+        // Released pages read back the same.
+        assert_eq!(
+            spilled.tensor("upmask").unwrap().unwrap().bytes(),
+            heap.tensor("upmask").unwrap().unwrap().bytes()
+        );
+        drop(spilled);
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name())
+            .collect();
+        assert_eq!(left, vec![std::ffi::OsString::from("c.npz")]);
+        // The memory estimate no longer counts spilled entries.
+        let dims = |f: &NpzFile| {
+            f.names()
+                .into_iter()
+                .filter(|n| f.inflated_on_read(n))
+                .count()
+        };
+        assert_eq!(dims(&NpzFile::open_with_spill(&path, 0).unwrap()), 0);
+        assert_eq!(
+            dims(&NpzFile::open_with_spill(&path, u64::MAX).unwrap()),
+            heap.names().len()
+        );
+    }
+
+    #[test]
+    fn a_corrupt_spilled_entry_is_refused() {
+        // Flip a byte inside the compressed stream of a large DEFLATE entry: the spill path
+        // reports the CRC (or inflate) failure naming the tensor, like the in-memory path.
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("bad.npz");
+        let mut buf = Cursor::new(Vec::new());
+        {
+            let mut zw = zip::ZipWriter::new(&mut buf);
+            let o = zip::write::SimpleFileOptions::default()
+                .compression_method(zip::CompressionMethod::Deflated);
+            zw.start_file("a.npy", o).unwrap();
+            zw.write_all(&npy_preamble("<f4", &[4096])).unwrap();
+            let data: Vec<u8> = (0..4096u32)
+                .flat_map(|i| (i as f32).to_le_bytes())
+                .collect();
+            zw.write_all(&data).unwrap();
+            zw.finish().unwrap();
+        }
+        let mut bytes = buf.into_inner();
+        let mid = bytes.len() / 2;
+        bytes[mid] ^= 0x55;
+        std::fs::write(&p, &bytes).unwrap();
+        for spill in [0, u64::MAX] {
+            let f = NpzFile::open_with_spill(&p, spill).unwrap();
+            let e = f.tensor("a").unwrap_err().to_string();
+            assert!(e.contains("tensor 'a'"), "spill {spill}: {e}");
+        }
+        let left = std::fs::read_dir(dir.path()).unwrap().count();
+        assert_eq!(left, 1, "a temporary file was left behind");
     }
 }

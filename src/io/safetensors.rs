@@ -500,8 +500,10 @@ pub(crate) fn release_map_range(map: &Mmap, begin: usize, end: usize) -> bool {
     }
     #[cfg(unix)]
     {
-        // SAFETY: `map` comes from `map_file`, i.e. `Mmap::map` of a file opened read-only:
-        // a `PROT_READ`, `MAP_SHARED` file mapping, never written through. On such a mapping
+        // SAFETY: `map` comes from `map_file`, i.e. `Mmap::map` of a file opened read-only,
+        // or from the npz reader's spill (`Mmap::map` of an unlinked temporary file written
+        // in full before it was mapped): a `PROT_READ`, `MAP_SHARED` file mapping, never
+        // written through. On such a mapping
         // MADV_DONTNEED only removes this process's page-table entries; the pages stay in the
         // page cache and the next access faults them back in from the file (madvise(2)), so
         // every byte of the map — including those of neighbouring tensors that share the

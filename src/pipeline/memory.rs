@@ -6,11 +6,12 @@
 //!   `disps` and `damping` (`N·h·w` f32 each); `upmask` is memory-mapped and decoded one
 //!   keyframe at a time, and each keyframe's mapped pages are released after decoding
 //!   ([`crate::io::safetensors::TensorSource::release`]), so it counts for one keyframe only
-//!   (the mapped pages of the other tensors are released once they are decoded). The
-//!   exception is an `np.savez_compressed` export: its DEFLATE entries are inflated whole on
-//!   first use and cached for the life of the reader, so every such tensor (the `upmask`
-//!   above all, `N·576·h·w` values in its dtype) is added at its full stored size
-//!   ([`ExportDims::inflated`], [`MemoryEstimate::with_inflated`]);
+//!   (the mapped pages of the other tensors are released once they are decoded). An
+//!   `np.savez_compressed` export's DEFLATE entries are inflated whole on first use and
+//!   cached for the life of the reader: those of at least [`crate::io::npz::SPILL_MIN_BYTES`]
+//!   (the `upmask` of any real sequence) into a mapped temporary file, released like a
+//!   mapped entry, so they count as above; smaller ones into memory, so they are added at
+//!   their full stored size ([`ExportDims::inflated`], [`MemoryEstimate::with_inflated`]);
 //! * the BA linearisation: per edge and coarse pixel a 6-vector `E_j` plus `C` and `b_d`
 //!   (8 f64 = 64 bytes), and per keyframe the inverse depths and their steps (f64);
 //! * the reduced camera system with `P` free poses: with the dense solver `(6P)²` f64 for
@@ -180,7 +181,8 @@ pub struct ExportDims {
     /// Coarse grid width w (`disps`).
     pub w: usize,
     /// Bytes of the tensors that are inflated whole into memory on first read (DEFLATE
-    /// `.npz` entries), at their stored dtype; 0 for safetensors and `np.savez` exports.
+    /// `.npz` entries below the spill threshold), at their stored dtype; 0 for safetensors
+    /// and `np.savez` exports.
     pub inflated: u64,
 }
 
