@@ -730,6 +730,21 @@ fn meshes_coloured_by_uncertainty() {
     for b in ["0.5", "inf"] {
         check(&img.join(format!("mesh_uncrel_{b}.ply")), [0.05, 2.0]);
     }
+    // With nothing fused, the colouring does not hide why.
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(&seq)
+        .arg("--out")
+        .arg(dir.path().join("nofuse"))
+        .args(["--color-by", "uncertainty", "--max-depth", "0.3"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("no keyframe was fused"),
+        "{}",
+        stderr(&o)
+    );
     // Refusals, one line each, exit code 2, nothing written.
     let bad = dir.path().join("bad");
     for (cmd, args, expect) in [

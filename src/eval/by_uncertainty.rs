@@ -8,8 +8,9 @@
 //! * Each estimated point gets an uncertainty `u`: a cloud's own per-point value; a mesh
 //!   sample the mean of its face's three vertex values. Points with a non-finite `u` are
 //!   left out (counted in `excluded`).
-//! * The rest are sorted by `u` (ties by point index, so the bins are deterministic) and cut
-//!   into `k` bins of equal count: bin `b` holds the ranks `⌊b n / k⌋ … ⌊(b + 1) n / k⌋ − 1`.
+//! * The rest are sorted by `u` (ties by point index, so the bins are deterministic; a group
+//!   of equal `u` may be split between two bins) and cut into `k = min(bins, n)` bins of
+//!   equal count: bin `b` holds the ranks `⌊b n / k⌋ … ⌊(b + 1) n / k⌋ − 1`.
 //!   Each bin reports its range of `u` and the accuracy statistics of its points
 //!   ([`distance_stats`]: the same cap convention and `τ` as the whole estimate, so its
 //!   `fraction_below_tau` is the bin's precision).

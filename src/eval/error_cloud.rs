@@ -14,7 +14,8 @@
 
 use super::metrics::Cap;
 use super::EvalError;
-use crate::mesh::color::ramp;
+/// The colour ramp (kept here for existing users; it lives in [`crate::mesh::color`]).
+pub use crate::mesh::color::ramp;
 use crate::mesh::TriMesh;
 
 /// Colour-scale parameters.

@@ -20,7 +20,7 @@
 //! the first [`TensorSource::view`] of that tensor and then kept (cached) for the life of the
 //! [`NpzFile`]: in memory when its data is smaller than [`SPILL_MIN_BYTES`], otherwise
 //! streamed into an unlinked temporary file — beside the archive, or in the system's temp
-//! folder when that one is not writable — and memory-mapped, so that a large compressed
+//! folder, which may be memory-backed, when writing there fails — and memory-mapped, so that a large compressed
 //! `upmask` costs disk, not memory, and its rows are released after use like a STORED
 //! entry's ([`TensorSource::release`]). The declared uncompressed size is checked against the
 //! maximum DEFLATE ratio before anything is allocated. CRC-32 is verified for inflated
@@ -382,6 +382,9 @@ pub struct NpzFile {
     map: Mmap,
     /// DEFLATE entries with at least this many data bytes are spilled to a temporary file.
     spill_min: u64,
+    /// The folders to spill into, in order (`None`: beside the archive, then the system's
+    /// temp folder). Set by tests.
+    spill_dirs: Option<Vec<PathBuf>>,
     metadata: BTreeMap<String, String>,
     entries: BTreeMap<String, NpzEntry>,
 }
@@ -583,6 +586,7 @@ impl NpzFile {
             path,
             map,
             spill_min: spill_min_bytes,
+            spill_dirs: None,
             metadata,
             entries,
         })
@@ -648,66 +652,113 @@ impl NpzFile {
             tensor: name.to_string(),
             message,
         };
-        let mut archive =
-            zip::ZipArchive::new(Cursor::new(&self.map[..])).map_err(|e| zip_err(&self.path, e))?;
-        let mut f = archive
-            .by_index(index)
-            .map_err(|e| zip_err(&self.path, e))?;
-        std::io::copy(&mut (&mut f).take(preamble_len), &mut std::io::sink())
-            .map_err(|e| bad(e.to_string()))?;
-        let spill = data_len > 0 && data_len >= self.spill_min;
-        let (inflated, got) = if spill {
-            // Beside the archive (its disk), else the system's temp folder; unlinked at once.
-            let dir = self
+        // Inflates the entry's data through `sink` (the `.npy` preamble skipped), then drains
+        // the stream so that the zip reader verifies the CRC-32. `Ok(Err(_))`: `sink` could
+        // not write (the caller may try elsewhere); `Err(_)`: the entry itself is bad.
+        let run = |sink: &mut dyn FnMut(&mut dyn Read) -> Result<u64, SpillError>| {
+            let mut archive = zip::ZipArchive::new(Cursor::new(&self.map[..]))
+                .map_err(|e| zip_err(&self.path, e))?;
+            let mut f = archive
+                .by_index(index)
+                .map_err(|e| zip_err(&self.path, e))?;
+            std::io::copy(&mut (&mut f).take(preamble_len), &mut std::io::sink())
+                .map_err(|e| bad(e.to_string()))?;
+            let got = match sink(&mut f) {
+                Ok(got) => got,
+                Err(SpillError::Read(e)) => return Err(bad(format!("inflating: {e}"))),
+                Err(SpillError::Write(e)) => return Ok(Err(e)),
+            };
+            let mut rest = Vec::new();
+            f.read_to_end(&mut rest)
+                .map_err(|e| bad(format!("inflating: {e}")))?;
+            if got != data_len || !rest.is_empty() {
+                return Err(bad(format!(
+                    "inflated {} data bytes, expected {data_len}",
+                    got + rest.len() as u64
+                )));
+            }
+            Ok(Ok(()))
+        };
+        if !(data_len > 0 && data_len >= self.spill_min) {
+            let cap = usize::try_from(data_len).map_err(|_| bad("entry too large".into()))?;
+            let mut v = Vec::with_capacity(cap);
+            run(&mut |src| {
+                src.take(data_len)
+                    .read_to_end(&mut v)
+                    .map(|n| n as u64)
+                    .map_err(SpillError::Read)
+            })?
+            .map_err(|e| bad(format!("inflating: {e}")))?;
+            return Ok(Inflated::Heap(v));
+        }
+        // Beside the archive (its disk), else the system's temp folder (which may be
+        // memory-backed); the file is unlinked at once. A failure to write (a full disk)
+        // moves on to the next folder with a fresh reader; a bad stream is final.
+        let dirs = self.spill_dirs.clone().unwrap_or_else(|| {
+            let beside = self
                 .path
                 .parent()
                 .filter(|p| !p.as_os_str().is_empty())
-                .unwrap_or(Path::new("."));
-            let file = tempfile::tempfile_in(dir)
-                .or_else(|_| tempfile::tempfile())
-                .map_err(|e| {
-                    bad(format!(
-                        "cannot create a temporary file to inflate into: {e}"
-                    ))
-                })?;
-            let mut w = std::io::BufWriter::with_capacity(1 << 20, &file);
-            let got = std::io::copy(&mut (&mut f).take(data_len), &mut w)
-                .map_err(|e| bad(format!("inflating into a temporary file: {e}")))?;
-            w.flush()
-                .map_err(|e| bad(format!("inflating into a temporary file: {e}")))?;
-            drop(w);
-            if got != data_len {
-                return Err(bad(format!(
-                    "inflated {got} data bytes, expected {data_len}"
-                )));
+                .unwrap_or(Path::new("."))
+                .to_path_buf();
+            let tmp = std::env::temp_dir();
+            if beside == tmp {
+                vec![beside]
+            } else {
+                vec![beside, tmp]
             }
-            // SAFETY: a read-only map of an unlinked temporary file that only this process
-            // can reach and that is never written again.
-            let map = unsafe { Mmap::map(&file) }
-                .map_err(|e| bad(format!("cannot map the inflated data: {e}")))?;
-            (Inflated::Spilled(map), got)
-        } else {
-            let cap = usize::try_from(data_len).map_err(|_| bad("entry too large".into()))?;
-            let mut v = Vec::with_capacity(cap);
-            (&mut f)
-                .take(data_len)
-                .read_to_end(&mut v)
-                .map_err(|e| bad(format!("inflating: {e}")))?;
-            let got = v.len() as u64;
-            (Inflated::Heap(v), got)
-        };
-        // Drain to the end so that the zip reader verifies the CRC-32.
-        let mut rest = Vec::new();
-        f.read_to_end(&mut rest)
-            .map_err(|e| bad(format!("inflating: {e}")))?;
-        if got != data_len || !rest.is_empty() {
-            return Err(bad(format!(
-                "inflated {} data bytes, expected {data_len}",
-                got + rest.len() as u64
-            )));
+        });
+        let mut failures = Vec::new();
+        for dir in &dirs {
+            let mut map = None;
+            let r = run(&mut |src| {
+                let (m, got) = spill_into(dir, src, data_len)?;
+                map = Some(m);
+                Ok(got)
+            })?;
+            match (r, map) {
+                (Ok(()), Some(m)) => return Ok(Inflated::Spilled(m)),
+                (Err(e), _) => failures.push(format!("{}: {e}", dir.display())),
+                (Ok(()), None) => return Err(bad("the inflated data was not mapped".into())),
+            }
         }
-        Ok(inflated)
+        Err(bad(format!(
+            "cannot inflate {data_len} bytes into a temporary file ({})",
+            failures.join("; ")
+        )))
     }
+}
+
+/// Why [`spill_into`] failed: reading the entry (corrupt data) or writing the file.
+enum SpillError {
+    Read(std::io::Error),
+    Write(std::io::Error),
+}
+
+/// Inflates `len` bytes of `src` into a new unlinked temporary file in `dir` and maps it
+/// read-only; returns the map and the number of bytes read.
+fn spill_into(dir: &Path, src: &mut dyn Read, len: u64) -> Result<(Mmap, u64), SpillError> {
+    let file = tempfile::tempfile_in(dir).map_err(SpillError::Write)?;
+    let mut w = std::io::BufWriter::with_capacity(1 << 20, &file);
+    let mut buf = vec![0u8; 1 << 16];
+    let mut src = src.take(len);
+    let mut got = 0u64;
+    loop {
+        let n = match src.read(&mut buf) {
+            Ok(0) => break,
+            Ok(n) => n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            Err(e) => return Err(SpillError::Read(e)),
+        };
+        w.write_all(&buf[..n]).map_err(SpillError::Write)?;
+        got += n as u64;
+    }
+    w.flush().map_err(SpillError::Write)?;
+    drop(w);
+    // SAFETY: a read-only map of an unlinked temporary file that only this process can
+    // reach and that is never written again.
+    let map = unsafe { Mmap::map(&file) }.map_err(SpillError::Write)?;
+    Ok((map, got))
 }
 
 impl TensorSource for NpzFile {
@@ -1314,5 +1365,33 @@ mod tests {
         }
         let left = std::fs::read_dir(dir.path()).unwrap().count();
         assert_eq!(left, 1, "a temporary file was left behind");
+    }
+
+    #[test]
+    fn a_spill_that_cannot_be_written_moves_to_the_next_folder() {
+        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/frontend");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.npz");
+        std::fs::copy(src.join("tiny_compressed.npz"), &path).unwrap();
+        let heap = NpzFile::open(&path).unwrap();
+        let missing = dir.path().join("no-such-folder");
+        let other = tempfile::tempdir().unwrap();
+        let mut f = NpzFile::open_with_spill(&path, 0).unwrap();
+        f.spill_dirs = Some(vec![missing.clone(), other.path().to_path_buf()]);
+        assert_eq!(
+            f.tensor("upmask").unwrap().unwrap().bytes(),
+            heap.tensor("upmask").unwrap().unwrap().bytes()
+        );
+        // Nowhere to write: the error names the tensor and every folder tried.
+        let mut g = NpzFile::open_with_spill(&path, 0).unwrap();
+        let missing2 = dir.path().join("nor-this");
+        g.spill_dirs = Some(vec![missing.clone(), missing2.clone()]);
+        let e = g.tensor("upmask").unwrap_err().to_string();
+        assert!(e.contains("tensor 'upmask'"), "{e}");
+        assert!(
+            e.contains(&missing.display().to_string())
+                && e.contains(&missing2.display().to_string()),
+            "{e}"
+        );
     }
 }

@@ -227,7 +227,8 @@ pub struct UncertaintyLegend {
 }
 
 impl UncertaintyLegend {
-    /// One line: `colours: 1/W ÷ 0.0123 (one typical observation), log scale, blue ≤ 0.01 … red ≥ 1`.
+    /// One line, e.g. `colours: 1/W relative to the 1/w of one typical observation (1.4067e1),
+    /// log scale, blue ≤ 0.01 … red ≥ 1`.
     pub fn describe(&self) -> String {
         let of = match self.quantity {
             "1/W" => "the 1/w of one typical observation",
@@ -271,14 +272,15 @@ pub fn check_mesh_colors(colors: MeshColors, rule: BoundRule, weighting: Weighti
 /// uncertainty over `range` (default [`default_color_range`]) × the volume's reference of the bound's quantity:
 /// `1/W` against [`reference_uncertainty`] (as `--max-uncertainty-rel`), the fused-SDF std
 /// against [`reference_std_voxels`] (as `--max-std-rel`). Fails when the range is not
-/// `0 < lo < hi < ∞`, when the reference is undefined (`1/W` of `inv-var` weights) or when
-/// the volume has no near-surface voxel.
+/// `0 < lo < hi < ∞` or when the reference is undefined (`1/W` of `inv-var` weights, or no
+/// near-surface voxel under a non-empty mesh). An empty mesh has nothing to colour:
+/// `Ok(None)`, so that the caller reports why it is empty.
 pub fn color_by_uncertainty(
     volume: &Volume,
     bound: &MeshBound,
     mesh: &mut TriMesh,
     range: Option<[f64; 2]>,
-) -> Result<UncertaintyLegend> {
+) -> Result<Option<UncertaintyLegend>> {
     let rule = match bound {
         MeshBound::MaxUncertainty(b) => BoundRule::MaxUncertainty(*b),
         MeshBound::MaxStd(k) => BoundRule::MaxStd(*k),
@@ -288,6 +290,9 @@ pub fn color_by_uncertainty(
         rule,
         volume.params().weighting,
     )?;
+    if mesh.positions.is_empty() {
+        return Ok(None);
+    }
     let (quantity, reference) = match bound {
         MeshBound::MaxUncertainty(_) => ("1/W", reference_uncertainty(volume)?),
         MeshBound::MaxStd(_) => ("std", reference_std_voxels(volume)),
@@ -301,11 +306,11 @@ pub fn color_by_uncertainty(
     let range = range.unwrap_or_else(|| default_color_range(bound));
     let u = mesh.uncertainty.as_deref().unwrap_or(&[]);
     mesh.colors = Some(crate::mesh::color::uncertainty_colors(u, reference, range));
-    Ok(UncertaintyLegend {
+    Ok(Some(UncertaintyLegend {
         quantity,
         reference,
         range,
-    })
+    }))
 }
 
 /// Pre-fusion depth filter.
@@ -777,7 +782,7 @@ pub fn fuse(
     report.bound = bound_desc(&bound);
     let mut mesh = extract_mesh(&volume, bound);
     if let MeshColors::Uncertainty { range } = params.mesh_colors {
-        report.uncertainty_colors = Some(color_by_uncertainty(&volume, &bound, &mut mesh, range)?);
+        report.uncertainty_colors = color_by_uncertainty(&volume, &bound, &mut mesh, range)?;
     }
     progress("mesh", 1, 1);
     report.vertices = mesh.positions.len();
@@ -1033,7 +1038,9 @@ mod tests {
         let bound = resolve_bound(&vol, BoundRule::MaxUncertainty(f64::INFINITY)).unwrap();
         let mut mesh = extract_mesh(&vol, bound);
         let image_colors = mesh.colors.clone();
-        let legend = color_by_uncertainty(&vol, &bound, &mut mesh, None).unwrap();
+        let legend = color_by_uncertainty(&vol, &bound, &mut mesh, None)
+            .unwrap()
+            .unwrap();
         assert_eq!(legend.quantity, "1/W");
         assert_eq!(legend.reference, reference_uncertainty(&vol).unwrap());
         assert_eq!(legend.range, [0.01, 1.0]);
@@ -1061,7 +1068,9 @@ mod tests {
         // A std bound colours the fused std against the std reference, with its own range.
         let std_bound = resolve_bound(&vol, BoundRule::MaxStd(f64::INFINITY)).unwrap();
         let mut m2 = extract_mesh(&vol, std_bound);
-        let l2 = color_by_uncertainty(&vol, &std_bound, &mut m2, Some([0.5, 4.0])).unwrap();
+        let l2 = color_by_uncertainty(&vol, &std_bound, &mut m2, Some([0.5, 4.0]))
+            .unwrap()
+            .unwrap();
         assert_eq!(l2.quantity, "std");
         assert_eq!(l2.reference, reference_std_voxels(&vol));
         assert_eq!(l2.range, [0.5, 4.0]);
@@ -1094,10 +1103,17 @@ mod tests {
             Weighting::InvVar,
         )
         .unwrap();
-        // An empty volume has no reference.
+        // An empty mesh has nothing to colour (the caller says why it is empty); a mesh
+        // over a volume without a reference is refused.
         let empty = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
         let mut m = extract_mesh(&empty, bound);
-        let e = color_by_uncertainty(&empty, &bound, &mut m, None).unwrap_err();
+        assert!(m.positions.is_empty());
+        assert_eq!(
+            color_by_uncertainty(&empty, &bound, &mut m, None).unwrap(),
+            None
+        );
+        let mut foreign = extract_mesh(&vol, bound);
+        let e = color_by_uncertainty(&empty, &bound, &mut foreign, None).unwrap_err();
         assert!(e.to_string().contains("no observed voxel"), "{e}");
     }
 

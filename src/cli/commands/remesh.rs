@@ -127,7 +127,7 @@ pub fn run(a: &RemeshArgs, quiet: bool) -> Result<ExitCode> {
         let mut mesh = extract_mesh(&volume, bound);
         let legend = match colors {
             MeshColors::Uncertainty { range } => {
-                Some(color_by_uncertainty(&volume, &bound, &mut mesh, range).map_err(in_volume)?)
+                color_by_uncertainty(&volume, &bound, &mut mesh, range).map_err(in_volume)?
             }
             MeshColors::Image => None,
         };
