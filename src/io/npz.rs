@@ -1252,22 +1252,36 @@ mod tests {
         );
     }
 
+    /// A zip archive with one DEFLATE entry `a.npy` holding `values` as `<f4`.
+    fn one_deflated_f32_entry(values: &[f32]) -> Vec<u8> {
+        let mut buf = Cursor::new(Vec::new());
+        let mut zw = zip::ZipWriter::new(&mut buf);
+        let o = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Deflated);
+        zw.start_file("a.npy", o).unwrap();
+        zw.write_all(&npy_preamble("<f4", &[values.len()])).unwrap();
+        for v in values {
+            zw.write_all(&v.to_le_bytes()).unwrap();
+        }
+        zw.finish().unwrap();
+        buf.into_inner()
+    }
+
+    /// The compressed fixture copied into a fresh folder (the folder, the copy).
+    fn compressed_fixture_copy() -> (tempfile::TempDir, std::path::PathBuf) {
+        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/frontend");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.npz");
+        std::fs::copy(src.join("tiny_compressed.npz"), &path).unwrap();
+        (dir, path)
+    }
+
     #[test]
     fn deflate_bomb_declaration_is_refused() {
         // A DEFLATE entry whose local and central headers claim a huge uncompressed size.
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("bomb.npz");
-        let mut buf = Cursor::new(Vec::new());
-        {
-            let mut zw = zip::ZipWriter::new(&mut buf);
-            let o = zip::write::SimpleFileOptions::default()
-                .compression_method(zip::CompressionMethod::Deflated);
-            zw.start_file("a.npy", o).unwrap();
-            zw.write_all(&npy_preamble("<f4", &[4])).unwrap();
-            zw.write_all(&[0u8; 16]).unwrap();
-            zw.finish().unwrap();
-        }
-        let mut bytes = buf.into_inner();
+        let mut bytes = one_deflated_f32_entry(&[0.0; 4]);
         // Patch every "uncompressed size" field (local header offset 22, central offset 24).
         let cd = bytes.windows(4).rposition(|w| w == b"PK\x01\x02").unwrap();
         bytes[22..26].copy_from_slice(&u32::MAX.to_le_bytes());
@@ -1281,10 +1295,7 @@ mod tests {
     fn large_deflate_entries_spill_to_a_mapped_temporary_file() {
         // Threshold 0: every DEFLATE entry of the compressed fixture is spilled; the bytes are
         // those of the in-memory path, rows can be released, and nothing is left on disk.
-        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/frontend");
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("c.npz");
-        std::fs::copy(src.join("tiny_compressed.npz"), &path).unwrap();
+        let (dir, path) = compressed_fixture_copy();
         let heap = NpzFile::open(&path).unwrap();
         let spilled = NpzFile::open_with_spill(&path, 0).unwrap();
         for name in heap.names() {
@@ -1341,20 +1352,8 @@ mod tests {
         // reports the CRC (or inflate) failure naming the tensor, like the in-memory path.
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("bad.npz");
-        let mut buf = Cursor::new(Vec::new());
-        {
-            let mut zw = zip::ZipWriter::new(&mut buf);
-            let o = zip::write::SimpleFileOptions::default()
-                .compression_method(zip::CompressionMethod::Deflated);
-            zw.start_file("a.npy", o).unwrap();
-            zw.write_all(&npy_preamble("<f4", &[4096])).unwrap();
-            let data: Vec<u8> = (0..4096u32)
-                .flat_map(|i| (i as f32).to_le_bytes())
-                .collect();
-            zw.write_all(&data).unwrap();
-            zw.finish().unwrap();
-        }
-        let mut bytes = buf.into_inner();
+        let values: Vec<f32> = (0..4096).map(|i| i as f32).collect();
+        let mut bytes = one_deflated_f32_entry(&values);
         let mid = bytes.len() / 2;
         bytes[mid] ^= 0x55;
         std::fs::write(&p, &bytes).unwrap();
@@ -1369,10 +1368,7 @@ mod tests {
 
     #[test]
     fn a_spill_that_cannot_be_written_moves_to_the_next_folder() {
-        let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/frontend");
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("c.npz");
-        std::fs::copy(src.join("tiny_compressed.npz"), &path).unwrap();
+        let (dir, path) = compressed_fixture_copy();
         let heap = NpzFile::open(&path).unwrap();
         let missing = dir.path().join("no-such-folder");
         let other = tempfile::tempdir().unwrap();

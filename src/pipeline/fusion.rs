@@ -281,21 +281,37 @@ pub fn color_by_uncertainty(
     mesh: &mut TriMesh,
     range: Option<[f64; 2]>,
 ) -> Result<Option<UncertaintyLegend>> {
+    color_with_references(
+        volume.params().weighting,
+        bound,
+        mesh,
+        range,
+        || reference_uncertainty(volume),
+        || reference_std_voxels(volume),
+    )
+}
+
+/// [`color_by_uncertainty`] given (lazily) the volume's two references, for a caller that
+/// has computed them already.
+fn color_with_references(
+    weighting: Weighting,
+    bound: &MeshBound,
+    mesh: &mut TriMesh,
+    range: Option<[f64; 2]>,
+    uncertainty: impl FnOnce() -> Result<f64>,
+    std_voxels: impl FnOnce() -> f64,
+) -> Result<Option<UncertaintyLegend>> {
     let rule = match bound {
         MeshBound::MaxUncertainty(b) => BoundRule::MaxUncertainty(*b),
         MeshBound::MaxStd(k) => BoundRule::MaxStd(*k),
     };
-    check_mesh_colors(
-        MeshColors::Uncertainty { range },
-        rule,
-        volume.params().weighting,
-    )?;
+    check_mesh_colors(MeshColors::Uncertainty { range }, rule, weighting)?;
     if mesh.positions.is_empty() {
         return Ok(None);
     }
     let (quantity, reference) = match bound {
-        MeshBound::MaxUncertainty(_) => ("1/W", reference_uncertainty(volume)?),
-        MeshBound::MaxStd(_) => ("std", reference_std_voxels(volume)),
+        MeshBound::MaxUncertainty(_) => ("1/W", uncertainty()?),
+        MeshBound::MaxStd(_) => ("std", std_voxels()),
     };
     if !(reference > 0.0 && reference.is_finite()) {
         return Err(Error::Invalid(format!(
@@ -544,21 +560,20 @@ fn voxel_scales(depths: &[f32], intrinsics: [f64; 4]) -> Result<(f64, f64, f64)>
     Ok((median, relative_voxel.max(footprint), footprint))
 }
 
-/// Refuses a voxel below `fraction` of one pixel's `footprint`; `when` says which depths
-/// gave the footprint.
-fn check_voxel(voxel: f64, footprint: f64, auto: f64, fraction: f64, when: &str) -> Result<()> {
+/// Refuses a voxel below `fraction` (named `words` in the message) of one pixel's
+/// `footprint`; `when` says which depths gave the footprint.
+fn check_voxel(
+    voxel: f64,
+    footprint: f64,
+    auto: f64,
+    (fraction, words): (f64, &str),
+    when: &str,
+) -> Result<()> {
     if voxel < fraction * footprint {
         return Err(Error::Invalid(format!(
-            "--voxel-size {voxel}: below {} of one pixel's footprint at the median depth \
+            "--voxel-size {voxel}: below {words} of one pixel's footprint at the median depth \
              ({footprint:.3e} export units, {when}): almost no voxel would be hit by a ray \
-             (auto chooses {auto:.3e})",
-            if fraction == 0.1 {
-                "a tenth".to_string()
-            } else if fraction == 0.05 {
-                "a twentieth".to_string()
-            } else {
-                format!("{fraction} times")
-            }
+             (auto chooses {auto:.3e})"
         )));
     }
     Ok(())
@@ -583,7 +598,7 @@ pub fn precheck_voxel(export: &FrontendExport, params: &FusionParams) -> Result<
             voxel,
             footprint,
             auto,
-            0.05,
+            (0.05, "a twentieth"),
             "from the front end's depths, before the bundle adjustment",
         ),
         // No usable depth: the BA and the fusion report that themselves.
@@ -616,7 +631,13 @@ pub fn resolve_geometry(
         .collect();
     let (median, auto, footprint) = voxel_scales(&depths, intrinsics)?;
     let voxel = params.voxel_size.unwrap_or(auto);
-    check_voxel(voxel, footprint, auto, 0.1, "after the bundle adjustment")?;
+    check_voxel(
+        voxel,
+        footprint,
+        auto,
+        (0.1, "a tenth"),
+        "after the bundle adjustment",
+    )?;
     let trunc = params.truncation.unwrap_or(4.0 * voxel);
     let max_depth = params.max_depth.unwrap_or(4.0 * median);
     Ok((voxel, trunc, [params.min_depth, max_depth]))
@@ -782,7 +803,20 @@ pub fn fuse(
     report.bound = bound_desc(&bound);
     let mut mesh = extract_mesh(&volume, bound);
     if let MeshColors::Uncertainty { range } = params.mesh_colors {
-        report.uncertainty_colors = color_by_uncertainty(&volume, &bound, &mut mesh, range)?;
+        // The references computed above (1/W's is absent only where it is undefined, and
+        // recomputing it then gives the error).
+        report.uncertainty_colors = color_with_references(
+            params.weighting,
+            &bound,
+            &mut mesh,
+            range,
+            || {
+                report
+                    .reference_uncertainty
+                    .map_or_else(|| reference_uncertainty(&volume), Ok)
+            },
+            || report.reference_std_voxels,
+        )?;
     }
     progress("mesh", 1, 1);
     report.vertices = mesh.positions.len();
@@ -1124,14 +1158,15 @@ mod tests {
         let (median, auto, footprint) =
             voxel_scales(&[1.0, 4.0, 2.0, 0.0], [50.0, 60.0, 0.0, 0.0]).unwrap();
         assert_eq!((median, auto, footprint), (2.0, 0.01, 0.005));
-        assert!(check_voxel(0.0005, footprint, auto, 0.1, "x").is_ok());
-        let e = check_voxel(0.000499, footprint, auto, 0.1, "after").unwrap_err();
+        let (tenth, twentieth) = ((0.1, "a tenth"), (0.05, "a twentieth"));
+        assert!(check_voxel(0.0005, footprint, auto, tenth, "x").is_ok());
+        let e = check_voxel(0.000499, footprint, auto, tenth, "after").unwrap_err();
         assert!(
             e.to_string().contains("a tenth") && e.to_string().contains("after"),
             "{e}"
         );
-        assert!(check_voxel(0.00025, footprint, auto, 0.05, "x").is_ok());
-        let e = check_voxel(0.000249, footprint, auto, 0.05, "before").unwrap_err();
+        assert!(check_voxel(0.00025, footprint, auto, twentieth, "x").is_ok());
+        let e = check_voxel(0.000249, footprint, auto, twentieth, "before").unwrap_err();
         assert!(e.to_string().contains("a twentieth"), "{e}");
         assert!(voxel_scales(&[0.0, f32::NAN], [50.0, 50.0, 0.0, 0.0]).is_err());
     }

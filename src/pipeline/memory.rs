@@ -268,7 +268,7 @@ pub fn check_budget(
         .unwrap_or(("export", 0));
     // A compressed export's inflated entries are what an uncompressed one avoids.
     let remedy = if est.inflated > 0 {
-        let fits = est.total - est.inflated.min(est.total) <= budget.bytes;
+        let fits = est.total.saturating_sub(est.inflated) <= budget.bytes;
         format!(
             "{} of it are np.savez_compressed entries inflated whole; the same export written \
              with np.savez or as safetensors is read in place{}; or raise --max-memory",
