@@ -277,6 +277,25 @@ fn accuracy_is_split_by_the_meshs_uncertainty() {
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     assert!(!stdout(&o).contains("accuracy by the estimate's uncertainty"));
     assert!(json(&report).get("accuracy_by_uncertainty").is_none());
+    // Without an uncertainty the table says why there are no bins.
+    let plain = dir.path().join("plain.ply");
+    m.uncertainty = None;
+    write_mesh(&plain, &m);
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg(&plain)
+        .arg("--gt")
+        .arg(&gt)
+        .args(["--align", "none", "--density", "2000"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("uncertainty: not computed (") && stdout(&o).contains("plain.ply"),
+        "{}",
+        stdout(&o)
+    );
+    assert!(!stdout(&run(&[])).contains("not computed"));
     let o = run(&["--uncertainty-bins", "5000"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(stderr(&o).contains("--uncertainty-bins"), "{}", stderr(&o));
