@@ -644,6 +644,45 @@ mod tests {
     }
 
     #[test]
+    fn a_mesh_sample_takes_its_faces_mean_vertex_uncertainty() {
+        // Two triangles of a unit square sharing the diagonal 0–2, vertex values 1, 2, 6, 11:
+        // every sample of face (0, 1, 2) gets 3 and of face (2, 3, 0) 6, the face means. A
+        // barycentric or nearest-vertex assignment would spread over 1 … 11.
+        let est = TriMesh {
+            positions: vec![
+                [0.0, 0.0, 0.0],
+                [1.0, 0.0, 0.0],
+                [1.0, 1.0, 0.0],
+                [0.0, 1.0, 0.0],
+            ],
+            faces: vec![[0, 1, 2], [2, 3, 0]],
+            uncertainty: Some(vec![1.0, 2.0, 6.0, 11.0]),
+            ..Default::default()
+        };
+        let opts = EvalOptions {
+            density_per_m2: 1e4,
+            uncertainty_bins: 1,
+            ..Default::default()
+        };
+        let r = evaluate(&est, &est, &opts).unwrap();
+        let b = r.accuracy_by_uncertainty.unwrap();
+        assert_eq!(b.bins.len(), 1);
+        assert_eq!(b.points, r.est_points);
+        // Face means: (1 + 2 + 6)/3 = 3 and (6 + 11 + 1)/3 = 6.
+        assert_eq!(b.bins[0].uncertainty, [3.0, 6.0]);
+        let two = EvalOptions {
+            uncertainty_bins: 2,
+            ..opts
+        };
+        let b = evaluate(&est, &est, &two)
+            .unwrap()
+            .accuracy_by_uncertainty
+            .unwrap();
+        assert_eq!(b.bins[0].uncertainty[0], 3.0);
+        assert_eq!(b.bins[1].uncertainty[1], 6.0);
+    }
+
+    #[test]
     fn accuracy_by_uncertainty_separates_a_certain_and_an_uncertain_part() {
         // Ground truth: the plane z = 0 over [0, 2] × [0, 1]. Estimate: its left half 1 cm
         // off with vertex uncertainty 1, its right half 5 cm off with uncertainty 10.

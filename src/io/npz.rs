@@ -1292,6 +1292,36 @@ mod tests {
     }
 
     #[test]
+    fn the_spill_threshold_is_inclusive() {
+        // An entry with exactly `spill_min` data bytes spills; with one byte more of
+        // threshold it stays in memory — checked on what reading actually produced.
+        let (_dir, path) = compressed_fixture_copy();
+        let probe = NpzFile::open(&path).unwrap();
+        let len = match probe.entries["upmask"].storage {
+            Storage::Deflated { data_len, .. } => data_len,
+            _ => panic!("the compressed fixture's upmask is DEFLATE"),
+        };
+        assert!(len > 0);
+        let spilled_after_read = |threshold: u64| {
+            let f = NpzFile::open_with_spill(&path, threshold).unwrap();
+            let predicted = !f.inflated_on_read("upmask");
+            assert_eq!(
+                f.tensor("upmask").unwrap().unwrap().bytes(),
+                probe.tensor("upmask").unwrap().unwrap().bytes()
+            );
+            let actual = matches!(
+                f.entries["upmask"].storage,
+                Storage::Deflated { ref cache, .. } if matches!(cache.get(), Some(Inflated::Spilled(_)))
+            );
+            assert_eq!(predicted, actual, "threshold {threshold}");
+            actual
+        };
+        assert!(spilled_after_read(len));
+        assert!(spilled_after_read(len - 1));
+        assert!(!spilled_after_read(len + 1));
+    }
+
+    #[test]
     fn large_deflate_entries_spill_to_a_mapped_temporary_file() {
         // Threshold 0: every DEFLATE entry of the compressed fixture is spilled; the bytes are
         // those of the in-memory path, rows can be released, and nothing is left on disk.
