@@ -12,17 +12,24 @@ def is_torch_tensor(x) -> bool:
 
 
 def to_numpy(x, dtype=None) -> np.ndarray:
-    """A fresh NumPy copy of ``x`` (torch tensor on any device, NumPy array, or sequence).
+    """A fresh NumPy array with the values of ``x`` (torch tensor on any device, NumPy array,
+    or sequence), never aliasing ``x``.
 
-    Always a copy: DROID updates its buffers in place (``DepthVideo.ba`` writes poses and
-    disparities), so a snapshot must not alias them. Torch dtypes NumPy lacks (bfloat16) are
-    widened to float32.
+    DROID updates its buffers in place (``DepthVideo.ba`` writes poses and disparities), so a
+    snapshot must not share memory with them. A tensor on a GPU is copied once, by ``.cpu()``;
+    a CPU tensor or an array, whose NumPy view would alias it, is copied explicitly. Torch
+    dtypes NumPy lacks (bfloat16) are widened to float32.
     """
     if is_torch_tensor(x):
         t = x.detach()
+        fresh = False
         if str(getattr(t, "dtype", "")) == "torch.bfloat16":
             t = t.float()
-        a = np.array(t.cpu().numpy(), copy=True)
+            fresh = True
+        device = getattr(getattr(t, "device", None), "type", "cpu")
+        host = t.cpu().numpy()
+        # .cpu() of a GPU tensor is already a new host copy: no second full copy
+        a = host if (fresh or device != "cpu") else np.array(host, copy=True)
     else:
         a = np.array(x, copy=True)
     if dtype is not None:

@@ -19,15 +19,30 @@ call's arguments) it records
   ``t0``, ``t1``, ``itrs``, ``lm``, ``ep``), the graph's raw ``damping`` and the video's
   ``poses``, ``disps``, ``intrinsics``, ``tstamp`` **before** the BA call (the BA's starting
   point, which is what the export contract wants) and ``poses``/``disps`` after it (a
-  reference for validating an offline BA).
+  reference for validating an offline BA);
+* optionally ``video.disps_up``. With DROID's ``--upsample``, ``update_lowmem`` calls
+  ``video.upsample(unique(iis), upmask)`` inside the chunk loop, i.e. *before* the BA call, so
+  ``disps_up`` is the convex upsampling of the disparities **before** the captured BA (the
+  export's ``disps``) with the captured ``upmask``; it lags ``poses``/``disps`` after the BA by
+  the BA's 2 Gauss-Newton iterations. It is read before the BA call accordingly.
 
-Each ``update_lowmem`` call overwrites the previous capture, so after ``terminate()`` the
-capture is the last step of the last global BA.
+Each ``update_lowmem`` call supersedes the previous capture, so after ``terminate()`` the
+capture is the last step of the last global BA. The superseded capture is released as soon as
+the newer call begins recording (its last step's first update-operator chunk), so the host
+never holds two upmasks of N keyframes at once (``backend(7)``'s and ``backend(12)``'s); the
+upmask chunks are written straight into one ``[N, 576, h, w]`` array (:class:`UpmaskStore`).
 
-It also wraps ``FactorGraph.rm_keyframe``: the 2022 code (``8016d2b``) shifts every per-frame
-buffer down when the frontend drops a keyframe except ``video.tstamp`` (issue
-princeton-vl/DROID-SLAM#129), so keyframe ``k``'s stream index would name the wrong image.
-When the wrapped call leaves ``tstamp`` unshifted, the hook shifts it the same way.
+It also wraps ``FactorGraph.rm_keyframe``. The 2022 code (``8016d2b``) copies slot ``ix + 1``
+into slot ``ix`` of the images, poses, disparities, intrinsics and features, but not of
+``video.tstamp`` (issue princeton-vl/DROID-SLAM#129), so keyframe ``ix`` would keep the stream
+index of the dropped frame. The 2022 frontend only calls it with ``ix = t - 2`` (the
+next-to-last keyframe), where only slot ``t - 1`` lies above ``ix``, so the one-slot copy is
+the same as moving the tail down. When the wrapped call leaves ``tstamp[ix]`` unchanged, the
+hook moves ``tstamp[ix + 1:t]`` down one slot (for ``ix = t - 2``: the same one-slot copy). This
+corrects DROID's own buffer, so DROID's trajectory filler, and with it the trajectory that
+``terminate()`` returns, then uses the corrected stamps too: on 2022 code the hooked run's
+trajectory differs from an unhooked one (the count is :attr:`DroidHooks.tstamp_fixes`). The
+2025 code moves ``tstamp`` itself; the hook then does nothing.
 
 Every DROID name the exporter touches is listed in :data:`DROID_API`; a missing one fails
 with :class:`DroidVersionError` naming it.
@@ -40,7 +55,8 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
-from typing import Any, Callable, Dict, List, Optional
+from collections.abc import MutableMapping
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Tuple
 
 import numpy as np
 
@@ -75,6 +91,107 @@ DROID_API: Dict[str, tuple] = {
 }
 
 UPMASK_CHANNELS = DROID_API["upmask_channels"]
+
+
+class UpmaskStore(MutableMapping):
+    """Keyframe → ``[576, h, w]`` upmask logits, held in one dense ``[rows, 576, h, w]`` array.
+
+    Behaves like the ``dict`` it replaces (``store[k]``, ``del store[k]``, ``sorted(store)``,
+    ``items()``), but each mask is copied into its row of one preallocated array as it
+    arrives, so the assembled ``[N, 576, h, w]`` tensor the export writes is a view of that
+    array (:meth:`dense_view`) instead of one more copy of all masks. Rows without a mask are
+    zeros. The first mask fixes the row shape; the array grows when a keyframe beyond its rows
+    arrives and is widened when a mask of a wider dtype arrives (values unchanged). A mask of
+    another shape is kept aside as it is (the writer then refuses it by name).
+    """
+
+    def __init__(self, rows: int = 0, dense: Optional[np.ndarray] = None, present=()):
+        self._rows = max(int(rows), 0)
+        self._dense = dense
+        self._present = {int(k) for k in present}
+        self._extra: Dict[int, np.ndarray] = {}
+
+    @property
+    def dense(self) -> Optional[np.ndarray]:
+        """The dense ``[rows, 576, h, w]`` array (``None`` before the first mask)."""
+        return self._dense
+
+    @property
+    def present(self) -> List[int]:
+        """Keyframes whose mask is a row of :attr:`dense`, ascending."""
+        return sorted(self._present)
+
+    @property
+    def extra(self) -> Dict[int, np.ndarray]:
+        """Masks that do not fit :attr:`dense` (another shape), by keyframe."""
+        return dict(self._extra)
+
+    def _fits(self, k: int, m: np.ndarray) -> bool:
+        return k >= 0 and m.ndim == 3 and (self._dense is None or m.shape == self._dense.shape[1:])
+
+    def __setitem__(self, k, m) -> None:
+        k = int(k)
+        m = np.asarray(m)
+        if not self._fits(k, m):
+            self._extra[k] = m
+            self._discard_row(k)
+            return
+        d = self._dense
+        if d is None:
+            d = np.zeros((max(self._rows, k + 1),) + m.shape, dtype=m.dtype)
+        else:
+            wide = np.result_type(d.dtype, m.dtype)
+            if k >= d.shape[0] or wide != d.dtype:
+                grown = np.zeros((max(k + 1, d.shape[0]),) + d.shape[1:], dtype=wide)
+                grown[:d.shape[0]] = d
+                d = grown
+        d[k] = m
+        self._dense = d
+        self._present.add(k)
+        self._extra.pop(k, None)
+
+    def _discard_row(self, k: int) -> None:
+        if k in self._present:
+            self._present.discard(k)
+            self._dense[k] = 0
+
+    def __getitem__(self, k) -> np.ndarray:
+        k = int(k)
+        if k in self._extra:
+            return self._extra[k]
+        if k in self._present:
+            return self._dense[k]
+        raise KeyError(k)
+
+    def __delitem__(self, k) -> None:
+        k = int(k)
+        if k in self._extra:
+            del self._extra[k]
+        elif k in self._present:
+            self._discard_row(k)
+        else:
+            raise KeyError(k)
+
+    def __iter__(self) -> Iterator[int]:
+        return iter(sorted(self._present | set(self._extra)))
+
+    def __len__(self) -> int:
+        return len(self._present | set(self._extra))
+
+    def __repr__(self) -> str:
+        shape = None if self._dense is None else list(self._dense.shape)
+        return f"UpmaskStore(keyframes={list(self)}, dense={shape})"
+
+    def dense_view(self, n: int, dtype=None) -> Optional[Tuple[np.ndarray, List[int]]]:
+        """``(dense[:n], keyframes of 0..n-1 without a mask)`` without copying, when the store
+        holds nothing beside the dense array and ``dtype`` (if given) is its dtype; ``None``
+        otherwise (the caller then assembles a copy)."""
+        d = self._dense
+        if d is None or self._extra or d.shape[0] < n:
+            return None
+        if dtype is not None and np.dtype(dtype) != d.dtype:
+            return None
+        return d[:n], [k for k in range(n) if k not in self._present]
 
 
 class DroidVersionError(RuntimeError):
@@ -127,8 +244,9 @@ class Capture:
     Notation: N keyframes (``video.counter``), E edges, coarse grid h × w.
 
     Frames and units are DROID's: ``poses`` are ``cam_from_world`` (T_cw)
-    ``[tx, ty, tz, qx, qy, qz, qw]`` in DROID's normalised scale; ``disps`` are inverse
-    depths (that scale⁻¹) of the coarse pixels; ``intrinsics`` are coarse-grid pixels
+    ``[tx, ty, tz, qx, qy, qz, qw]`` in DROID's scale (mean inverse depth ≈ 1: ``normalize()``
+    runs at the start of the last backend call, 11 BA steps before the capture); ``disps``
+    are inverse depths (that scale⁻¹) of the coarse pixels; ``intrinsics`` are coarse-grid pixels
     (full resolution / 8); ``target`` holds coarse-grid pixel coordinates ``(x, y)`` in frame
     ``jj[e]``; ``tstamp`` is DROID's stream index (whatever the caller passed to
     ``Droid.track``), not seconds.
@@ -144,11 +262,13 @@ class Capture:
     weight: np.ndarray  # [E, h, w, 2]
     damping: np.ndarray  # [N, h, w] raw (graph.damping), BA uses 0.2 · damping + 1e-7
     eta: np.ndarray  # [K, h, w] as passed to the BA (0.2 · damping[unique(ii)] + EP)
-    upmask: Dict[int, np.ndarray]  # keyframe -> [576, h, w] logits of the last step
+    upmask: Mapping[int, np.ndarray]  # keyframe -> [576, h, w] logits of the last step
     ba_params: Dict[str, Any]  # t0, t1, itrs, lm, ep, motion_only of the BA call
     poses_after: Optional[np.ndarray] = None  # [N, 7] after the BA call
     disps_after: Optional[np.ndarray] = None  # [N, h, w] after the BA call
-    disps_up: Optional[np.ndarray] = None  # [N, 8h, 8w] video.disps_up (only with --upsample)
+    # [N, 8h, 8w] video.disps_up (only with DROID's --upsample): convex upsampling of `disps`
+    # (before the BA call) with `upmask`, done by DROID inside the same step
+    disps_up: Optional[np.ndarray] = None
     image_size: Optional[tuple] = None  # (H, W) of the video, when it says
     sensor_depth: bool = False  # any non-zero video.disps_sens
     stereo: bool = False  # video.stereo
@@ -162,12 +282,19 @@ class Capture:
 
     def upmask_array(self, dtype=None):
         """``[N, 576, h, w]`` logits and the keyframes that had none (filled with zeros,
-        i.e. equal convex weights). ``dtype`` defaults to the captured one."""
+        i.e. equal convex weights). ``dtype`` defaults to float16 when every mask is float16
+        and to float32 otherwise. From an :class:`UpmaskStore` (what the hooks record) this
+        is a view of its dense array, not a copy, whenever the dtype allows."""
         n = self.n
         h, w = self.disps.shape[1:3]
         if dtype is None:
-            dtypes = {a.dtype for a in self.upmask.values()}
+            dtypes = {np.asarray(a).dtype for a in self.upmask.values()}
             dtype = np.float16 if dtypes == {np.dtype(np.float16)} else np.float32
+        view = getattr(self.upmask, "dense_view", None)
+        if view is not None:
+            got = view(n, dtype)
+            if got is not None and got[0].shape[1:] == (UPMASK_CHANNELS, h, w):
+                return got
         out = np.zeros((n, UPMASK_CHANNELS, h, w), dtype=dtype)
         missing = []
         for k in range(n):
@@ -186,7 +313,8 @@ class _CallState:
         self.steps = steps
         self.backend_call = backend_call
         self.ba_calls = 0
-        self.upmask: Dict[int, np.ndarray] = {}
+        self.upmask = UpmaskStore()
+        self.upmask_step: Optional[int] = None  # the step whose masks self.upmask holds
         self.capture: Optional[Capture] = None
 
     def capturing(self) -> bool:
@@ -216,6 +344,8 @@ class DroidHooks:
         self.last: Optional[Capture] = None
         self.backend_calls = 0
         self.tstamp_fixes = 0
+        # (backend call, step) whose recording began but whose BA call never came
+        self._unfinished: Optional[Tuple[int, int]] = None
 
     # ----- installation -----
 
@@ -272,6 +402,13 @@ class DroidHooks:
 
     def result(self) -> Capture:
         """The capture of the last global BA step; fails clearly when there was none."""
+        if self.last is None and self._unfinished is not None:
+            call, step = self._unfinished
+            raise DroidVersionError(
+                f"global BA call {call + 1} ran the update operator of its step {step + 1} but "
+                "never called video.ba afterwards, so that step (which superseded the earlier "
+                "capture) was not captured; this DROID's FactorGraph.update_lowmem does not "
+                "end each step with one DepthVideo.ba call")
         if self.last is None:
             raise DroidVersionError(
                 "no global bundle adjustment was captured: FactorGraph.update_lowmem never ran "
@@ -297,7 +434,7 @@ class DroidHooks:
         had_ba = "ba" in getattr(video, "__dict__", {})
         prev_ba = video.__dict__["ba"] if had_ba else None
         orig_ba = video.ba
-        graph.update_op = self._wrap_update_op(orig_op, state)
+        graph.update_op = self._wrap_update_op(orig_op, state, video)
         video.ba = self._wrap_ba(graph, video, orig_ba, state)
         try:
             result = orig(graph, *args, **kwargs)
@@ -312,12 +449,26 @@ class DroidHooks:
                     pass
         if state.capture is not None:
             self.last = state.capture
+            self._unfinished = None
             self.log(f"droid_export: captured step {state.capture.step + 1}"
                      f"/{steps if steps is not None else '?'} of global BA call "
                      f"{state.backend_call + 1}: N={state.capture.n}, E={state.capture.ii.size}")
         return result
 
-    def _wrap_update_op(self, orig_op, state: _CallState):
+    def _begin_step(self, state: _CallState, video) -> None:
+        """The first upmask chunk of a step to be recorded: a fresh dense store for N
+        keyframes, and the captures this step supersedes (an earlier call's, or with an
+        unknown step count the previous step's) are released now rather than after the step,
+        so their upmasks do not stay in host memory next to the new one."""
+        if state.upmask_step == state.ba_calls:
+            return
+        state.upmask_step = state.ba_calls
+        state.upmask = UpmaskStore(rows=counter_value(video.counter))
+        state.capture = None
+        self.last = None
+        self._unfinished = (state.backend_call, state.ba_calls)
+
+    def _wrap_update_op(self, orig_op, state: _CallState, video):
         fwd = getattr(orig_op, "forward", orig_op)
 
         def update_op(*args, **kwargs):
@@ -330,6 +481,7 @@ class DroidHooks:
                     raise DroidVersionError(
                         "DROID-SLAM update operator: expected a call with source frames 'ii' "
                         "returning (net, delta, weight, damping, upmask)")
+                self._begin_step(state, video)
                 self._record_upmask(state, to_numpy(ii).astype(np.int64).reshape(-1), out[4])
             return out
 
@@ -348,7 +500,7 @@ class DroidHooks:
                 f"[1, {frames.size}, {UPMASK_CHANNELS}, h, w] (one mask per source frame of "
                 "the chunk, in ascending order)")
         for k, f in enumerate(frames.tolist()):
-            state.upmask[int(f)] = m[0, k]
+            state.upmask[int(f)] = m[0, k]  # copied into the store's dense array
 
     def _wrap_ba(self, graph, video, orig_ba, state: _CallState):
         def ba(*args, **kwargs):
@@ -366,12 +518,14 @@ class DroidHooks:
             damping = _snapshot_rows(graph.damping, n)
             sens = getattr(video, "disps_sens", None)
             sensor_depth = bool(np.any(_snapshot_rows(sens, n) != 0)) if sens is not None else False
-            out = orig_ba(*args, **kwargs)
-            after_poses = _snapshot_rows(video.poses, n)
-            after_disps = _snapshot_rows(video.disps, n)
+            # DROID upsampled the disparities before this call (update_lowmem's chunk loop),
+            # from `disps` as they are now; the BA does not touch disps_up.
             disps_up = None
             if self.capture_disps_up and getattr(video, "disps_up", None) is not None:
                 disps_up = _snapshot_rows(video.disps_up, n)
+            out = orig_ba(*args, **kwargs)
+            after_poses = _snapshot_rows(video.poses, n)
+            after_disps = _snapshot_rows(video.disps, n)
             target = _edges_last(to_numpy(got["target"]), "target")
             weight = _edges_last(to_numpy(got["weight"]), "weight")
             image_size = None
@@ -385,13 +539,13 @@ class DroidHooks:
                 ii=to_numpy(got["ii"]).astype(np.int64).reshape(-1),
                 jj=to_numpy(got["jj"]).astype(np.int64).reshape(-1),
                 target=target, weight=weight, damping=damping, eta=to_numpy(got["eta"]),
-                upmask=dict(state.upmask), ba_params=params,
+                upmask=state.upmask, ba_params=params,
                 poses_after=after_poses, disps_after=after_disps, disps_up=disps_up,
                 image_size=image_size, sensor_depth=sensor_depth,
                 stereo=bool(getattr(video, "stereo", False)),
                 steps=state.steps, step=state.ba_calls, backend_call=state.backend_call)
             state.capture = cap
-            state.upmask = {}
+            state.upmask = UpmaskStore()
             state.ba_calls += 1
             return out
 

@@ -60,6 +60,16 @@ def _finite(name: str, a: np.ndarray) -> None:
         _fail(name, f"non-finite value {a[idx]} at index {list(idx)}")
 
 
+def _finite_rows(name: str, a: np.ndarray) -> None:
+    """:func:`_finite` one row (keyframe) at a time, so that checking a multi-gigabyte upmask
+    needs a temporary of one keyframe's size, not of the whole array."""
+    for k in range(a.shape[0]):
+        row = a[k]
+        if not np.isfinite(row).all():
+            idx = (k,) + tuple(int(i) for i in np.argwhere(~np.isfinite(row))[0])
+            _fail(name, f"non-finite value {a[idx]} at index {list(idx)}")
+
+
 def _shape(name: str, a: np.ndarray, shape: Tuple) -> None:
     if a.ndim != len(shape) or any(s is not None and a.shape[i] != s
                                    for i, s in enumerate(shape)):
@@ -167,7 +177,7 @@ def build_tensors(
         k, v, u = (int(x) for x in bad[0])
         _fail("disps", f"keyframe {k}, pixel (v={v}, u={u}): non-positive inverse depth "
                        f"{disps[k, v, u]}")
-    wf = weight.astype(np.float32)
+    wf = weight.astype(np.float32, copy=False)
     bad = np.argwhere((wf < 0) | (wf > 1))
     if bad.size:
         idx = tuple(int(x) for x in bad[0])
@@ -217,8 +227,8 @@ def build_tensors(
             if tuple(m.shape) != (UPMASK_CHANNELS, h, w):
                 _fail("upmask", f"keyframe {k}: shape {list(m.shape)}, expected "
                                 f"[{UPMASK_CHANNELS}, {h}, {w}]")
-        upmask, missing = capture.upmask_array()
-        _finite("upmask", upmask)
+        upmask, missing = capture.upmask_array()  # a view of the hooks' store, not a copy
+        _finite_rows("upmask", upmask)
         tensors["upmask"] = np.ascontiguousarray(upmask)
     report["upmask_missing"] = missing
 
@@ -252,16 +262,51 @@ def _atomic_target(path: str) -> str:
     return os.path.join(d, f".{os.path.basename(path)}.tmp-{os.getpid()}")
 
 
+def _canonical_header(path: str) -> None:
+    """Rewrites, in place, the JSON header of the safetensors file at ``path`` with the
+    metadata entries in sorted order.
+
+    The safetensors library keeps the metadata in a hash map whose iteration order changes
+    from process to process, so the same tensors and metadata would give files that differ in
+    the order of the header's metadata entries. Sorting them makes an export byte-for-byte
+    reproducible (e.g. ``--from-capture`` against a direct run). The tensor entries keep their
+    order. The new header has the same length (padding with spaces, which the format allows,
+    if it is shorter) so no data moves; if it would be longer the file is left as it is."""
+    with open(path, "r+b") as f:
+        raw = f.read(8)
+        if len(raw) != 8:
+            return
+        n = int.from_bytes(raw, "little")
+        header = f.read(n)
+        if len(header) != n:
+            return
+        try:
+            obj = json.loads(header.decode("utf-8"))
+        except (UnicodeDecodeError, ValueError):
+            return
+        if not isinstance(obj, dict) or not isinstance(obj.get("__metadata__"), dict):
+            return
+        out = {"__metadata__": dict(sorted(obj["__metadata__"].items()))}
+        out.update((k, v) for k, v in obj.items() if k != "__metadata__")
+        new = json.dumps(out, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+        if len(new) > n or new == header:
+            return
+        f.seek(8)
+        f.write(new + b" " * (n - len(new)))
+
+
 def save_safetensors(path: str, tensors: Mapping[str, np.ndarray],
                      metadata: Mapping[str, str]) -> None:
     """``safetensors.numpy.save_file`` through a temporary file and a rename, so a reader
-    never sees a half-written export."""
+    never sees a half-written export; the metadata entries of the header are in sorted order,
+    so the same tensors and metadata always give the same bytes."""
     from safetensors.numpy import save_file
 
     tmp = _atomic_target(path)
     try:
         save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, tmp,
                   metadata=dict(metadata))
+        _canonical_header(tmp)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -304,16 +349,24 @@ def write_npz(path: str, capture: Capture, stamps, compressed: bool = False,
 
 
 def write_reference(path: str, capture: Capture) -> None:
-    """A side file (not part of the contract) with DROID's own result of the captured BA
-    call: ``poses_before``/``disps_before`` (= the export's), ``poses_after``/``disps_after``
-    (after DROID's 2 GN iterations) and, when captured, ``disps_up``. For validating an
-    offline BA and convex upsampling against DROID's."""
+    """A side file (not part of the contract) with DROID's own results around the captured BA
+    call, for validating an offline BA and the convex upsampling against DROID's:
+
+    * ``poses_before``/``disps_before``: the BA's starting point (= the export's ``poses``,
+      ``disps``);
+    * ``poses_after``/``disps_after``: after DROID's 2 Gauss-Newton iterations of that call
+      (compare an offline BA of the export with these);
+    * ``disps_up_before`` (only when DROID ran with ``--upsample``): DROID's ``video.disps_up``,
+      i.e. DROID's convex upsampling of ``disps_before`` with the export's ``upmask`` (DROID
+      upsamples inside the step, before the BA call). Compare pvfusion's upsampling of the
+      export's ``disps``/``upmask`` with zero padding (``--padding zero``) with it, not an
+      upsampling of ``disps_after``."""
     arrays = {"poses_before": capture.poses, "disps_before": capture.disps}
     if capture.poses_after is not None:
         arrays["poses_after"] = capture.poses_after
     if capture.disps_after is not None:
         arrays["disps_after"] = capture.disps_after
     if capture.disps_up is not None:
-        arrays["disps_up"] = capture.disps_up
+        arrays["disps_up_before"] = capture.disps_up
     meta = {"droid_ba": _meta_str(capture.ba_params)}
     save_npz(path, {k: np.asarray(v) for k, v in arrays.items()}, meta, compressed=True)

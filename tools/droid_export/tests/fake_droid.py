@@ -6,7 +6,8 @@ Written for the tests from the description of DROID's internals (shared research
 ``[1, E, h, w, 2]`` in the graph and ``[E, 2, h, w]`` at the BA call, upmask
 ``[1, K, 576, h, w]`` float16 per chunk of 8 source frames) and the same sequence of calls
 (``terminate`` = two backend calls of 7 and 12 steps, each a fresh graph whose
-``update_lowmem`` runs the update operator chunk by chunk and then one ``video.ba``).
+``update_lowmem`` runs the update operator chunk by chunk, with ``--upsample`` also
+``video.upsample`` per chunk, and then one ``video.ba``).
 The numbers are synthetic; every value the exporter must pick up is also logged here, so the
 tests compare the export with an independent record.
 """
@@ -21,6 +22,19 @@ class Counter:
 
     def __init__(self, v=0):
         self.value = v
+
+
+def convex_upsample(d, mask):
+    """DROID's ``cvx_upsample`` of one frame, written for the tests: ``d`` [h, w], ``mask``
+    [576, h, w] logits (channel k·64 + dy·8 + dx) -> [8h, 8w]; softmax over the 9 neighbours,
+    neighbours outside the grid counting as 0 (``F.unfold(padding=1)``)."""
+    h, w = d.shape
+    m = np.asarray(mask, dtype=np.float64).reshape(9, 8, 8, h, w)
+    m = np.exp(m - m.max(axis=0, keepdims=True))
+    m /= m.sum(axis=0, keepdims=True)
+    p = np.pad(np.asarray(d, dtype=np.float64), 1)
+    nb = np.stack([p[ky:ky + h, kx:kx + w] for ky in range(3) for kx in range(3)])
+    return np.einsum("kabij,kij->iajb", m, nb).reshape(8 * h, 8 * w).astype(np.float32)
 
 
 def quat_z(angle):
@@ -43,6 +57,7 @@ class FakeVideo:
         self.disps = np.ones((buffer, h, w), dtype=np.float32)
         self.disps_sens = np.zeros((buffer, h, w), dtype=np.float32)
         self.intrinsics = np.zeros((buffer, 4), dtype=np.float32)
+        self.disps_up = np.zeros((buffer, 8 * h, 8 * w), dtype=np.float32)
         for k in range(n):
             self._init_frame(k, coarse_k)
         self.ba_log = []  # (pre, post, args) of every BA call
@@ -64,6 +79,12 @@ class FakeVideo:
         self._init_frame(k, coarse_k)
         self.counter.value = k + 1
 
+    def upsample(self, ix, mask):
+        """``DepthVideo.upsample``: convex upsampling of the current ``disps[ix]`` with the
+        update operator's ``mask`` [1, K, 576, h, w] into ``disps_up``."""
+        for k, f in enumerate(np.asarray(ix).tolist()):
+            self.disps_up[f] = convex_upsample(self.disps[f], mask[0, k])
+
     def ba(self, target, weight, eta, ii, jj, t0=1, t1=None, itrs=2, lm=1e-4, ep=0.1,
            motion_only=False):
         """Stand-in BA: records its inputs, then changes poses and disparities in place
@@ -84,9 +105,11 @@ class FakeUpdateOp:
     """The update operator: ``(net, inp, corr, flow, ii, jj) -> (net, delta, weight, eta,
     upmask)``, deterministic, logging every upmask it returns."""
 
-    def __init__(self):
+    def __init__(self, nan_upmask_frame=None):
         self.calls = 0
         self.log = []  # (call number, source frames, upmask [1, K, 576, h, w])
+        # a keyframe whose upmask gets a NaN logit (a fault the writer must refuse)
+        self.nan_upmask_frame = nan_upmask_frame
 
     def __call__(self, net, inp, corr, flow=None, ii=None, jj=None):
         self.calls += 1
@@ -104,6 +127,8 @@ class FakeUpdateOp:
             upmask[0, k, 0] = f
             upmask[0, k, 1] = c
             upmask[0, k, 2:] = np.linspace(-3, 3, 574)[:, None, None]
+            if f == self.nan_upmask_frame:
+                upmask[0, k, 5, 0, 0] = np.nan
         self.log.append((c, frames, upmask))
         return net, delta, weight, eta.astype(np.float16), upmask
 
@@ -111,8 +136,9 @@ class FakeUpdateOp:
 class FakeFactorGraph:
     """``FactorGraph`` stand-in with DROID's ``update_lowmem`` control flow."""
 
-    def __init__(self, video, update_op, edges):
+    def __init__(self, video, update_op, edges, upsample=False):
         self.video = video
+        self.upsample = upsample
         self.update_op = update_op
         self.op_record = update_op  # the stand-in operator itself, for the test's record
         h, w = video.disps.shape[1:]
@@ -145,6 +171,8 @@ class FakeFactorGraph:
                 self.target[:, v] = coords1[:, v] + delta.astype(np.float32)
                 self.weight[:, v] = weight.astype(np.float32)
                 self.damping[np.unique(iis)] = damping[0]
+                if self.upsample:  # as DROID: inside the chunk loop, before the BA call
+                    self.video.upsample(np.unique(iis), upmask)
             self.step_calls.append(calls)
             damping = 0.2 * self.damping[np.unique(self.ii)] + EP
             target = self.target.reshape(-1, h, w, 2).transpose(0, 3, 1, 2).copy()
@@ -187,15 +215,16 @@ class FakeDroid:
     """``Droid`` stand-in: ``terminate`` runs ``backend(7)`` then ``backend(12)``, each on a
     fresh graph, and the graph is cleared afterwards (nothing survives)."""
 
-    def __init__(self, video, graph_cls=FakeFactorGraph, edges=None):
+    def __init__(self, video, graph_cls=FakeFactorGraph, edges=None, upsample=False):
         self.video = video
         self.update_op = FakeUpdateOp()
         self.graph_cls = graph_cls
+        self.upsample = upsample
         self.edges = edges or proximity_edges(video.counter.value)
         self.graphs = []
 
     def backend(self, steps):
-        g = self.graph_cls(self.video, self.update_op, self.edges)
+        g = self.graph_cls(self.video, self.update_op, self.edges, upsample=self.upsample)
         self.graphs.append(g)
         g.update_lowmem(steps=steps)
         g.clear_edges()

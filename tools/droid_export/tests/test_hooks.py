@@ -171,3 +171,109 @@ def test_unknown_step_count_still_yields_the_last_step():
     last_calls = set(droid.graphs[-1].step_calls[-1])
     assert all(int(m[1, 0, 0]) in last_calls for m in c.upmask.values())
     assert sorted(c.upmask) == list(range(6))
+
+
+class _WatchedVideo(FakeVideo):
+    """Records, at every BA call, whether the hooks still hold an earlier capture."""
+
+    hooks = None
+
+    def ba(self, target, weight, eta, ii, jj, t0=1, t1=None, itrs=2, lm=1e-4, ep=0.1,
+           motion_only=False):
+        self.held = getattr(self, "held", [])
+        self.held.append(self.hooks.last is not None)
+        return super().ba(target, weight, eta, ii, jj, t0, t1, itrs, lm, ep, motion_only)
+
+
+def test_a_superseded_capture_is_released_before_the_new_one_is_recorded():
+    video = _WatchedVideo(6, 2, 3, [10.0, 10.0, 1.5, 1.0], list(range(6)))
+    droid = FakeDroid(video)
+    with DroidHooks(FakeFactorGraph) as hooks:
+        video.hooks = hooks
+        droid.terminate()
+    # backend(7): nothing held; backend(12) steps 1..11: backend(7)'s capture is held; in its
+    # last step, the one being recorded, backend(7)'s capture is already gone
+    assert video.held == [False] * 7 + [True] * 11 + [False]
+    c = hooks.result()
+    assert (c.backend_call, c.step) == (1, 11)
+    assert c.upmask.dense.shape == (6, 576, 2, 3)
+
+
+def test_unknown_step_count_keeps_only_the_latest_step():
+    video = _WatchedVideo(6, 2, 3, [10.0, 10.0, 1.5, 1.0], list(range(6)))
+    droid = FakeDroid(video, graph_cls=OpaqueGraph)
+    with DroidHooks(OpaqueGraph) as hooks:
+        video.hooks = hooks
+        droid.terminate()
+    # every step is recorded; each releases the previous (within a call and across calls)
+    assert not any(video.held)
+    assert hooks.result().step == 11
+
+
+class _NoBaGraph(FakeFactorGraph):
+    """A fork whose update_lowmem (signature without ``steps``) runs the update operator but
+    never the BA."""
+
+    def update_lowmem(self, *args, **kwargs):
+        for _ in range(3):
+            self.update_op(self.net, None, None, None, self.ii, self.jj)
+
+
+def test_a_step_without_ba_is_reported_clearly():
+    video = _video(n=4, tstamps=(0, 2, 4, 6))
+    droid = FakeDroid(video, graph_cls=_NoBaGraph, edges=proximity_edges(4))
+    with DroidHooks(_NoBaGraph) as hooks:
+        droid.terminate()
+    with pytest.raises(DroidVersionError, match="never called video.ba"):
+        hooks.result()
+
+
+def test_disps_up_is_droids_upsampling_of_the_disparities_before_the_ba(tmp_path):
+    # DROID (--upsample) upsamples inside the step, before the BA call: video.disps_up is
+    # the convex upsampling of the export's disps with the export's upmask, not of disps_after
+    from droid_export.writer import write_reference
+
+    from .fake_droid import convex_upsample
+
+    video = _video(n=6, tstamps=range(6))
+    droid = FakeDroid(video, upsample=True)
+    with DroidHooks(FakeFactorGraph, capture_disps_up=True) as hooks:
+        droid.terminate()
+    c = hooks.result()
+    upmask, _ = c.upmask_array()
+    path = str(tmp_path / "droid_reference.npz")
+    write_reference(path, c)
+    with np.load(path) as z:
+        assert "disps_up" not in z.files
+        up = z["disps_up_before"]
+        for k in range(c.n):
+            np.testing.assert_allclose(up[k], convex_upsample(z["disps_before"][k], upmask[k]),
+                                       rtol=1e-6)
+            assert not np.allclose(up[k], convex_upsample(z["disps_after"][k], upmask[k]),
+                                   rtol=1e-4)
+
+
+class _Tensor:
+    """Duck-typed torch tensor on ``device``: ``.cpu()`` of a GPU tensor is a new host copy."""
+
+    def __init__(self, a, device):
+        self.a, self.device, self.dtype = a, type("D", (), {"type": device})(), "torch.float32"
+
+    def detach(self):
+        return self
+
+    def cpu(self):
+        return self if self.device.type == "cpu" else _Tensor(self.a.copy(), "cpu")
+
+    def numpy(self):
+        return self.a
+
+
+def test_to_numpy_copies_a_gpu_tensor_once_and_never_aliases():
+    a = np.arange(6, dtype=np.float32)
+    host = to_numpy(_Tensor(a, "cpu"))
+    assert not np.shares_memory(host, a)  # a CPU tensor's numpy() aliases it: copied
+    gpu = _Tensor(a, "cuda")
+    got = to_numpy(gpu)
+    assert not np.shares_memory(got, a)
+    np.testing.assert_array_equal(got, a)

@@ -180,3 +180,32 @@ def test_reference_file_holds_droids_before_and_after(run, tmp_path):
         np.testing.assert_array_equal(z["poses_after"], post["poses"])
         np.testing.assert_array_equal(z["disps_after"], post["disps"])
         assert json.loads(str(z["__metadata__"][()]))["droid_ba"]
+
+
+def test_a_nan_upmask_logit_is_refused_naming_keyframe_and_channel(run, tmp_path):
+    run.capture = copy.deepcopy(run.capture)
+    run.capture.upmask[5] = run.capture.upmask[5].copy()
+    run.capture.upmask[5][7, 1, 2] = np.inf
+    msg = r"`upmask`: non-finite value inf at index \[5, 7, 1, 2\]"
+    with pytest.raises(ExportError, match=msg):
+        _write(run, tmp_path)
+    assert os.listdir(_out(tmp_path)) == []
+    _write(run, tmp_path, include_upmask=False)  # without the mask the capture is fine
+
+
+def test_the_same_export_is_the_same_bytes(run, tmp_path):
+    # safetensors keeps metadata in a hash map of varying order; the writer sorts it
+    meta = {f"key{i}": str(i) for i in range(12)}
+    blobs = []
+    for i in range(4):
+        path = str(tmp_path / f"e{i}.safetensors")
+        write_frontend(path, run.capture, run.stamps, sequence="seq", metadata=meta)
+        with open(path, "rb") as f:
+            blobs.append(f.read())
+    assert all(b == blobs[0] for b in blobs)
+    n = int.from_bytes(blobs[0][:8], "little")
+    header = json.loads(blobs[0][8:8 + n].decode("utf-8"))
+    keys = list(header["__metadata__"])
+    assert keys == sorted(keys)
+    t = load_file(str(tmp_path / "e0.safetensors"))
+    np.testing.assert_array_equal(t["poses"], run.capture.poses)
