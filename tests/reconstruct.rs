@@ -4,6 +4,7 @@ use pvfusion::ba::{BaParams, BaState};
 use pvfusion::geom::Se3;
 use pvfusion::io::frontend::read_export;
 use pvfusion::io::safetensors::SafeTensorsFile;
+use std::path::Path;
 
 use crate::util::{faults_of, pvfusion, reconstruct_ok, stderr, stdout, synth_tiny};
 
@@ -828,4 +829,27 @@ fn a_rerun_leaves_only_its_own_outputs() {
             "report.json"
         ])
     );
+    // Files of other origin under output names stay: the previous report did not list them
+    // (here it lists no mesh.obj), and a folder without a report has no stale outputs.
+    let user_files = |d: &Path| {
+        std::fs::create_dir_all(d.join("previews")).unwrap();
+        for f in ["mesh.obj", "depths.safetensors", "previews/my_figure.png"] {
+            std::fs::write(d.join(f), "mine").unwrap();
+        }
+    };
+    user_files(&out);
+    let fresh = dir.path().join("fresh");
+    user_files(&fresh);
+    for d in [&out, &fresh] {
+        reconstruct_ok(&seq, d, &[]);
+        for f in ["mesh.obj", "depths.safetensors", "previews/my_figure.png"] {
+            assert_eq!(
+                std::fs::read_to_string(d.join(f)).unwrap(),
+                "mine",
+                "{}",
+                d.join(f).display()
+            );
+        }
+        assert!(d.join("mesh.ply").is_file() && d.join("report.json").is_file());
+    }
 }

@@ -166,12 +166,14 @@ impl Staging {
         self.commit_replacing(names, &[])
     }
 
-    /// [`Staging::commit`], then removes the names of `known` (the outputs a run of this kind
-    /// may write; folders end in `/`) that this commit did not write, so that the output
-    /// folder holds exactly `names` of them — a previous run's outputs of another
-    /// configuration do not stay beside the new ones. A name is removed only if it is of
-    /// its kind (a folder for `…/`, a file otherwise); other files are left alone.
-    pub fn commit_replacing(mut self, names: &[String], known: &[&str]) -> Result<()> {
+    /// [`Staging::commit`], then removes the names of `stale` that this commit did not write
+    /// — a previous run's outputs of another configuration, which would otherwise sit beside
+    /// a report that does not describe them. The caller decides what is stale (for
+    /// `reconstruct`: what the previous `report.json` listed as its outputs, see
+    /// [`previous_outputs`]), so that a file the user put there under the same name is never
+    /// removed. A name is removed only if it is of its kind (a folder for `…/`, a file
+    /// otherwise).
+    pub fn commit_replacing(mut self, names: &[String], stale: &[String]) -> Result<()> {
         // What would make a rename fail half-way through is refused before the first one: a
         // folder where a file goes, or a file that was not staged.
         for name in names {
@@ -210,7 +212,7 @@ impl Staging {
         }
         self.committed = true;
         std::fs::remove_dir_all(&self.dir).map_err(|e| Error::io(&self.dir, e))?;
-        for name in known.iter().filter(|k| !names.iter().any(|n| n == *k)) {
+        for name in stale.iter().filter(|k| !names.contains(k)) {
             let folder = name.ends_with('/');
             let p = self.out.join(name.trim_end_matches('/'));
             if p.exists() && p.is_dir() == folder {
@@ -219,6 +221,27 @@ impl Staging {
         }
         Ok(())
     }
+}
+
+/// The outputs a previous run recorded in `report` (a `report.json` with an `outputs` list of
+/// names), restricted to `known` (the names a run of this kind writes; folders end in `/`).
+/// Empty when there is no such report or it cannot be read: then nothing counts as stale, and
+/// files of other origin with an output's name are left alone.
+pub fn previous_outputs(report: &Path, known: &[&str]) -> Vec<String> {
+    let Ok(bytes) = std::fs::read(report) else {
+        return Vec::new();
+    };
+    let Ok(v) = serde_json::from_slice::<serde_json::Value>(&bytes) else {
+        return Vec::new();
+    };
+    let Some(list) = v.get("outputs").and_then(|o| o.as_array()) else {
+        return Vec::new();
+    };
+    known
+        .iter()
+        .filter(|k| list.iter().any(|x| x.as_str() == Some(**k)))
+        .map(|k| k.to_string())
+        .collect()
 }
 
 impl Drop for Staging {

@@ -433,8 +433,9 @@ pub struct InputCounts {
 }
 
 /// Every name `reconstruct` may write into `--out` (folders end in `/`). After a run, those
-/// it did not write this time are removed, so the folder holds exactly what `report.json`'s
-/// `outputs` lists (other files are left alone).
+/// that the previous run's `report.json` listed and this run did not write are removed, so
+/// the folder holds exactly what `report.json`'s `outputs` lists; files of other origin,
+/// even under these names, are left alone.
 pub const OUTPUT_NAMES: [&str; 7] = [
     "mesh.ply",
     "mesh.obj",
@@ -614,8 +615,10 @@ pub fn reconstruct(
         .map_err(|e| Error::Invalid(format!("report.json: {e}")))?;
     atomic::write_bytes_atomic(&stage.join("report.json"), &json)?;
     // A previous run's outputs that this run did not write (another --format, no
-    // --save-depths) would sit beside a report that does not describe them: removed.
-    staging.commit_replacing(&report.outputs, &OUTPUT_NAMES)?;
+    // --save-depths) would sit beside a report that does not describe them: removed — only
+    // those the previous report lists, never a user's file that merely has such a name.
+    let stale = atomic::previous_outputs(&out.join("report.json"), &OUTPUT_NAMES);
+    staging.commit_replacing(&report.outputs, &stale)?;
     Ok(report)
 }
 
