@@ -1537,6 +1537,71 @@ fn memory_budget_refuses_before_allocating() {
     assert_eq!(snapshot(&s.p("out")), before);
 }
 
+/// Twice cpu0's level-3 cache (what faer's matrix product reserves per thread), from sysfs.
+fn gemm_reservation() -> Option<u64> {
+    let mut l3 = 0u64;
+    for e in std::fs::read_dir("/sys/devices/system/cpu/cpu0/cache")
+        .ok()?
+        .flatten()
+    {
+        let read = |n: &str| std::fs::read_to_string(e.path().join(n)).unwrap_or_default();
+        if read("level").trim() == "3" {
+            let s = read("size");
+            let s = s.trim();
+            if let Some(k) = s.strip_suffix('K') {
+                l3 = l3.max(k.parse::<u64>().unwrap_or(0) << 10);
+            } else if let Some(m) = s.strip_suffix('M') {
+                l3 = l3.max(m.parse::<u64>().unwrap_or(0) << 20);
+            }
+        }
+    }
+    (l3 > 0).then_some(2 * l3)
+}
+
+/// Under an address-space limit (`ulimit -v`) the thread count is lowered so that the linear
+/// algebra's per-thread reservations fit, and a limit too small for them is a one-line
+/// error, not an abort with a backtrace.
+#[cfg(target_os = "linux")]
+#[test]
+fn an_address_space_limit_lowers_the_threads_or_is_refused() {
+    // With a small cache the limits below would be too small for the process itself.
+    let Some(per) = gemm_reservation().filter(|&p| p >= 256 << 20) else {
+        eprintln!("no large level-3 cache in sysfs: nothing to test");
+        return;
+    };
+    let bin = env!("CARGO_BIN_EXE_pvfusion");
+    let run = |limit_bytes: u64, cmd: &str| {
+        std::process::Command::new("bash")
+            .arg("-c")
+            .arg(format!(
+                "ulimit -v {} && exec \"$0\" --threads 2 {cmd}",
+                limit_bytes / 1024
+            ))
+            .arg(bin)
+            .output()
+            .unwrap()
+    };
+    // 1.5 reservations: not even one worker and the main thread fit.
+    let o = run(
+        per * 3 / 2,
+        "reconstruct /nonexistent --out /nonexistent-out",
+    );
+    let e = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert_eq!(e.trim().lines().count(), 1, "{e}");
+    assert!(e.contains("ulimit -v") && !e.contains("panicked"), "{e}");
+    // 3 reservations: one worker, with a warning; then the usual error for the dataset.
+    let o = run(per * 3, "reconstruct /nonexistent --out /nonexistent-out");
+    let e = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert_eq!(o.status.code(), Some(2), "{e}");
+    assert!(e.contains("1 thread(s) instead of 2"), "{e}");
+    assert!(e.contains("/nonexistent"), "{e}");
+    // Commands without the BA are not limited.
+    let o = run(per * 3 / 2, "check /nonexistent");
+    let e = String::from_utf8_lossy(&o.stderr).into_owned();
+    assert!(!e.contains("ulimit -v"), "{e}");
+}
+
 // ---------------------------------------------------------------------------------------
 // Interrupted runs and determinism (synth `tiny`)
 // ---------------------------------------------------------------------------------------

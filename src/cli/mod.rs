@@ -2,6 +2,7 @@
 
 mod args;
 mod commands;
+mod limits;
 mod progress;
 
 use std::process::ExitCode;
@@ -29,9 +30,47 @@ pub fn main() -> ExitCode {
             return ExitCode::from(EXIT_FAILURE);
         }
     };
-    if let Some(n) = cli.global.threads {
+    let wanted = cli.global.threads.map(usize::from).unwrap_or_else(|| {
+        std::env::var("RAYON_NUM_THREADS")
+            .ok()
+            .and_then(|v| v.parse::<usize>().ok())
+            .filter(|&n| n > 0)
+            .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+    });
+    let mut threads = cli.global.threads.map(usize::from);
+    // Only the bundle adjustment and the covariance use faer's matrix product.
+    let uses_gemm = matches!(
+        cli.command,
+        args::Command::Reconstruct(_) | args::Command::Demo(_)
+    );
+    if let (true, Some(limit), Some(per)) = (
+        uses_gemm,
+        limits::address_space_limit(),
+        limits::gemm_reservation_per_thread(),
+    ) {
+        match limits::threads_under_limit(wanted, limit, per) {
+            Ok(t) if t < wanted => {
+                if !cli.global.quiet {
+                    eprintln!(
+                        "warning: {t} thread(s) instead of {wanted}: under the address-space \
+                         limit (ulimit -v) of {:.2} GB each thread's linear algebra reserves \
+                         {:.2} GB (results do not depend on the thread count)",
+                        limit as f64 / 1e9,
+                        per as f64 / 1e9
+                    );
+                }
+                threads = Some(t);
+            }
+            Ok(_) => {}
+            Err(msg) => {
+                eprintln!("error: {msg}");
+                return ExitCode::from(EXIT_FAILURE);
+            }
+        }
+    }
+    if let Some(n) = threads {
         if let Err(e) = rayon::ThreadPoolBuilder::new()
-            .num_threads(usize::from(n))
+            .num_threads(n)
             .build_global()
         {
             eprintln!("error: cannot set up {n} threads: {e}");
