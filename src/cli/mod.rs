@@ -131,7 +131,38 @@ pub fn one_line(e: &anyhow::Error) -> String {
             msg.push_str(&t);
         }
     }
-    msg.split_whitespace().collect::<Vec<_>>().join(" ")
+    printable(&msg.split_whitespace().collect::<Vec<_>>().join(" "))
+}
+
+/// Longest error line printed whole; a longer one (a 50 MB CSV field echoed in a message)
+/// keeps its first and last part.
+const MAX_ERROR_CHARS: usize = 2000;
+
+/// `msg` safe for a terminal: control characters (an ANSI escape, NUL, …, from the data a
+/// message quotes) as `\u{1b}` escapes, and at most [`MAX_ERROR_CHARS`] characters, the
+/// middle left out with a note of how much.
+pub fn printable(msg: &str) -> String {
+    let escaped: String = msg
+        .chars()
+        .flat_map(|c| {
+            if c.is_control() {
+                c.escape_unicode().collect::<Vec<_>>()
+            } else {
+                vec![c]
+            }
+        })
+        .collect();
+    let n = escaped.chars().count();
+    if n <= MAX_ERROR_CHARS {
+        return escaped;
+    }
+    let (head, tail) = (MAX_ERROR_CHARS * 3 / 4, MAX_ERROR_CHARS / 4);
+    let first: String = escaped.chars().take(head).collect();
+    let last: String = escaped.chars().skip(n - tail).collect();
+    format!(
+        "{first} … ({} characters left out) … {last}",
+        n - head - tail
+    )
 }
 
 #[cfg(test)]
@@ -147,6 +178,24 @@ mod tests {
         assert_eq!(one_line(&e), "outer: first second");
     }
     use clap::CommandFactory;
+
+    #[test]
+    fn error_lines_escape_control_characters_and_stay_short() {
+        let e = anyhow::anyhow!("data.csv:3: `filename`: `\u{1b}[2J\u{0}x`");
+        let line = one_line(&e);
+        assert_eq!(line, "data.csv:3: `filename`: `\\u{1b}[2J\\u{0}x`");
+        assert!(!line.chars().any(char::is_control));
+        let long = format!("f.csv:1: `x`: {}", "é".repeat(50_000));
+        let line = one_line(&anyhow::anyhow!(long));
+        assert!(
+            line.chars().count() < MAX_ERROR_CHARS + 60,
+            "{}",
+            line.len()
+        );
+        assert!(line.starts_with("f.csv:1: `x`: éé") && line.ends_with("éé"));
+        assert!(line.contains("characters left out"));
+        assert_eq!(printable("short"), "short");
+    }
 
     #[test]
     fn usage_errors_fit_on_one_line() {
