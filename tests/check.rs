@@ -69,13 +69,35 @@ fn check_refuses_what_reconstruct_refuses() {
         (x.target, x.weight) = (vec![], vec![]);
         x
     };
+    let weightless = {
+        let mut x = small_export();
+        x.weight.iter_mut().for_each(|w| *w = 0.0);
+        x
+    };
     for (x, words) in [
         (nan_upmask, &["'upmask'", "keyframe 1", "NaN"][..]),
         (negative_damping, &["'damping'", "negative"][..]),
         (no_edges, &["no edges"][..]),
+        (weightless, &["'weight'", "weight 0 everywhere"][..]),
     ] {
         let ds = mini_dataset();
         write(&ds.path().join("frontend.safetensors"), &x);
+        if words[0] == "'weight'" {
+            // reconstruct names the same cause (not "no edges").
+            let o = pvfusion()
+                .arg("reconstruct")
+                .arg(ds.path())
+                .arg("--out")
+                .arg(ds.path().join("out"))
+                .output()
+                .unwrap();
+            let err = stderr(&o);
+            assert_eq!(o.status.code(), Some(2), "{err}");
+            assert!(
+                err.contains("'weight'") && !err.contains("no edges"),
+                "{err}"
+            );
+        }
         let o = pvfusion().arg("check").arg(ds.path()).output().unwrap();
         let (out, err) = (stdout(&o), stderr(&o));
         assert_eq!(o.status.code(), Some(2), "{words:?}\n{out}\n{err}");

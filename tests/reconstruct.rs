@@ -660,6 +660,50 @@ fn a_voxel_below_a_pixels_footprint_is_refused() {
             .unwrap_or_default();
         assert!(left.is_empty(), "{fraction}: left {left:?}");
     }
+    // The other end: a voxel beyond the median depth, a truncation below one voxel (given
+    // alone it is compared with the auto voxel): refused before the BA, nothing written.
+    let median = z[z.len() / 2];
+    for (args, words) in [
+        (
+            vec!["--voxel-size".to_string(), format!("{}", 3.0 * median)],
+            "larger than the median depth",
+        ),
+        (
+            vec!["--voxel-size".into(), "1e30".into()],
+            "larger than the median depth",
+        ),
+        (
+            vec!["--truncation".into(), "1e-9".into()],
+            "below one voxel",
+        ),
+        (
+            vec![
+                "--voxel-size".into(),
+                format!("{}", 4.0 * footprint),
+                "--truncation".into(),
+                format!("{}", 2.0 * footprint),
+            ],
+            "below one voxel",
+        ),
+    ] {
+        let out = dir.path().join("rec-scale");
+        let o = pvfusion()
+            .arg("reconstruct")
+            .arg(&seq)
+            .arg("--out")
+            .arg(&out)
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = stderr(&o);
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {err}");
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        assert!(
+            err.contains(words) && err.contains("before the bundle adjustment"),
+            "{args:?}: {err}"
+        );
+        assert!(!out.exists() || std::fs::read_dir(&out).unwrap().next().is_none());
+    }
 }
 
 /// `--color-by uncertainty`: reconstruct's mesh and remesh's meshes carry the uncertainty

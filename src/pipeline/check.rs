@@ -243,6 +243,13 @@ pub fn check(dataset: &Path, frontend: Option<&Path>) -> CheckReport {
                 "{}: the export has no edges (ii/jj are empty): nothing to reconstruct",
                 frontend.display()
             ));
+        } else if x.weight.iter().all(|w| *w <= 0.0) {
+            report.problems.push(format!(
+                "{}: tensor 'weight': every one of the {} edges has weight 0 everywhere: \
+                 nothing to reconstruct",
+                frontend.display(),
+                x.e
+            ));
         }
         // The contract's non-finite rule for `upmask` is applied when a keyframe's logits are
         // decoded (the tensor stays mapped): decode every keyframe once, as `reconstruct`

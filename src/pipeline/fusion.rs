@@ -579,28 +579,48 @@ fn check_voxel(
     Ok(())
 }
 
+/// Refuses a voxel larger than the median depth (the scene would fit in a few voxels) and
+/// a truncation below one voxel (the band `|sdf| < τ` would fall between the lattice points,
+/// so most surfaces leave no zero crossing); `median` in export units.
+fn check_scale(voxel: f64, trunc: Option<f64>, median: f64, auto: f64, when: &str) -> Result<()> {
+    if voxel > median {
+        return Err(Error::Invalid(format!(
+            "--voxel-size {voxel:.4e}: larger than the median depth ({median:.3e} export units, \
+             {when}): the scene would fit in a few voxels (auto chooses {auto:.3e})"
+        )));
+    }
+    if let Some(t) = trunc.filter(|&t| t < voxel) {
+        return Err(Error::Invalid(format!(
+            "--truncation {t:.4e}: below one voxel ({voxel:.4e} export units, {when}): the \
+             band around each surface would fall between the voxels and leave no zero \
+             crossing (auto is 4 voxels)"
+        )));
+    }
+    Ok(())
+}
+
 /// The voxel-size check of [`resolve_geometry`] made before the BA, from the front end's
 /// depths, so that a hopeless `--voxel-size` fails at once: refused below a twentieth of a
 /// pixel's footprint (half the limit after the BA, which moves the median depth by far less
 /// than a factor 2). `Ok` for the auto voxel.
 pub fn precheck_voxel(export: &FrontendExport, params: &FusionParams) -> Result<()> {
-    let Some(voxel) = params.voxel_size else {
+    if params.voxel_size.is_none() && params.truncation.is_none() {
         return Ok(());
-    };
+    }
     let depths: Vec<f32> = export
         .disps
         .iter()
         .filter(|d| d.is_finite() && **d > 0.0)
         .map(|d| 1.0 / d)
         .collect();
+    let when = "from the front end's depths, before the bundle adjustment";
     match voxel_scales(&depths, export.intrinsics) {
-        Ok((_, auto, footprint)) => check_voxel(
-            voxel,
-            footprint,
-            auto,
-            (0.05, "a twentieth"),
-            "from the front end's depths, before the bundle adjustment",
-        ),
+        Ok((median, auto, footprint)) => {
+            let voxel = params.voxel_size.unwrap_or(auto);
+            check_voxel(voxel, footprint, auto, (0.05, "a twentieth"), when)?;
+            // The BA moves the median depth by far less than a factor 2.
+            check_scale(voxel, params.truncation, 2.0 * median, auto, when)
+        }
         // No usable depth: the BA and the fusion report that themselves.
         Err(_) => Ok(()),
     }
@@ -636,6 +656,13 @@ pub fn resolve_geometry(
         footprint,
         auto,
         (0.1, "a tenth"),
+        "after the bundle adjustment",
+    )?;
+    check_scale(
+        voxel,
+        params.truncation,
+        median,
+        auto,
         "after the bundle adjustment",
     )?;
     let trunc = params.truncation.unwrap_or(4.0 * voxel);

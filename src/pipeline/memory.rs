@@ -92,7 +92,10 @@ pub fn parse_size(s: &str) -> Result<u64, String> {
         u => return Err(format!("`{s}`: unknown unit `{u}` (use K, M, G or T)")),
     };
     let bytes = v * mult;
-    if !(bytes.is_finite() && bytes >= 1.0 && bytes < u64::MAX as f64) {
+    if !(bytes.is_finite() && bytes < u64::MAX as f64) {
+        return Err(format!("`{s}`: too large (at most 16 EiB)"));
+    }
+    if bytes < 1.0 {
         return Err(format!("`{s}`: must be at least 1 byte"));
     }
     Ok(bytes.round() as u64)
@@ -366,6 +369,12 @@ mod tests {
         for bad in ["", "G", "-1G", "1.2.3M", "5Q", "0", "nanG", "1e999G"] {
             assert!(parse_size(bad).is_err(), "{bad:?} accepted");
         }
+        let too_large = parse_size("99999999999T").unwrap_err();
+        assert!(too_large.contains("too large"), "{too_large}");
+        assert!(parse_size("18446744073709551616")
+            .unwrap_err()
+            .contains("too large"));
+        assert!(parse_size("0.1").unwrap_err().contains("at least 1 byte"));
     }
 
     #[test]

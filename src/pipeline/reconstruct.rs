@@ -484,6 +484,13 @@ pub fn reconstruct(
     let mut faults = Vec::new();
     let mut ids: Vec<usize> = (0..export.e).collect();
     let export = sound_export(export, &mut faults, &mut ids);
+    if export.e == 0 && edges_read > 0 {
+        return Err(Error::Invalid(format!(
+            "{}: tensor 'weight': every one of the {edges_read} edges has weight 0 \
+             everywhere: nothing to reconstruct",
+            frontend.display()
+        )));
+    }
     // `solve_sound` has freed the edges' flow targets and weights.
     let (export, state, ba_report, cov) = solve_sound(
         export,
