@@ -616,6 +616,98 @@ fn remesh_names_its_outputs_and_refuses_bad_targets() {
     assert!(stderr(&o).contains("PLY file"), "{}", stderr(&o));
 }
 
+/// An export whose flow targets do not fit its own poses and depths (here ii/jj swapped, a
+/// convention error that the BA would otherwise silently "solve") gets a warning naming the
+/// conventions to check; the sound export gets none, and both report the weighted RMS.
+#[test]
+fn a_convention_error_in_the_export_is_warned_about() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let good = reconstruct_ok(&seq, &dir.path().join("good"), &[]);
+    let rms0 = good["ba"]["initial_rms_px"].as_f64().unwrap();
+    assert!(rms0 > 0.0 && rms0 < 1.0, "{rms0}");
+    assert!(good["ba"]["final_rms_px"].as_f64().unwrap() < rms0);
+    let mut x = read_export(seq.join("frontend.safetensors")).unwrap();
+    std::mem::swap(&mut x.ii, &mut x.jj);
+    let swapped = dir.path().join("swapped.safetensors");
+    crate::util::write(&swapped, &x);
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(&seq)
+        .arg("--frontend")
+        .arg(&swapped)
+        .arg("--out")
+        .arg(dir.path().join("bad"))
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    assert!(
+        err.contains("flow targets disagree") && err.contains("frame jj"),
+        "{err}"
+    );
+    let good_run = pvfusion()
+        .arg("reconstruct")
+        .arg(&seq)
+        .arg("--out")
+        .arg(dir.path().join("good2"))
+        .output()
+        .unwrap();
+    assert!(
+        !stderr(&good_run).contains("disagree"),
+        "{}",
+        stderr(&good_run)
+    );
+    assert!(stdout(&good_run).contains("weighted RMS residual"));
+}
+
+/// A damaged flow target (finite, but 10²⁰ coarse pixels away) is given weight 0 and
+/// reported, instead of wrecking its keyframe's step; when every weighted target is such the
+/// run is refused naming the target, not the weights.
+#[test]
+fn a_wild_flow_target_is_left_out_and_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let mut x = read_export(seq.join("frontend.safetensors")).unwrap();
+    let per = 2 * x.h * x.w;
+    let q = 7 * per + 2 * (3 * x.w + 3);
+    assert!(x.weight[q] > 0.0);
+    x.target[q] = 1e20;
+    let one = dir.path().join("one.safetensors");
+    crate::util::write(&one, &x);
+    let run = |f: &Path, out: &str| {
+        pvfusion()
+            .arg("reconstruct")
+            .arg(&seq)
+            .arg("--frontend")
+            .arg(f)
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .output()
+            .unwrap()
+    };
+    let o = run(&one, "one");
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.path().join("one/report.json")).unwrap())
+            .unwrap();
+    let kinds: Vec<&str> = r["faults"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|f| f["kind"].as_str().unwrap())
+        .collect();
+    assert_eq!(kinds, ["target_out_of_range"], "{}", r["faults"]);
+    assert_eq!(r["faults"][0]["edges"], serde_json::json!([7]));
+    x.target.iter_mut().for_each(|t| *t = 1e20);
+    let all = dir.path().join("all.safetensors");
+    crate::util::write(&all, &x);
+    let o = run(&all, "all");
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(2), "{err}");
+    assert!(err.contains("'target'") && err.contains("beyond"), "{err}");
+}
+
 /// A `--voxel-size` far below one pixel's footprint is refused before the BA (from the
 /// front end's depths, at a twentieth), one just below a tenth after it (from the BA's).
 #[test]

@@ -102,6 +102,8 @@ pub(crate) struct EdgeLin {
     pub valid: usize,
     /// Of their components, those with a positive weight (the observations `m` counts).
     pub components: usize,
+    /// `Σ w` over those components (for the weighted RMS residual).
+    pub wsum: f64,
     /// Pixels (ascending) with a positive weight whose residual the depth guard dropped at
     /// this state, so that an iteration can compare costs over the residuals both states
     /// keep ([`common_set_costs`]).
@@ -137,6 +139,13 @@ pub(crate) struct Linearization {
 }
 
 impl Linearization {
+    /// The weighted RMS residual `√(Σ w r² / Σ w)` (coarse pixels; independent of the
+    /// weight scale), `None` without a weighted residual.
+    pub fn weighted_rms(&self) -> Option<f64> {
+        let wsum: f64 = self.edges.iter().map(|e| e.wsum).sum();
+        (wsum > 0.0).then(|| (2.0 * self.cost / wsum).sqrt())
+    }
+
     /// Optimised pixels whose depth diagonal has no data term (held only by η).
     pub fn unobserved_pixels(&self) -> usize {
         self.frames
@@ -209,6 +218,7 @@ pub(crate) fn linearize(
             cost: 0.0,
             valid: 0,
             components: 0,
+            wsum: 0.0,
             guarded: Vec::new(),
         };
         export.e
@@ -331,6 +341,7 @@ fn linearize_edge(
     let mut cost = 0.0;
     let mut valid = 0usize;
     let mut components = 0usize;
+    let mut wsum = 0.0f64;
     let mut guarded = Vec::new();
     let mut rows = 0usize;
     let disps = &state.disps[i * hw..(i + 1) * hw];
@@ -364,6 +375,7 @@ fn linearize_edge(
         };
         valid += 1;
         components += usize::from(wx > 0.0) + usize::from(wy > 0.0);
+        wsum += wx.max(0.0) + wy.max(0.0);
         let rx = f64::from(tw[0]) - pt.proj[0];
         let ry = f64::from(tw[1]) - pt.proj[1];
         cost += 0.5 * (wx * rx * rx + wy * ry * ry);
@@ -427,6 +439,7 @@ fn linearize_edge(
         cost,
         valid,
         components,
+        wsum,
         guarded,
     }
 }

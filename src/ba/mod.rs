@@ -168,6 +168,10 @@ pub struct IterationReport {
     pub guard_restored: usize,
 }
 
+/// Above this weighted RMS residual of the input state (coarse pixels) the BA warns that the
+/// export's conventions may be wrong (calibrated in docs/robustness.md).
+pub const SUSPICIOUS_INITIAL_RMS_PX: f64 = 2.0;
+
 /// Summary of a BA run.
 #[derive(Clone, Debug, Serialize)]
 pub struct BaReport {
@@ -194,6 +198,10 @@ pub struct BaReport {
     pub initial_cost: f64,
     /// Cost of the returned state.
     pub final_cost: f64,
+    /// Weighted RMS residual `√(Σ w r² / Σ w)` of the input state, coarse pixels.
+    pub initial_rms_px: Option<f64>,
+    /// The same at the returned state.
+    pub final_rms_px: Option<f64>,
     /// Keyframes held fixed (the gauge).
     pub fixed_frames: Vec<usize>,
     /// Keyframes that no edge touches (left out, returned unchanged).
@@ -766,6 +774,16 @@ fn solve_impl(
         ));
     }
     let initial_cost = lin.cost;
+    let initial_rms_px = lin.weighted_rms();
+    if let Some(rms) = initial_rms_px.filter(|&r| r > SUSPICIOUS_INITIAL_RMS_PX) {
+        warnings.push(format!(
+            "the flow targets disagree with the export's own poses and depths: weighted RMS \
+             residual {rms:.3} coarse pixels at the start (a front end's converged state has \
+             well below {SUSPICIOUS_INITIAL_RMS_PX}); check the export's conventions — target \
+             in frame jj of edge ii → jj, intrinsics of the coarse grid (÷ 8), poses \
+             cam_from_world, weight a confidence in [0, 1] (docs/formats.md)"
+        ));
+    }
     let mut iterations: Vec<IterationReport> = Vec::new();
     let mut converged = false;
     let mut stop_reason = format!("reached max_iters = {}", params.max_iters);
@@ -896,6 +914,8 @@ fn solve_impl(
         notes,
         initial_cost,
         final_cost: lin.cost,
+        initial_rms_px,
+        final_rms_px: lin.weighted_rms(),
         fixed_frames: graph.fixed_kf.clone(),
         excluded_frames: graph.excluded.clone(),
         unobserved_pixels,

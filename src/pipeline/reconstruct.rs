@@ -126,8 +126,9 @@ pub struct ReconstructReport {
 /// A numerical fault met during a reconstruction, and what was done about it. The run
 /// goes on with what is sound; `report.json` lists every fault.
 ///
-/// Kinds: `edge_without_weight` (every weight of the edge is 0: dropped before the BA, it
-/// contributes nothing), `keyframe_without_weight` (every edge touching the keyframe had no
+/// Kinds: `target_out_of_range` (weighted flow targets beyond [`TARGET_LIMIT_PX`] coarse
+/// pixels: given weight 0), `edge_without_weight` (every weight of the edge is 0: dropped
+/// before the BA, it contributes nothing), `keyframe_without_weight` (every edge touching the keyframe had no
 /// weight: left out), `disconnected` (the sound edges split the keyframes: the component of
 /// the first keyframe is kept), `edge_behind_camera` (no residual of the edge lies in front
 /// of the target camera at the start: it contributes nothing while so), `indefinite_system`
@@ -193,16 +194,56 @@ fn without_edges(export: &FrontendExport, drop: &[bool], ids: &mut Vec<usize>) -
     x
 }
 
-/// Drops edges without any positive weight, then keeps only the connected component of the
+/// Flow target coordinates (coarse pixels) beyond which a weighted residual is taken for a
+/// damaged value and given weight 0 ([`sound_export`]).
+pub const TARGET_LIMIT_PX: f32 = 1e6;
+
+/// Gives weight 0 to flow targets beyond [`TARGET_LIMIT_PX`], drops edges without any
+/// positive weight, then keeps only the connected component of the
 /// first keyframe that still has an edge; records what was dropped in `faults`.
 /// `ids` maps the returned export's edges to the edges as read.
 pub fn sound_export(
-    export: FrontendExport,
+    mut export: FrontendExport,
     faults: &mut Vec<Fault>,
     ids: &mut Vec<usize>,
 ) -> FrontendExport {
     let per = export.pixels() * 2;
     let before = export.isolated_keyframes();
+    // A weighted target beyond any image (no front end predicts flow 10⁶ coarse pixels away)
+    // would dominate the normal equations and wreck the step for its keyframe: its weight is
+    // set to 0, as for a residual the front end gave no confidence.
+    let mut wild_edges = Vec::new();
+    let mut wild = 0usize;
+    for ((w, t), id) in export
+        .weight
+        .chunks_exact_mut(per.max(1))
+        .zip(export.target.chunks_exact(per.max(1)))
+        .zip(ids.iter())
+    {
+        let mut hit = false;
+        for (w, t) in w.iter_mut().zip(t) {
+            if *w > 0.0 && t.abs() > TARGET_LIMIT_PX {
+                *w = 0.0;
+                wild += 1;
+                hit = true;
+            }
+        }
+        if hit {
+            wild_edges.push(*id);
+        }
+    }
+    if wild > 0 {
+        let mut f = Fault::new(
+            "target_out_of_range",
+            format!(
+                "{wild} weighted flow target component(s) lie beyond {TARGET_LIMIT_PX:e} coarse \
+                 pixels"
+            ),
+            "given weight 0: no front end predicts such flow, the export may be damaged",
+        );
+        f.edges = wild_edges;
+        faults.push(f);
+    }
     let dead: Vec<bool> = (0..export.e)
         .map(|e| {
             export.weight[e * per..(e + 1) * per]
@@ -485,9 +526,17 @@ pub fn reconstruct(
     let mut ids: Vec<usize> = (0..export.e).collect();
     let export = sound_export(export, &mut faults, &mut ids);
     if export.e == 0 && edges_read > 0 {
+        let why = match faults.iter().find(|f| f.kind == "target_out_of_range") {
+            Some(f) => format!(
+                "tensor 'target': {}, and no edge has a weight elsewhere",
+                f.detail
+            ),
+            None => format!(
+                "tensor 'weight': every one of the {edges_read} edges has weight 0 everywhere"
+            ),
+        };
         return Err(Error::Invalid(format!(
-            "{}: tensor 'weight': every one of the {edges_read} edges has weight 0 \
-             everywhere: nothing to reconstruct",
+            "{}: {why}: nothing to reconstruct",
             frontend.display()
         )));
     }

@@ -299,8 +299,12 @@ pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
     drop(bars);
     if !quiet {
         let ba = &r.ba;
+        let rms = match (ba.initial_rms_px, ba.final_rms_px) {
+            (Some(a), Some(b)) => format!(" (weighted RMS residual {a:.3} -> {b:.3} coarse px)"),
+            _ => String::new(),
+        };
         println!(
-            "bundle adjustment: {} iterations ({}), cost {:.6e} -> {:.6e}, {} free poses, {} depth maps, {} solver",
+            "bundle adjustment: {} iterations ({}), cost {:.6e} -> {:.6e}{rms}, {} free poses, {} depth maps, {} solver",
             ba.iterations.len(),
             ba.stop_reason,
             ba.initial_cost,
