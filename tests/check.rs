@@ -192,3 +192,32 @@ fn truncated_export_is_refused_without_panic() {
         "{err}"
     );
 }
+
+/// A damaged image of any keyframe (not only the first) is found by `check`, as
+/// `reconstruct` would find it when colouring.
+#[test]
+fn a_truncated_later_image_is_refused_by_check_and_reconstruct() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = crate::util::synth_tiny(dir.path());
+    let mut pngs: Vec<_> = std::fs::read_dir(seq.join("mav0/cam0/data"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    pngs.sort();
+    let bytes = std::fs::read(&pngs[4]).unwrap();
+    std::fs::write(&pngs[4], &bytes[..bytes.len() / 2]).unwrap();
+    let o = pvfusion().arg("check").arg(&seq).output().unwrap();
+    let (out, err) = (stdout(&o), stderr(&o));
+    assert_eq!(o.status.code(), Some(2), "{out}{err}");
+    let name = pngs[4].file_name().unwrap().to_string_lossy().into_owned();
+    assert!(err.contains(&name) || out.contains(&name), "{out}{err}");
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(&seq)
+        .arg("--out")
+        .arg(dir.path().join("rec"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(stderr(&o).contains(&name), "{}", stderr(&o));
+}

@@ -505,6 +505,17 @@ fn keyframes_without_images_are_reported() {
     pngs.sort();
     std::fs::remove_file(&pngs[0]).unwrap();
     std::fs::remove_file(&pngs[3]).unwrap();
+    // One image of another size than cam0's resolution (transposed): grey, its own fault,
+    // a warning from check; never decoded.
+    let (w, h) = image::image_dimensions(&pngs[5]).unwrap();
+    image::GrayImage::new(h, w).save(&pngs[5]).unwrap();
+    let o = pvfusion().arg("check").arg(&seq).output().unwrap();
+    let (out_c, err_c) = (stdout(&o), stderr(&o));
+    assert_eq!(o.status.code(), Some(0), "{out_c}{err_c}");
+    assert!(
+        (out_c.clone() + &err_c).contains("not of cam0/sensor.yaml's resolution"),
+        "{out_c}{err_c}"
+    );
     let out = dir.path().join("rec");
     let o = pvfusion()
         .arg("reconstruct")
@@ -524,7 +535,10 @@ fn keyframes_without_images_are_reported() {
     let f = faults_of(&r, "keyframe_without_image");
     assert_eq!(f.len(), 1, "{}", r["faults"]);
     assert_eq!(f[0]["frames"].as_array().unwrap().len(), 2);
-    assert_eq!(r["fusion"]["colored_keyframes"], 6);
+    let f = faults_of(&r, "image_size_mismatch");
+    assert_eq!(f.len(), 1, "{}", r["faults"]);
+    assert_eq!(f[0]["frames"].as_array().unwrap().len(), 1);
+    assert_eq!(r["fusion"]["colored_keyframes"], 5);
 }
 
 /// remesh never overwrites reconstruct's mesh.ply by default; `-o` takes a .ply/.obj file

@@ -368,9 +368,10 @@ fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckRepo
     }
     let stamps: Vec<u64> = ds.images().iter().map(|(t, _)| *t).collect();
     let [w, h] = ds.cam0().camera.resolution;
-    // The first present image is decoded whole (a truncated body is found, not only a bad
-    // header); the other keyframes' images have their header read.
-    let mut first = true;
+    // Every keyframe's image as `reconstruct` will read it: the header, and when its size is
+    // cam0's resolution the whole body (a truncated one is found, not only a bad header);
+    // one of another size is fused grey (`image_size_mismatch`), so it is a warning.
+    let mut mis_sized: Vec<(usize, PathBuf, (u32, u32))> = Vec::new();
     for (k, &t) in x.timestamps.iter().enumerate() {
         let Ok(t) = u64::try_from(t) else { continue };
         let Some(i) = nearest_within(&stamps, t, IMAGE_MATCH_TOLERANCE_NS) else {
@@ -382,28 +383,33 @@ fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckRepo
         if !path.is_file() {
             continue;
         }
-        let dims = if first {
-            crate::io::euroc::load_gray(path)
-                .map(|g| g.dimensions())
-                .map_err(|e| e.to_string())
-        } else {
-            image::image_dimensions(path)
-                .map_err(|e| format!("{}: cannot read image: {e}", path.display()))
-        };
-        match dims {
-            Ok((iw, ih)) if first && (iw as usize, ih as usize) != (w, h) => {
-                report.warnings.push(format!(
-                    "{}: image is {iw} x {ih} but cam0/sensor.yaml says resolution [{w}, {h}]",
-                    path.display()
-                ))
-            }
-            Ok(_) => {}
+        let read = image::image_dimensions(path)
+            .map_err(|e| format!("{}: cannot read image: {e}", path.display()))
+            .and_then(|(iw, ih)| {
+                if (iw as usize, ih as usize) != (w, h) {
+                    Ok(Some((iw, ih)))
+                } else {
+                    crate::io::euroc::load_gray(path)
+                        .map(|_| None)
+                        .map_err(|e| e.to_string())
+                }
+            });
+        match read {
+            Ok(Some(dims)) => mis_sized.push((k, path.clone(), dims)),
+            Ok(None) => {}
             Err(e) => {
                 report.problems.push(format!("{e} (keyframe {k})"));
                 break;
             }
         }
-        first = false;
+    }
+    if let Some((k, path, (iw, ih))) = mis_sized.first() {
+        report.warnings.push(format!(
+            "{} keyframe image(s) are not of cam0/sensor.yaml's resolution [{w}, {h}] (they \
+             will be grey): first {} ({iw} x {ih}, keyframe {k})",
+            mis_sized.len(),
+            path.display()
+        ));
     }
 }
 

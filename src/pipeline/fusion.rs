@@ -476,6 +476,9 @@ pub struct FusionReport {
     /// keyframe's timestamp, or its file missing) when colours were asked for: their voxels
     /// are grey.
     pub uncolored_keyframes: Vec<usize>,
+    /// Of those: keyframes whose image's size is not cam0's `resolution` (not decoded).
+    #[serde(default)]
+    pub mis_sized_images: Vec<usize>,
     /// Valid pixels integrated over all keyframes.
     pub pixels: u64,
     /// Pixels removed by the filters.
@@ -725,6 +728,7 @@ pub fn fuse(
         empty_keyframes: Vec::new(),
         colored_keyframes: 0,
         uncolored_keyframes: Vec::new(),
+        mis_sized_images: Vec::new(),
         pixels: 0,
         filtered_pixels: 0,
         blocks: 0,
@@ -774,7 +778,16 @@ pub fn fuse(
             continue;
         }
         let color = match (&remap, dataset) {
-            (Some(map), Some(ds)) => keyframe_color(ds, &stamps, export.timestamps[k], map)?,
+            (Some(map), Some(ds)) => {
+                match keyframe_color(ds, &stamps, export.timestamps[k], map)? {
+                    KeyframeImage::Colour(c) => Some(c),
+                    KeyframeImage::Missing => None,
+                    KeyframeImage::WrongSize => {
+                        report.mis_sized_images.push(k);
+                        None
+                    }
+                }
+            }
             _ => None,
         };
         if color.is_some() {
@@ -873,26 +886,47 @@ fn keyframe_color(
     stamps: &[u64],
     t: i64,
     map: &UndistortMap,
-) -> Result<Option<image::RgbImage>> {
+) -> Result<KeyframeImage> {
     let Ok(t) = u64::try_from(t) else {
-        return Ok(None);
+        return Ok(KeyframeImage::Missing);
     };
     let Some(best) = crate::pipeline::check::nearest_within(
         stamps,
         t,
         crate::pipeline::check::IMAGE_MATCH_TOLERANCE_NS,
     ) else {
-        return Ok(None);
+        return Ok(KeyframeImage::Missing);
     };
     let Some((_, path)) = ds.images().get(best) else {
-        return Ok(None);
+        return Ok(KeyframeImage::Missing);
     };
     if !path.is_file() {
-        return Ok(None);
+        return Ok(KeyframeImage::Missing);
+    }
+    // The header first: an image of another size than the calibration's would be remapped
+    // with the wrong geometry (and a huge one is not decoded at all).
+    let [w, h] = ds.cam0().camera.resolution;
+    let (iw, ih) = image::image_dimensions(path).map_err(|e| {
+        crate::Error::Invalid(format!("{}: cannot read image: {e}", path.display()))
+    })?;
+    if (iw as usize, ih as usize) != (w, h) {
+        return Ok(KeyframeImage::WrongSize);
     }
     let gray = crate::io::euroc::load_gray(path)?;
     let out = map.remap_gray(&gray);
-    Ok(Some(image::DynamicImage::ImageLuma8(out).to_rgb8()))
+    Ok(KeyframeImage::Colour(
+        image::DynamicImage::ImageLuma8(out).to_rgb8(),
+    ))
+}
+
+/// The colour of one keyframe, or why there is none.
+enum KeyframeImage {
+    /// The undistorted cam0 image, remapped to the export's pixels.
+    Colour(image::RgbImage),
+    /// No image within the matching tolerance, or its file is missing.
+    Missing,
+    /// The image's size is not cam0's `resolution`.
+    WrongSize,
 }
 
 /// Writes the mesh in the requested formats (atomically); returns the file names.

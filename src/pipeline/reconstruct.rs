@@ -136,7 +136,8 @@ pub struct ReconstructReport {
 /// refused, or the keyframe of the failing pivot is left out and the BA rerun),
 /// `depth_map_filtered_out` (no pixel of the keyframe survived the filters: not fused; when no
 /// keyframe at all is left the run fails), `keyframe_without_image` (no cam0 image to colour
-/// the keyframe: fused grey).
+/// the keyframe: fused grey), `image_size_mismatch` (its image is not of cam0's resolution:
+/// fused grey).
 #[derive(Clone, Debug, Serialize, PartialEq)]
 pub struct Fault {
     /// The kind (see above).
@@ -579,18 +580,40 @@ pub fn reconstruct(
             frontend.display()
         )));
     }
-    if !fusion_report.uncolored_keyframes.is_empty() {
+    let mis_sized = &fusion_report.mis_sized_images;
+    let missing: Vec<usize> = fusion_report
+        .uncolored_keyframes
+        .iter()
+        .copied()
+        .filter(|k| !mis_sized.contains(k))
+        .collect();
+    if !missing.is_empty() {
         let mut f = Fault::new(
             "keyframe_without_image",
             format!(
                 "{} of {} fused keyframes have no cam0 image (none within 1 ms of the \
                  keyframe's timestamp, or its file is missing)",
-                fusion_report.uncolored_keyframes.len(),
+                missing.len(),
                 fusion_report.keyframes
             ),
             "fused without colour: their voxels are grey",
         );
-        f.frames = fusion_report.uncolored_keyframes.clone();
+        f.frames = missing;
+        faults.push(f);
+    }
+    if !mis_sized.is_empty() {
+        let [w, h] = ds.cam0().camera.resolution;
+        let mut f = Fault::new(
+            "image_size_mismatch",
+            format!(
+                "{} of {} fused keyframes have a cam0 image whose size is not the resolution \
+                 [{w}, {h}] of cam0/sensor.yaml",
+                mis_sized.len(),
+                fusion_report.keyframes
+            ),
+            "fused without colour: their voxels are grey",
+        );
+        f.frames = mis_sized.clone();
         faults.push(f);
     }
     if !fusion_report.empty_keyframes.is_empty() {
