@@ -92,10 +92,21 @@ impl BoundRule {
 /// `max-uncertainty inf`.
 pub fn rule_desc(b: &BoundRule) -> String {
     match b {
-        BoundRule::MaxUncertaintyRel(k) => format!("max-uncertainty-rel {k}"),
-        BoundRule::MaxStdRel(k) => format!("max-std-rel {k}"),
-        BoundRule::MaxStd(k) => format!("max-std {k}"),
-        BoundRule::MaxUncertainty(u) => format!("max-uncertainty {u}"),
+        BoundRule::MaxUncertaintyRel(k) => format!("max-uncertainty-rel {}", num(*k)),
+        BoundRule::MaxStdRel(k) => format!("max-std-rel {}", num(*k)),
+        BoundRule::MaxStd(k) => format!("max-std {}", num(*k)),
+        BoundRule::MaxUncertainty(u) => format!("max-uncertainty {}", num(*u)),
+    }
+}
+
+/// A number as Rust's shortest round-trip form, in exponent notation when very small or
+/// large (`1e-300`, not three hundred zeros); `inf` and `0` as they are.
+pub fn num(x: f64) -> String {
+    let a = x.abs();
+    if a != 0.0 && a.is_finite() && !(1e-4..1e9).contains(&a) {
+        format!("{x:e}")
+    } else {
+        format!("{x}")
     }
 }
 
@@ -423,8 +434,8 @@ fn ser_bound<S: serde::Serializer>(b: &BoundRule, s: S) -> std::result::Result<S
 /// `max-std 1` / `max-uncertainty 0.1` / `max-uncertainty inf`.
 pub fn bound_desc(b: &MeshBound) -> String {
     match b {
-        MeshBound::MaxStd(k) => format!("max-std {k}"),
-        MeshBound::MaxUncertainty(u) => format!("max-uncertainty {u}"),
+        MeshBound::MaxStd(k) => format!("max-std {}", num(*k)),
+        MeshBound::MaxUncertainty(u) => format!("max-uncertainty {}", num(*u)),
     }
 }
 
@@ -574,9 +585,10 @@ fn check_voxel(
 ) -> Result<()> {
     if voxel < fraction * footprint {
         return Err(Error::Invalid(format!(
-            "--voxel-size {voxel}: below {words} of one pixel's footprint at the median depth \
+            "--voxel-size {}: below {words} of one pixel's footprint at the median depth \
              ({footprint:.3e} export units, {when}): almost no voxel would be hit by a ray \
-             (auto chooses {auto:.3e})"
+             (auto chooses {auto:.3e})",
+            num(voxel)
         )));
     }
     Ok(())
@@ -588,15 +600,17 @@ fn check_voxel(
 fn check_scale(voxel: f64, trunc: Option<f64>, median: f64, auto: f64, when: &str) -> Result<()> {
     if voxel > median {
         return Err(Error::Invalid(format!(
-            "--voxel-size {voxel:.4e}: larger than the median depth ({median:.3e} export units, \
-             {when}): the scene would fit in a few voxels (auto chooses {auto:.3e})"
+            "--voxel-size {}: larger than the median depth ({median:.3e} export units, \
+             {when}): the scene would fit in a few voxels (auto chooses {auto:.3e})",
+            num(voxel)
         )));
     }
     if let Some(t) = trunc.filter(|&t| t < voxel) {
         return Err(Error::Invalid(format!(
-            "--truncation {t:.4e}: below one voxel ({voxel:.4e} export units, {when}): the \
+            "--truncation {}: below one voxel ({voxel:.4e} export units, {when}): the \
              band around each surface would fall between the voxels and leave no zero \
-             crossing (auto is 4 voxels)"
+             crossing (auto is 4 voxels)",
+            num(t),
         )));
     }
     Ok(())
@@ -985,6 +999,17 @@ pub fn read_volume(path: &Path) -> Result<Volume> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn numbers_in_messages_stay_short() {
+        assert_eq!(super::num(0.5), "0.5");
+        assert_eq!(super::num(7.202858953377147), "7.202858953377147");
+        assert_eq!(super::num(1e-300), "1e-300");
+        assert_eq!(super::num(-2.5e30), "-2.5e30");
+        assert_eq!(super::num(f64::INFINITY), "inf");
+        assert_eq!(super::num(0.0), "0");
+        assert_eq!(super::num(1e-4), "0.0001");
+    }
+
     use super::*;
     use crate::geom::Se3;
 
