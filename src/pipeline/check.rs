@@ -361,7 +361,8 @@ fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckRepo
     }
     if ds.groundtruth().is_some() && report.keyframes_with_groundtruth < x.n {
         report.warnings.push(format!(
-            "{} of {} keyframes lie outside the ground truth's time span (2.5 ms tolerance)",
+            "{} of {} keyframes have no ground-truth pose (outside its time span, or in a gap \
+             of it; 2.5 ms tolerance)",
             x.n - report.keyframes_with_groundtruth,
             x.n
         ));
