@@ -735,7 +735,7 @@ fn solve_impl(
     let mut warnings = Vec::new();
     if !graph.excluded.is_empty() {
         warnings.push(format!(
-            "{} keyframe(s) touched by no edge were left out and returned unchanged: {:?}",
+            "{} keyframe(s) with no edge in the graph the BA was given (isolated in the export, or cut off with a dropped component or dropped edges) were left out and returned unchanged: {:?}",
             graph.excluded.len(),
             graph.excluded
         ));
