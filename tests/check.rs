@@ -137,7 +137,12 @@ fn missing_export_and_missing_dataset_are_both_reported() {
     let lines: Vec<_> = err.lines().filter(|l| l.starts_with("error:")).collect();
     assert_eq!(lines.len(), 2, "expected two reasons:\n{err}");
     assert!(err.contains("cam0"), "{err}");
-    assert!(err.contains("frontend.safetensors"), "{err}");
+    let default = dir.path().join("frontend.safetensors");
+    let want = format!(
+        "error: {}: not found (the default export DATASET/frontend.safetensors; name another with --frontend)",
+        default.display()
+    );
+    assert!(lines.contains(&want.as_str()), "{err}");
 }
 
 #[test]

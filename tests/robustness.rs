@@ -758,13 +758,53 @@ fn catalogue_export_safetensors() {
             name: "export missing",
             corrupt: |s| std::fs::remove_file(st(s)).unwrap(),
             cmd: RECON_ST,
-            expect: &["frontend.safetensors"],
+            expect: &["frontend.safetensors: not found (given by --frontend)"],
         },
         Case {
             name: "a folder where the export should be",
             corrupt: |s| make_dir(&st(s)),
             cmd: RECON_ST,
-            expect: &["frontend.safetensors", "folder"],
+            expect: &["frontend.safetensors: is a folder", "(given by --frontend)"],
+        },
+        Case {
+            name: "a tensor named twice in the header (an invalid first entry)",
+            corrupt: |s| {
+                let b = std::fs::read(st(s)).unwrap();
+                let n = u64::from_le_bytes(b[..8].try_into().unwrap()) as usize;
+                let header = std::str::from_utf8(&b[8..8 + n]).unwrap().trim_end();
+                let dup = r#"{"poses":{"dtype":"I32","shape":[1],"data_offsets":[0,4]},"#;
+                let json = format!("{dup}{}", &header[1..]);
+                let mut out = (json.len() as u64).to_le_bytes().to_vec();
+                out.extend_from_slice(json.as_bytes());
+                out.extend_from_slice(&b[8 + n..]);
+                std::fs::write(st(s), out).unwrap();
+            },
+            cmd: RECON_ST,
+            expect: &["frontend.safetensors", "tensor 'poses': appears twice"],
+        },
+        Case {
+            name: "two tensors read from the same bytes",
+            corrupt: |s| {
+                edit_st_header(&st(s), |v| {
+                    v["jj"]["data_offsets"] = v["ii"]["data_offsets"].clone();
+                })
+            },
+            cmd: RECON_ST,
+            expect: &["frontend.safetensors", "tensors 'ii' and 'jj' overlap"],
+        },
+        Case {
+            name: "bytes after the last tensor",
+            corrupt: |s| {
+                let mut b = std::fs::read(st(s)).unwrap();
+                b.extend_from_slice(b"GARBAGE");
+                std::fs::write(st(s), b).unwrap();
+            },
+            cmd: RECON_ST,
+            expect: &[
+                "frontend.safetensors",
+                "after the last tensor",
+                "belong to no tensor",
+            ],
         },
         Case {
             name: "check: NaN inverse depth",
@@ -845,6 +885,32 @@ fn catalogue_export_npz() {
             },
             cmd: RECON_NPZ,
             expect: &["frontend.npz", "poses"],
+        },
+        Case {
+            name: "a flipped bit in a STORED entry (zip CRC-32)",
+            corrupt: |s| {
+                let mut b = std::fs::read(npz(s)).unwrap();
+                let find = |b: &[u8], pat: &[u8], from: usize| {
+                    from + b[from..].windows(pat.len()).position(|w| w == pat).unwrap()
+                };
+                let name = find(&b, b"disps.npy", 0);
+                let preamble = find(&b, b"\x93NUMPY", name);
+                let data = find(&b, b"\n", preamble + 10) + 1;
+                b[data + 5] ^= 0x10;
+                std::fs::write(npz(s), b).unwrap();
+            },
+            cmd: RECON_NPZ,
+            expect: &["frontend.npz", "tensor 'disps': CRC-32 mismatch", "damaged"],
+        },
+        Case {
+            name: "a safetensors file named .npz",
+            corrupt: |s| std::fs::copy(st(s), npz(s)).map(|_| ()).unwrap(),
+            cmd: RECON_NPZ,
+            expect: &[
+                "frontend.npz",
+                "safetensors container",
+                "name it .safetensors",
+            ],
         },
         Case {
             name: "NaN inverse depth",

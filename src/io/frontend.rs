@@ -36,7 +36,8 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use crate::geom::Se3;
 use crate::io::npz::{write_npz, NpzFile};
 use crate::io::safetensors::{
-    ContainerError, Dtype, SafeTensorsFile, SafeTensorsWriter, TensorSink, TensorSource, TensorSpec,
+    io_error, ContainerError, Dtype, SafeTensorsFile, SafeTensorsWriter, TensorSink, TensorSource,
+    TensorSpec,
 };
 
 /// Value of the required metadata key `format`.
@@ -549,13 +550,13 @@ impl Container {
             return Ok(c);
         }
         use std::io::Read;
+        if path.is_dir() {
+            return Err(io_error(path, std::io::ErrorKind::IsADirectory.into()).into());
+        }
         let mut head = Vec::with_capacity(9);
         std::fs::File::open(path)
             .and_then(|f| f.take(9).read_to_end(&mut head))
-            .map_err(|e| ContainerError::Io {
-                path: path.to_path_buf(),
-                source: e,
-            })?;
+            .map_err(|e| io_error(path, e))?;
         if head.starts_with(b"PK") {
             Ok(Container::Npz)
         } else if head.get(8) == Some(&b'{') {
@@ -722,13 +723,17 @@ impl Validator<'_> {
         how: &str,
     ) -> Result<(), FrontendError> {
         if shape != expected {
+            // "[E] = [4] (E from 'ii')" when the layout has dimensions taken from another
+            // tensor; "the expected [4]" (or "the expected [2] ([H, W])") when it is fixed.
+            let fixed = format!("{expected:?}");
             return Err(FrontendError::ShapeMismatch {
                 path: self.path.clone(),
                 tensor: name.into(),
                 shape: shape.to_vec(),
                 expected: match how.split_once(" with ") {
-                    Some((layout, origin)) => format!("{layout} = {expected:?} ({origin})"),
-                    None => format!("{how} = {expected:?}"),
+                    Some((layout, origin)) => format!("{layout} = {fixed} ({origin})"),
+                    None if how == fixed => format!("the expected {fixed}"),
+                    None => format!("the expected {fixed} ({how})"),
                 },
             });
         }
@@ -826,10 +831,25 @@ pub fn from_source(source: Arc<dyn TensorSource>) -> Result<FrontendExport, Fron
         message,
     };
     let pose_shape = v.required("poses", &[F32, F64], &[2], "[N, 7]")?;
-    let n = pose_shape[0];
     if pose_shape[1] != 7 {
-        v.expect_shape("poses", &pose_shape, &[n, 7], "[N, 7]")?;
+        // N comes from this tensor's first axis only when the layout is right; a transposed
+        // [7, N] would otherwise give a misleading "[N, 7] = [7, 7]". It is named as such
+        // when `disps` has N keyframes.
+        let n_disps = source
+            .info("disps")
+            .and_then(|(_, s)| (s.len() == 3).then_some(s[0]));
+        let hint = match n_disps {
+            Some(m) if pose_shape == [7, m] => format!("; transposed? 'disps' has N = {m}"),
+            _ => String::new(),
+        };
+        return Err(FrontendError::ShapeMismatch {
+            path,
+            tensor: "poses".into(),
+            shape: pose_shape,
+            expected: format!("[N, 7] (one row [tx, ty, tz, qx, qy, qz, qw] per keyframe{hint})"),
+        });
     }
+    let n = pose_shape[0];
     if n == 0 {
         return Err(invalid("poses", "no keyframes (N = 0)".into()));
     }
@@ -1206,7 +1226,7 @@ pub fn write_export(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use rand::{Rng, SeedableRng};
 
@@ -1406,19 +1426,32 @@ mod tests {
         }
     }
 
-    /// Adds header entry `name` with `dtype` over the bytes of tensor `over` of a
-    /// safetensors file (the data section is unchanged).
-    fn add_st_entry(src: &Path, dst: &Path, name: &str, dtype: &str, over: &str) {
+    /// Copies a safetensors file, giving header entry `name` the dtype `dtype`: an existing
+    /// tensor keeps its bytes; a new one gets a copy of tensor `like`'s bytes, appended to
+    /// the data section (the tensors still tile it).
+    fn add_st_entry(src: &Path, dst: &Path, name: &str, dtype: &str, like: &str) {
         let bytes = std::fs::read(src).unwrap();
         let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
         let mut v: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
-        let offs = v[over]["data_offsets"].clone();
-        let len = offs[1].as_u64().unwrap() - offs[0].as_u64().unwrap();
-        v[name] = serde_json::json!({"dtype": dtype, "shape": [len], "data_offsets": offs});
+        let data = &bytes[8 + n..];
+        let mut extra = Vec::new();
+        if v.get(name).is_some() {
+            v[name]["dtype"] = serde_json::json!(dtype);
+        } else {
+            let offs = &v[like]["data_offsets"];
+            let (b, e) = (
+                offs[0].as_u64().unwrap() as usize,
+                offs[1].as_u64().unwrap() as usize,
+            );
+            extra = data[b..e].to_vec();
+            let at = data.len();
+            v[name] = serde_json::json!({"dtype": dtype, "shape": [e - b], "data_offsets": [at, at + e - b]});
+        }
         let json = serde_json::to_vec(&v).unwrap();
         let mut out = (json.len() as u64).to_le_bytes().to_vec();
         out.extend_from_slice(&json);
-        out.extend_from_slice(&bytes[8 + n..]);
+        out.extend_from_slice(data);
+        out.extend_from_slice(&extra);
         std::fs::write(dst, out).unwrap();
     }
 
@@ -1477,7 +1510,7 @@ mod tests {
     /// `/proc/self/smaps` under the mapping headers that name the file); `None` when smaps
     /// cannot be read.
     #[cfg(target_os = "linux")]
-    fn mapped_rss_kib(path: &Path) -> Option<u64> {
+    pub(crate) fn mapped_rss_kib(path: &Path) -> Option<u64> {
         let text = std::fs::read_to_string("/proc/self/smaps").ok()?;
         let want = std::fs::canonicalize(path).ok()?;
         let want = format!(" {}", want.to_str()?);
@@ -2029,6 +2062,50 @@ mod tests {
     }
 
     #[test]
+    fn shape_messages_name_the_expected_layout() {
+        // N is read from `poses` only when it has 7 columns: a transposed [7, N] used to give
+        // "disagrees with [N, 7] = [7, 7]"; a fixed layout gave "[4] = [4]" (review F16).
+        let dir = tempfile::tempdir().unwrap();
+        let base = Raw::from(&tiny(), &WriteOptions::default());
+        let cases: [(&str, Mutation, &str); 4] = [
+            (
+                "poses-transposed",
+                |r| r.get("poses").0.shape = vec![7, N],
+                "tensor 'poses': shape [7, 3] disagrees with [N, 7] (one row [tx, ty, tz, qx, qy, qz, qw] per keyframe; transposed? 'disps' has N = 3)",
+            ),
+            (
+                "poses-columns",
+                |r| { r.get("poses").0.shape = vec![N, 6]; r.f("poses").truncate(N * 6); },
+                "tensor 'poses': shape [3, 6] disagrees with [N, 7] (one row [tx, ty, tz, qx, qy, qz, qw] per keyframe)",
+            ),
+            (
+                "intrinsics-5",
+                |r| { r.get("intrinsics").0.shape = vec![5]; r.f("intrinsics").push(1.0); },
+                "tensor 'intrinsics': shape [5] disagrees with the expected [4]",
+            ),
+            (
+                "image-size-3",
+                |r| { r.get("image_size").0.shape = vec![3]; r.i("image_size").push(1); },
+                "tensor 'image_size': shape [3] disagrees with the expected [2] ([H, W])",
+            ),
+        ];
+        for (label, mutate, expected) in cases {
+            let mut raw = Raw {
+                meta: base.meta.clone(),
+                tensors: base.tensors.clone(),
+            };
+            mutate(&mut raw);
+            let p = dir.path().join(format!("{label}.safetensors"));
+            raw.write(&p);
+            assert_eq!(
+                read_export(&p).unwrap_err().to_string(),
+                format!("{}: {expected}", p.display()),
+                "{label}"
+            );
+        }
+    }
+
+    #[test]
     fn exact_weight_message() {
         let dir = tempfile::tempdir().unwrap();
         let mut raw = Raw::from(&tiny(), &WriteOptions::default());
@@ -2137,10 +2214,30 @@ mod tests {
             std::fs::write(&p, bytes).unwrap();
             assert_same(&tiny(), &read_export(&p).unwrap(), 0.0);
         }
-        let e = read_export(d.join("absent.safetensors")).unwrap_err();
+        let absent = d.join("absent.safetensors");
+        let e = read_export(&absent).unwrap_err();
         assert!(matches!(
             e,
             FrontendError::Container(ContainerError::Io { .. })
         ));
+        // In words, not "No such file or directory (os error 2)" / "(os error 21)", whether
+        // the container comes from the extension or from the first bytes.
+        assert_eq!(e.to_string(), format!("{}: not found", absent.display()));
+        let absent = d.join("absent");
+        assert_eq!(
+            read_export(&absent).unwrap_err().to_string(),
+            format!("{}: not found", absent.display())
+        );
+        for folder in [
+            d.join("folder.safetensors"),
+            d.join("folder.npz"),
+            d.join("folder"),
+        ] {
+            std::fs::create_dir(&folder).unwrap();
+            assert_eq!(
+                read_export(&folder).unwrap_err().to_string(),
+                format!("{}: is a folder, expected a file", folder.display())
+            );
+        }
     }
 }

@@ -23,8 +23,17 @@
 //! folder, which may be memory-backed, when writing there fails — and memory-mapped, so that a large compressed
 //! `upmask` costs disk, not memory, and its rows are released after use like a STORED
 //! entry's ([`TensorSource::release`]). The declared uncompressed size is checked against the
-//! maximum DEFLATE ratio before anything is allocated. CRC-32 is verified for inflated
-//! entries (by the zip reader) but not for STORED entries read in place.
+//! maximum DEFLATE ratio before anything is allocated.
+//!
+//! # CRC-32
+//! Every entry's CRC-32 (which zip computes over the whole entry, `.npy` preamble included)
+//! is verified before its data is used, as `numpy.load` does: DEFLATE entries by the zip
+//! reader as they are inflated; STORED entries of at most [`CRC_AT_OPEN_MAX_BYTES`] (and the
+//! metadata) when the archive is opened, after their preamble has been parsed; larger STORED
+//! entries on the first [`TensorSource::view`] of their tensor, in one streaming pass that
+//! releases the mapped pages it touched, so that a 1 GB `upmask` is read once more (about
+//! 0.2 s of CPU on synth `euroc`, docs/performance.md) but does not stay resident. A
+//! mismatch is an error naming the file and the tensor, every time the tensor is asked for.
 //!
 //! Entries whose name does not end in `.npy` and directories are ignored.
 //!
@@ -33,7 +42,8 @@
 //! `__metadata__.npy` holding a 0-d NumPy unicode array (`'<U…'`, UTF-32LE) whose value is a
 //! JSON object of strings, i.e. what
 //! `np.savez(f, __metadata__=json.dumps({"format": "pvfusion-frontend", "version": "1"}), poses=…)`
-//! writes. It does not appear among the tensor names.
+//! writes. A 0-d byte string (`'|S…'`, from `json.dumps(…).encode()`) is accepted too when
+//! it is UTF-8. It does not appear among the tensor names.
 //!
 //! # Writer
 //! [`write_npz`] writes STORED entries (metadata first, then the tensors in the order given)
@@ -64,6 +74,15 @@ const MAX_NPY_HEADER: u64 = 1 << 20;
 /// 1032:1), used to refuse a declared size that no real stream could inflate to.
 const MAX_DEFLATE_RATIO: u64 = 1100;
 
+/// STORED entries up to this size (preamble and data) have their CRC-32 checked when the
+/// archive is opened; larger ones on the first read of their tensor, in one streaming pass
+/// that releases the mapped pages it touched (16 MiB: `upmask`, and `target`/`weight` of long
+/// sequences, are checked lazily).
+pub const CRC_AT_OPEN_MAX_BYTES: u64 = 16 << 20;
+
+/// Bytes hashed between two page releases in the lazy CRC-32 pass.
+const CRC_CHUNK: usize = 8 << 20;
+
 /// DEFLATE entries with at least this many data bytes are inflated into a memory-mapped
 /// temporary file instead of memory (64 MiB: a few hundred keyframes of `upmask` and more).
 pub const SPILL_MIN_BYTES: u64 = 64 << 20;
@@ -90,6 +109,8 @@ enum NpyType {
     Numeric(Dtype),
     /// Unicode string of this many UTF-32 code units.
     Unicode(usize),
+    /// Byte string of this many bytes (`|S…`, what NumPy makes of a Python `bytes`).
+    Bytes(usize),
 }
 
 impl NpyType {
@@ -97,6 +118,7 @@ impl NpyType {
         match self {
             NpyType::Numeric(d) => Some(d.size()),
             NpyType::Unicode(n) => n.checked_mul(4),
+            NpyType::Bytes(n) => Some(n),
         }
     }
 }
@@ -266,6 +288,7 @@ fn parse_descr(d: &str) -> Result<(NpyType, ByteOrder), String> {
         ('u', 8) => Dtype::U64,
         ('b', 1) => Dtype::Bool,
         ('U', n) => return Ok((NpyType::Unicode(n), order)),
+        ('S', n) => return Ok((NpyType::Bytes(n), order)),
         _ => return Err(format!("unsupported dtype '{d}'")),
     };
     Ok((NpyType::Numeric(dt), order))
@@ -355,8 +378,14 @@ fn read_npy_header(r: &mut impl Read, entry_len: u64) -> Result<NpyHeader, Strin
 
 #[derive(Debug)]
 enum Storage {
-    /// Absolute byte range of the array data in the mapped file.
-    Mapped { begin: usize, end: usize },
+    /// Absolute byte range of the array data in the mapped file; `crc` is the check of a
+    /// large entry still to be made on first use (`None`: checked when the archive was
+    /// opened).
+    Mapped {
+        begin: usize,
+        end: usize,
+        crc: Option<LazyCrc>,
+    },
     /// DEFLATE entry `index` of the archive, inflated on first use; `compressed` is the
     /// absolute byte range of its compressed stream in the mapped file.
     Deflated {
@@ -366,6 +395,18 @@ enum Storage {
         data_len: u64,
         cache: OnceLock<Inflated>,
     },
+}
+
+/// The CRC-32 check of a large STORED entry, made on the first read of its tensor.
+#[derive(Debug)]
+struct LazyCrc {
+    /// Absolute byte range of the whole entry (`.npy` preamble and data), which is what the
+    /// zip CRC-32 covers.
+    entry: (usize, usize),
+    /// The CRC-32 that the zip directory records.
+    stored: u32,
+    /// The CRC-32 of the entry's bytes, once computed.
+    computed: OnceLock<u32>,
 }
 
 #[derive(Debug)]
@@ -407,6 +448,53 @@ fn zip_err(path: &Path, e: impl std::fmt::Display) -> ContainerError {
     }
 }
 
+/// A failure to read the zip directory. The zip reader reports a directory cut short (the
+/// file ends inside it, or its records point past the end) as a bare "i/o error"; say what it
+/// means.
+fn zip_dir_err(path: &Path, e: zip::result::ZipError) -> ContainerError {
+    match e {
+        zip::result::ZipError::Io(io) => zip_err(
+            path,
+            format!("the central directory is truncated or damaged ({io})"),
+        ),
+        other => zip_err(path, other),
+    }
+}
+
+/// Whether `map` starts like a safetensors file: an 8-byte length that fits in the file,
+/// then a JSON object.
+fn looks_like_safetensors(map: &[u8]) -> bool {
+    let Some(n) = map.get(..8) else {
+        return false;
+    };
+    let n = u64::from_le_bytes([n[0], n[1], n[2], n[3], n[4], n[5], n[6], n[7]]);
+    map.get(8) == Some(&b'{') && n <= map.len() as u64 - 8
+}
+
+/// CRC-32 of `map[begin..end]` in one pass of [`CRC_CHUNK`]-byte chunks; with `release`,
+/// each chunk's pages are released from the resident set once hashed
+/// ([`release_map_range`]), so checking a 1 GB entry does not leave it resident.
+fn crc32_of(map: &Mmap, begin: usize, end: usize, release: bool) -> u32 {
+    let mut h = crc32fast::Hasher::new();
+    let mut at = begin;
+    while at < end {
+        let stop = end.min(at.saturating_add(CRC_CHUNK));
+        h.update(&map[at..stop]);
+        if release {
+            release_map_range(map, at, stop);
+        }
+        at = stop;
+    }
+    h.finalize()
+}
+
+/// The message of an entry whose bytes do not have the CRC-32 the zip directory records.
+fn crc_mismatch(stored: u32, computed: u32) -> String {
+    format!(
+        "CRC-32 mismatch (stored {stored:08x}, computed {computed:08x}): the archive is damaged"
+    )
+}
+
 impl NpzFile {
     /// Opens and maps `path`, reading the zip directory and every `.npy` preamble; DEFLATE
     /// entries of [`SPILL_MIN_BYTES`] or more are later inflated into a temporary file.
@@ -421,7 +509,17 @@ impl NpzFile {
         path: impl AsRef<Path>,
         spill_min_bytes: u64,
     ) -> Result<Self, ContainerError> {
-        let path = path.as_ref().to_path_buf();
+        Self::open_inner(path.as_ref(), spill_min_bytes, CRC_AT_OPEN_MAX_BYTES)
+    }
+
+    /// [`NpzFile::open_with_spill`] with another limit of the CRC-32 checks made at open time
+    /// (STORED entries of at most `crc_at_open_max` bytes; larger ones on first use).
+    fn open_inner(
+        path: &Path,
+        spill_min_bytes: u64,
+        crc_at_open_max: u64,
+    ) -> Result<Self, ContainerError> {
+        let path = path.to_path_buf();
         let len = file_len(&path)?;
         if len < 22 {
             return Err(ContainerError::TooShort {
@@ -432,18 +530,25 @@ impl NpzFile {
         }
         let map = map_file(&path)?;
         if !(map.starts_with(b"PK\x03\x04") || map.starts_with(b"PK\x05\x06")) {
+            let message = if looks_like_safetensors(&map) {
+                "wrong magic (expected 'PK'): the file is a safetensors container; name it .safetensors to read it as one"
+            } else {
+                "wrong magic (expected 'PK')"
+            };
             return Err(ContainerError::WrongFormat {
                 path,
                 expected: "zip (.npz)",
-                message: "wrong magic (expected 'PK')".into(),
+                message: message.into(),
             });
         }
         let mut archive =
-            zip::ZipArchive::new(Cursor::new(&map[..])).map_err(|e| zip_err(&path, e))?;
+            zip::ZipArchive::new(Cursor::new(&map[..])).map_err(|e| zip_dir_err(&path, e))?;
         let mut entries = BTreeMap::new();
         let mut metadata = BTreeMap::new();
         for index in 0..archive.len() {
-            let raw = archive.by_index_raw(index).map_err(|e| zip_err(&path, e))?;
+            let raw = archive
+                .by_index_raw(index)
+                .map_err(|e| zip_dir_err(&path, e))?;
             let full = raw.name().to_string();
             if raw.is_dir() {
                 continue;
@@ -463,6 +568,7 @@ impl NpzFile {
             let size = raw.size();
             let csize = raw.compressed_size();
             let data_start = raw.data_start();
+            let stored_crc = raw.crc32();
             drop(raw);
             let (header, storage) = match method {
                 zip::CompressionMethod::Stored => {
@@ -484,9 +590,17 @@ impl NpzFile {
                     }
                     let bytes = &map[begin as usize..end as usize];
                     let h = read_npy_header(&mut Cursor::new(bytes), size).map_err(bad)?;
+                    // The zip CRC-32 covers the whole entry, preamble included: checked
+                    // below, after the preamble and the size (more telling faults).
+                    let crc = Some(LazyCrc {
+                        entry: (begin as usize, end as usize),
+                        stored: stored_crc,
+                        computed: OnceLock::new(),
+                    });
                     let storage = Storage::Mapped {
                         begin: (begin + h.preamble_len) as usize,
                         end: end as usize,
+                        crc,
                     };
                     (h, storage)
                 }
@@ -526,7 +640,7 @@ impl NpzFile {
             let expected = checked_nbytes(&header.shape, item);
             let actual_dtype = match header.ty {
                 NpyType::Numeric(d) => Some(d),
-                NpyType::Unicode(_) => None,
+                NpyType::Unicode(_) | NpyType::Bytes(_) => None,
             };
             if expected != Some(data_len) {
                 return Err(ContainerError::SizeMismatch {
@@ -538,10 +652,23 @@ impl NpzFile {
                     actual: data_len,
                 });
             }
+            // Small STORED entries (and the metadata, read now) have their CRC-32 checked
+            // here; larger ones on the first read of their tensor (`tensor`).
+            let mut storage = storage;
+            if let Storage::Mapped { crc, .. } = &mut storage {
+                if size <= crc_at_open_max || name == METADATA_ENTRY {
+                    if let Some(c) = crc.take() {
+                        let computed = crc32fast::hash(&map[c.entry.0..c.entry.1]);
+                        if computed != c.stored {
+                            return Err(bad(crc_mismatch(c.stored, computed)));
+                        }
+                    }
+                }
+            }
             if name == METADATA_ENTRY {
-                let NpyType::Unicode(_) = header.ty else {
-                    return Err(bad("metadata entry is not a NumPy unicode string".into()));
-                };
+                if let NpyType::Numeric(_) = header.ty {
+                    return Err(bad("metadata entry is not a NumPy string".into()));
+                }
                 // A 0-d (or all-ones) shape: checked without a product that could overflow
                 // (for `<U0` the size check above passes for any shape).
                 if header.shape.iter().any(|&d| d != 1) {
@@ -551,7 +678,7 @@ impl NpzFile {
                     )));
                 }
                 let bytes = match &storage {
-                    Storage::Mapped { begin, end } => map[*begin..*end].to_vec(),
+                    Storage::Mapped { begin, end, .. } => map[*begin..*end].to_vec(),
                     Storage::Deflated { .. } => {
                         let mut f = archive.by_index(index).map_err(|e| zip_err(&path, e))?;
                         let mut v = Vec::new();
@@ -561,7 +688,11 @@ impl NpzFile {
                             .unwrap_or_default()
                     }
                 };
-                metadata = decode_metadata(&bytes, header.order).map_err(bad)?;
+                metadata = match header.ty {
+                    NpyType::Bytes(_) => decode_metadata_bytes(&bytes),
+                    _ => decode_metadata(&bytes, header.order),
+                }
+                .map_err(bad)?;
                 continue;
             }
             let Some(dtype) = actual_dtype else {
@@ -614,7 +745,23 @@ impl NpzFile {
             return Ok(None);
         };
         let bytes: &[u8] = match &e.storage {
-            Storage::Mapped { begin, end } => &self.map[*begin..*end],
+            Storage::Mapped { begin, end, crc } => {
+                if let Some(c) = crc {
+                    // One pass over the whole entry, its pages released as it goes: the
+                    // tensor is large, and its rows are read (and released) one at a time.
+                    let computed = *c
+                        .computed
+                        .get_or_init(|| crc32_of(&self.map, c.entry.0, c.entry.1, true));
+                    if computed != c.stored {
+                        return Err(ContainerError::BadTensor {
+                            path: self.path.clone(),
+                            tensor: name.to_string(),
+                            message: crc_mismatch(c.stored, computed),
+                        });
+                    }
+                }
+                &self.map[*begin..*end]
+            }
             Storage::Deflated {
                 index,
                 compressed,
@@ -787,7 +934,7 @@ impl TensorSource for NpzFile {
             return false;
         };
         match &e.storage {
-            Storage::Mapped { begin, end } => match row_range(*begin, *end, &e.shape, row) {
+            Storage::Mapped { begin, end, .. } => match row_range(*begin, *end, &e.shape, row) {
                 Some((b, end)) => release_map_range(&self.map, b, end),
                 None => false,
             },
@@ -820,7 +967,20 @@ fn decode_metadata(bytes: &[u8], order: ByteOrder) -> Result<BTreeMap<String, St
         };
         s.push(char::from_u32(u).ok_or_else(|| format!("invalid code point {u:#x} in metadata"))?);
     }
-    let s = s.trim_end_matches('\0');
+    metadata_from_json(s.trim_end_matches('\0'))
+}
+
+/// Decodes a byte-string (`|S…`) JSON metadata string: NumPy's form of a Python `bytes`
+/// (`np.savez(f, __metadata__=json.dumps(m).encode())`), accepted when it is UTF-8.
+fn decode_metadata_bytes(bytes: &[u8]) -> Result<BTreeMap<String, String>, String> {
+    let end = bytes.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+    let s = std::str::from_utf8(&bytes[..end])
+        .map_err(|e| format!("byte-string metadata is not UTF-8: {e}"))?;
+    metadata_from_json(s)
+}
+
+/// The metadata JSON object of strings.
+fn metadata_from_json(s: &str) -> Result<BTreeMap<String, String>, String> {
     let v: serde_json::Value =
         serde_json::from_str(s).map_err(|e| format!("metadata is not JSON: {e}"))?;
     let serde_json::Value::Object(m) = v else {
@@ -1225,6 +1385,7 @@ mod tests {
             let descr = match h.ty {
                 NpyType::Numeric(d) => npy_descr(d).unwrap().to_string(),
                 NpyType::Unicode(n) => format!("<U{n}"),
+                NpyType::Bytes(n) => format!("|S{n}"),
             };
             let ours = npy_preamble(&descr, &h.shape);
             assert_eq!(ours, entry[..h.preamble_len as usize], "{}", f.name());
@@ -1250,6 +1411,232 @@ mod tests {
             c.tensor("upmask").unwrap().unwrap().bytes(),
             npz.tensor("upmask").unwrap().unwrap().bytes()
         );
+    }
+
+    /// The CRC-32 the zip directory records for entry `name` of `bytes`, and the CRC-32 of
+    /// that entry's bytes as they are.
+    fn crcs(bytes: &[u8], name: &str) -> (u32, u32) {
+        let mut z = zip::ZipArchive::new(Cursor::new(bytes)).unwrap();
+        let i = z.index_for_name(name).unwrap();
+        let f = z.by_index_raw(i).unwrap();
+        let b = f.data_start() as usize;
+        (f.crc32(), crc32fast::hash(&bytes[b..b + f.size() as usize]))
+    }
+
+    #[test]
+    fn stored_entries_are_checked_against_their_crc32() {
+        // numpy.load refuses a STORED entry whose bytes do not have the recorded CRC-32;
+        // this reader read it silently (review F5).
+        let dir = tempfile::tempdir().unwrap();
+        let good = dir.path().join("good.npz");
+        write_simple(&good, &BTreeMap::new());
+        let bytes = std::fs::read(&good).unwrap();
+        let write = |name: &str, b: &[u8]| {
+            let p = dir.path().join(name);
+            std::fs::write(&p, b).unwrap();
+            p
+        };
+        // One bit of the last value of `a` (6.5).
+        let at = bytes
+            .windows(4)
+            .position(|w| w == 6.5f32.to_le_bytes())
+            .unwrap();
+        let mut flipped = bytes.clone();
+        flipped[at] ^= 0x01;
+        let p = write("flip.npz", &flipped);
+        let (stored, computed) = crcs(&flipped, "a.npy");
+        assert_ne!(stored, computed);
+        let expected = format!(
+            "{}: tensor 'a': CRC-32 mismatch (stored {stored:08x}, computed {computed:08x}): the archive is damaged",
+            p.display()
+        );
+        // A small entry is checked when the archive is opened.
+        assert_eq!(NpzFile::open(&p).unwrap_err().to_string(), expected);
+        // A large one on the first read of its tensor (here: every entry counts as large),
+        // and every time it is asked for; the other tensors read.
+        let f = NpzFile::open_inner(&p, SPILL_MIN_BYTES, 0).unwrap();
+        assert_eq!(
+            f.tensor("i").unwrap().unwrap().to_i64_vec(),
+            Some(vec![-1, 0, 7])
+        );
+        for _ in 0..2 {
+            assert_eq!(f.tensor("a").unwrap_err().to_string(), expected);
+        }
+        // The CRC covers the .npy preamble too: a padding space the header parser skips.
+        let at = bytes.windows(9).position(|w| w == b"(2, 3), }").unwrap() + 9;
+        assert_eq!(bytes[at], b' ');
+        let mut pad = bytes.clone();
+        pad[at] = b'x';
+        let p = write("pad.npz", &pad);
+        let e = NpzFile::open(&p).unwrap_err().to_string();
+        assert!(e.contains("tensor 'a': CRC-32 mismatch"), "{e}");
+        // The metadata entry is read at open, so it is checked there, whatever its size.
+        let meta = BTreeMap::from([("format".to_string(), "pvfusion-frontend".to_string())]);
+        write_simple(&good, &meta);
+        let mut m = std::fs::read(&good).unwrap();
+        let at = m
+            .windows(4)
+            .position(|w| w == (u32::from('f')).to_le_bytes())
+            .unwrap();
+        m[at] = b'F';
+        let p = write("meta.npz", &m);
+        let e = NpzFile::open_inner(&p, SPILL_MIN_BYTES, 0)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("tensor '__metadata__': CRC-32 mismatch"), "{e}");
+        // Valid archives pass both ways: ours and NumPy's.
+        let f = NpzFile::open_inner(&good, SPILL_MIN_BYTES, 0).unwrap();
+        assert_eq!(
+            f.tensor("a").unwrap().unwrap().slice_first_axis(1),
+            Some(vec![4.0, 5.0, 6.5])
+        );
+        let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/frontend/tiny.npz");
+        for limit in [0, CRC_AT_OPEN_MAX_BYTES] {
+            let f = NpzFile::open_inner(&fixture, SPILL_MIN_BYTES, limit).unwrap();
+            for name in f.names() {
+                assert!(f.tensor(name).unwrap().is_some(), "{name}");
+            }
+        }
+    }
+
+    #[test]
+    #[cfg(target_os = "linux")]
+    fn the_lazy_crc_pass_releases_the_pages_it_read() {
+        // 3 MiB in one STORED entry, checked on first use (limit 0): a flipped bit is found,
+        // and after the check — failed or passed — the entry is not resident; touching it
+        // afterwards is (so the measurement does see such pages).
+        let dir = tempfile::tempdir().unwrap();
+        let n = 3 << 18;
+        let entry_kib = (4 * n / 1024) as u64;
+        let specs = vec![TensorSpec::new("big", Dtype::F32, &[n])];
+        let good = dir.path().join("big.npz");
+        let r: Result<(), ContainerError> = write_npz(&good, &BTreeMap::new(), &specs, |_, s| {
+            s.write_f32s(&(0..n).map(|i| i as f32).collect::<Vec<_>>())
+        });
+        r.unwrap();
+        let mut bytes = std::fs::read(&good).unwrap();
+        let at = bytes.len() / 2;
+        bytes[at] ^= 0x04;
+        let bad = dir.path().join("bad.npz");
+        std::fs::write(&bad, &bytes).unwrap();
+        let rss = |p: &Path| crate::io::frontend::tests::mapped_rss_kib(p);
+        let f = NpzFile::open_inner(&bad, SPILL_MIN_BYTES, 0).unwrap();
+        let Some(before) = rss(&bad) else { return };
+        let e = f.tensor("big").unwrap_err().to_string();
+        assert!(e.contains("tensor 'big': CRC-32 mismatch"), "{e}");
+        let after = rss(&bad).unwrap();
+        assert!(
+            after < before + entry_kib / 8,
+            "{after} KiB resident after the check (before {before}, entry {entry_kib})"
+        );
+        let f = NpzFile::open_inner(&good, SPILL_MIN_BYTES, 0).unwrap();
+        let before = rss(&good).unwrap();
+        let view = f.tensor("big").unwrap().unwrap();
+        let after = rss(&good).unwrap();
+        assert!(
+            after < before + entry_kib / 8,
+            "{after} KiB resident after the check (before {before}, entry {entry_kib})"
+        );
+        let sum: u64 = view
+            .bytes()
+            .iter()
+            .step_by(1024)
+            .map(|&b| u64::from(b))
+            .sum();
+        std::hint::black_box(sum);
+        let touched = rss(&good).unwrap();
+        assert!(
+            touched >= entry_kib * 9 / 10,
+            "only {touched} KiB resident after touching every page"
+        );
+    }
+
+    #[test]
+    fn byte_string_metadata_is_read_as_utf8() {
+        // np.savez(f, __metadata__=json.dumps(m).encode()) stores a 0-d '|S…' array.
+        let dir = tempfile::tempdir().unwrap();
+        let one = |name: &str, descr: &str, payload: &[u8]| {
+            let mut npy = npy_preamble(descr, &[]);
+            npy.extend_from_slice(payload);
+            let p = dir.path().join(name);
+            let mut z = zip::ZipWriter::new(std::fs::File::create(&p).unwrap());
+            let o = zip::write::SimpleFileOptions::default()
+                .compression_method(zip::CompressionMethod::Stored);
+            z.start_file("__metadata__.npy", o).unwrap();
+            z.write_all(&npy).unwrap();
+            z.finish().unwrap();
+            NpzFile::open(&p)
+                .map(|f| f.metadata().clone())
+                .map_err(|e| e.to_string())
+        };
+        let json = r#"{"format": "pvfusion-frontend", "note": "ünï", "version": "1"}"#;
+        let m = one("s.npz", &format!("|S{}", json.len()), json.as_bytes()).unwrap();
+        assert_eq!(m.get("version").map(String::as_str), Some("1"));
+        assert_eq!(m.get("note").map(String::as_str), Some("ünï"));
+        // NumPy pads a shorter value with NULs up to the item size.
+        let mut padded = json.as_bytes().to_vec();
+        padded.extend_from_slice(&[0; 5]);
+        assert_eq!(
+            one("p.npz", &format!("|S{}", padded.len()), &padded).unwrap(),
+            m
+        );
+        let e = one("bad.npz", "|S4", &[b'{', 0xff, b'}', 0]).unwrap_err();
+        assert!(
+            e.contains("tensor '__metadata__'") && e.contains("not UTF-8"),
+            "{e}"
+        );
+        // Byte strings are for the metadata only.
+        let mut npy = npy_preamble("|S3", &[2]);
+        npy.extend_from_slice(b"abcdef");
+        let p = dir.path().join("t.npz");
+        let mut z = zip::ZipWriter::new(std::fs::File::create(&p).unwrap());
+        let o = zip::write::SimpleFileOptions::default()
+            .compression_method(zip::CompressionMethod::Stored);
+        z.start_file("poses.npy", o).unwrap();
+        z.write_all(&npy).unwrap();
+        z.finish().unwrap();
+        let e = NpzFile::open(&p).unwrap_err().to_string();
+        assert!(
+            e.contains("tensor 'poses'") && e.contains("only allowed for __metadata__"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn other_files_and_cut_directories_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        // A safetensors file under an .npz name: said so, as the reverse case is.
+        let st = dir.path().join("x.npz");
+        let header = br#"{"a":{"dtype":"F32","shape":[1],"data_offsets":[0,4]}}"#;
+        let mut b = (header.len() as u64).to_le_bytes().to_vec();
+        b.extend_from_slice(header);
+        b.extend_from_slice(&[0; 4]);
+        std::fs::write(&st, &b).unwrap();
+        assert_eq!(
+            NpzFile::open(&st).unwrap_err().to_string(),
+            format!(
+                "{}: not a zip (.npz) file: wrong magic (expected 'PK'): the file is a safetensors container; name it .safetensors to read it as one",
+                st.display()
+            )
+        );
+        std::fs::write(&st, [7u8; 64]).unwrap();
+        assert!(!NpzFile::open(&st)
+            .unwrap_err()
+            .to_string()
+            .contains("safetensors"));
+        // The end of the zip directory cut off (review: the last 10 bytes of an archive):
+        // the zip reader says only "i/o error".
+        let good = dir.path().join("good.npz");
+        write_simple(&good, &BTreeMap::new());
+        let bytes = std::fs::read(&good).unwrap();
+        let p = dir.path().join("cut.npz");
+        std::fs::write(&p, &bytes[..bytes.len() - 10]).unwrap();
+        let e = NpzFile::open(&p).unwrap_err().to_string();
+        let want = format!(
+            "{}: not a zip (.npz) file: the central directory is truncated or damaged (",
+            p.display()
+        );
+        assert!(e.starts_with(&want), "{e}");
     }
 
     /// A zip archive with one DEFLATE entry `a.npy` holding `values` as `<f4`.

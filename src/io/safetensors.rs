@@ -12,8 +12,13 @@
 //!
 //! [`SafeTensorsFile::open`] memory-maps the file and checks, before touching any tensor, that
 //! the header length fits in the file (and is at most [`MAX_HEADER_BYTES`]), that every
-//! tensor's byte range lies inside the data section, and that a tensor of a known dtype is
-//! exactly `product(shape) · dtype size` bytes long (checked arithmetic). A tensor of a dtype
+//! tensor's byte range lies inside the data section, that a tensor of a known dtype is
+//! exactly `product(shape) · dtype size` bytes long (checked arithmetic), that no name (and no
+//! key of `__metadata__` or of a tensor entry) appears twice — JSON parsers differ on which
+//! of two equal keys wins, so the header is parsed into a form that keeps both — and that the
+//! byte ranges tile the data section as the format requires: no two tensors share a byte, and
+//! no byte (between tensors, before the first or after the last) belongs to none, so that no
+//! tensor can be read from another's bytes. A tensor of a dtype
 //! this crate does not know is kept opaque: absent from the names, reported by
 //! [`TensorSource::unknown_dtype`] so that a reader asking for it can say why. Tensors are then decoded
 //! lazily from the map: [`TensorView::row`] gives one slice along the first axis (one keyframe
@@ -216,6 +221,30 @@ pub enum ContainerError {
         end: u64,
         /// Size of the data section.
         available: u64,
+    },
+    /// Two tensors claim some of the same bytes of the data section.
+    #[error("{}: tensors {tensors} overlap: data bytes {ranges} (in the safetensors format each tensor has bytes of its own)", path.display())]
+    Overlap {
+        /// The file.
+        path: PathBuf,
+        /// The two tensors, `'a' and 'b'` (the one that starts first, first).
+        tensors: String,
+        /// Their byte ranges relative to the data section, `0..16 and 8..24`. (Two strings
+        /// rather than names and offsets, to keep the error type small.)
+        ranges: String,
+    },
+    /// Bytes of the data section that no tensor claims (a hole between two tensors, or bytes
+    /// before the first or after the last).
+    #[error("{}: data bytes {begin}..{end} {place} belong to no tensor (the safetensors format allows no holes or trailing bytes)", path.display())]
+    Unclaimed {
+        /// The file.
+        path: PathBuf,
+        /// First unclaimed byte (relative to the data section).
+        begin: u64,
+        /// One past the last unclaimed byte.
+        end: u64,
+        /// Where they lie, e.g. `between tensors 'a' and 'b'`.
+        place: String,
     },
     /// A tensor's byte count disagrees with its shape and dtype.
     #[error("{}: tensor '{tensor}': {actual} data bytes but shape {shape:?} of {dtype} needs {expected}", path.display())]
@@ -557,29 +586,38 @@ impl std::fmt::Debug for SafeTensorsFile {
 /// before mapping).
 pub(crate) fn map_file(path: &Path) -> Result<Mmap, ContainerError> {
     if path.is_dir() {
-        return Err(ContainerError::Io {
-            path: path.to_path_buf(),
-            source: std::io::Error::other("is a folder, expected a file"),
-        });
+        return Err(io_error(
+            path,
+            std::io::Error::from(std::io::ErrorKind::IsADirectory),
+        ));
     }
-    let file = File::open(path).map_err(|e| ContainerError::Io {
-        path: path.to_path_buf(),
-        source: e,
-    })?;
+    let file = File::open(path).map_err(|e| io_error(path, e))?;
     // SAFETY: read-only map; see the module note about concurrent modification.
-    unsafe { Mmap::map(&file) }.map_err(|e| ContainerError::Io {
-        path: path.to_path_buf(),
-        source: e,
-    })
+    unsafe { Mmap::map(&file) }.map_err(|e| io_error(path, e))
 }
 
 pub(crate) fn file_len(path: &Path) -> Result<u64, ContainerError> {
     std::fs::metadata(path)
         .map(|m| m.len())
-        .map_err(|e| ContainerError::Io {
-            path: path.to_path_buf(),
-            source: e,
-        })
+        .map_err(|e| io_error(path, e))
+}
+
+/// A [`ContainerError::Io`] about `path`, saying "not found" and "is a folder, expected a
+/// file" instead of the bare OS texts ("No such file or directory (os error 2)", "Is a
+/// directory (os error 21)"); the error kind is kept.
+pub(crate) fn io_error(path: &Path, e: std::io::Error) -> ContainerError {
+    use std::io::ErrorKind;
+    let source = match e.kind() {
+        ErrorKind::NotFound => std::io::Error::new(ErrorKind::NotFound, "not found"),
+        ErrorKind::IsADirectory => {
+            std::io::Error::new(ErrorKind::IsADirectory, "is a folder, expected a file")
+        }
+        _ => e,
+    };
+    ContainerError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
 }
 
 impl SafeTensorsFile {
@@ -615,9 +653,9 @@ impl SafeTensorsFile {
         if (n > available || n > MAX_HEADER_BYTES) && map.get(8) != Some(&b'{') {
             // Not a container whose length field was damaged, but another kind of file.
             let message = if map.starts_with(b"ply") {
-                "the file is a PLY file (a mesh or cloud?), not a safetensors container"
+                "it is a PLY file (a mesh or cloud?)"
             } else {
-                "no JSON header after the 8-byte length: not a safetensors container"
+                "no JSON header after the 8-byte length"
             };
             return Err(ContainerError::WrongFormat {
                 path,
@@ -712,6 +750,197 @@ type ParsedHeader = (
     BTreeMap<String, String>,
 );
 
+/// A JSON value whose objects keep every key in the order written, a repeated key included.
+/// `serde_json::Value` keeps only the last of two equal keys, so a header that names a tensor
+/// twice would be read as the second entry without a word; with this form the parser sees
+/// both and refuses the file.
+#[derive(Clone, Debug, PartialEq)]
+enum Json {
+    Null,
+    Bool(bool),
+    Number(serde_json::Number),
+    String(String),
+    Array(Vec<Json>),
+    Object(Vec<(String, Json)>),
+}
+
+impl<'de> serde::Deserialize<'de> for Json {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Json, D::Error> {
+        struct V;
+        impl<'de> serde::de::Visitor<'de> for V {
+            type Value = Json;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str("a JSON value")
+            }
+            fn visit_unit<E>(self) -> Result<Json, E> {
+                Ok(Json::Null)
+            }
+            fn visit_bool<E>(self, v: bool) -> Result<Json, E> {
+                Ok(Json::Bool(v))
+            }
+            fn visit_i64<E>(self, v: i64) -> Result<Json, E> {
+                Ok(Json::Number(v.into()))
+            }
+            fn visit_u64<E>(self, v: u64) -> Result<Json, E> {
+                Ok(Json::Number(v.into()))
+            }
+            fn visit_f64<E>(self, v: f64) -> Result<Json, E> {
+                // JSON has no NaN or infinity, so `from_f64` always succeeds here.
+                Ok(serde_json::Number::from_f64(v).map_or(Json::Null, Json::Number))
+            }
+            fn visit_str<E>(self, v: &str) -> Result<Json, E> {
+                Ok(Json::String(v.to_string()))
+            }
+            fn visit_string<E>(self, v: String) -> Result<Json, E> {
+                Ok(Json::String(v))
+            }
+            fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut a: A) -> Result<Json, A::Error> {
+                let mut items = Vec::new();
+                while let Some(x) = a.next_element()? {
+                    items.push(x);
+                }
+                Ok(Json::Array(items))
+            }
+            fn visit_map<A: serde::de::MapAccess<'de>>(self, mut a: A) -> Result<Json, A::Error> {
+                let mut items = Vec::new();
+                while let Some(kv) = a.next_entry()? {
+                    items.push(kv);
+                }
+                Ok(Json::Object(items))
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+impl Json {
+    /// The value of `key` in an object (`None` for other values or a missing key).
+    fn get(&self, key: &str) -> Option<&Json> {
+        match self {
+            Json::Object(items) => items.iter().find(|(k, _)| k == key).map(|(_, v)| v),
+            _ => None,
+        }
+    }
+    fn as_str(&self) -> Option<&str> {
+        match self {
+            Json::String(s) => Some(s),
+            _ => None,
+        }
+    }
+    fn as_array(&self) -> Option<&[Json]> {
+        match self {
+            Json::Array(a) => Some(a),
+            _ => None,
+        }
+    }
+    fn as_u64(&self) -> Option<u64> {
+        match self {
+            Json::Number(n) => n.as_u64(),
+            _ => None,
+        }
+    }
+    /// The first key of an object that appears a second time, at any depth.
+    fn repeated_key(&self) -> Option<&str> {
+        match self {
+            Json::Array(a) => a.iter().find_map(Json::repeated_key),
+            Json::Object(items) => {
+                let mut seen = std::collections::HashSet::new();
+                items
+                    .iter()
+                    .find(|(k, _)| !seen.insert(k.as_str()))
+                    .map(|(k, _)| k.as_str())
+                    .or_else(|| items.iter().find_map(|(_, v)| v.repeated_key()))
+            }
+            _ => None,
+        }
+    }
+    /// The value as JSON text (for messages).
+    fn text(&self) -> String {
+        match self {
+            Json::Null => "null".into(),
+            Json::Bool(b) => b.to_string(),
+            Json::Number(n) => n.to_string(),
+            Json::String(s) => serde_json::to_string(s).unwrap_or_default(),
+            Json::Array(a) => format!(
+                "[{}]",
+                a.iter().map(Json::text).collect::<Vec<_>>().join(",")
+            ),
+            Json::Object(items) => format!(
+                "{{{}}}",
+                items
+                    .iter()
+                    .map(|(k, v)| format!(
+                        "{}:{}",
+                        serde_json::to_string(k).unwrap_or_default(),
+                        v.text()
+                    ))
+                    .collect::<Vec<_>>()
+                    .join(",")
+            ),
+        }
+    }
+}
+
+/// Checks that the tensors' byte ranges (relative to the data section, each already inside
+/// it) tile the data section as the safetensors format requires: no two tensors share a byte,
+/// and every byte belongs to a tensor (no hole between tensors, none before the first or after
+/// the last). A tensor of zero bytes claims nothing and may sit anywhere. Overlaps are looked
+/// for first: a tensor pointed at another's bytes also leaves its own bytes unclaimed, and the
+/// overlap is the fault to name.
+fn check_layout(
+    path: &Path,
+    ranges: &mut [(u64, u64, &str)],
+    data_len: u64,
+) -> Result<(), ContainerError> {
+    ranges.sort_unstable();
+    let claimed = || ranges.iter().filter(|r| r.1 > r.0);
+    // The tensor that reaches furthest so far (ranges by start): one that starts before its
+    // end shares bytes with it.
+    let mut reach: Option<(u64, u64, &str)> = None;
+    for &(begin, end, name) in claimed() {
+        if let Some((b0, e0, first)) = reach {
+            if begin < e0 {
+                return Err(ContainerError::Overlap {
+                    path: path.to_path_buf(),
+                    tensors: format!("'{first}' and '{name}'"),
+                    ranges: format!("{b0}..{e0} and {begin}..{end}"),
+                });
+            }
+        }
+        reach = Some((begin, end, name));
+    }
+    // No overlap: consecutive ranges must touch, from byte 0 to the end.
+    let mut pos = 0;
+    let mut prev: Option<&str> = None;
+    for &(begin, end, name) in claimed() {
+        if begin > pos {
+            return Err(ContainerError::Unclaimed {
+                path: path.to_path_buf(),
+                begin: pos,
+                end: begin,
+                place: match prev {
+                    Some(prev) => format!("between tensors '{prev}' and '{name}'"),
+                    None => format!("before the first tensor '{name}'"),
+                },
+            });
+        }
+        pos = end;
+        prev = Some(name);
+    }
+    if pos < data_len {
+        return Err(ContainerError::Unclaimed {
+            path: path.to_path_buf(),
+            begin: pos,
+            end: data_len,
+            place: match prev {
+                Some(last) => format!("after the last tensor '{last}'"),
+                None => "of a file whose header declares no tensor data".to_string(),
+            },
+        });
+    }
+    Ok(())
+}
+
 fn parse_header(
     path: &Path,
     header: &[u8],
@@ -723,28 +952,46 @@ fn parse_header(
         message,
     };
     let text = std::str::from_utf8(header).map_err(|e| bad(format!("not UTF-8: {e}")))?;
-    let value: serde_json::Value =
-        serde_json::from_str(text).map_err(|e| bad(format!("invalid JSON: {e}")))?;
-    let serde_json::Value::Object(obj) = value else {
+    let value: Json = serde_json::from_str(text).map_err(|e| bad(format!("invalid JSON: {e}")))?;
+    let Json::Object(obj) = value else {
         return Err(bad("the header is not a JSON object".into()));
     };
+    // A name given twice: serde_json (and the reference library) would keep the last entry.
+    let mut seen = std::collections::HashSet::new();
+    if let Some((name, _)) = obj.iter().find(|(k, _)| !seen.insert(k.as_str())) {
+        return Err(if name == "__metadata__" {
+            bad("'__metadata__' appears twice (duplicate JSON key)".into())
+        } else {
+            ContainerError::BadTensor {
+                path: path.to_path_buf(),
+                tensor: name.clone(),
+                message: "appears twice in the header (duplicate JSON key)".into(),
+            }
+        });
+    }
     let data_len = (file_len - data_start) as u64;
     let mut metadata = BTreeMap::new();
     let mut tensors = BTreeMap::new();
     let mut opaque = BTreeMap::new();
+    let mut ranges: Vec<(u64, u64, String)> = Vec::with_capacity(obj.len());
     for (name, v) in obj {
         if name == "__metadata__" {
-            let serde_json::Value::Object(m) = v else {
+            let Json::Object(m) = v else {
                 return Err(bad("'__metadata__' is not an object".into()));
             };
             for (k, v) in m {
                 match v {
-                    serde_json::Value::String(s) => {
-                        metadata.insert(k, s);
+                    Json::String(s) => {
+                        if metadata.insert(k.clone(), s).is_some() {
+                            return Err(bad(format!(
+                                "'__metadata__' key '{k}' appears twice (duplicate JSON key)"
+                            )));
+                        }
                     }
                     other => {
                         return Err(bad(format!(
-                            "'__metadata__' value of '{k}' is not a string: {other}"
+                            "'__metadata__' value of '{k}' is not a string: {}",
+                            other.text()
                         )))
                     }
                 }
@@ -756,27 +1003,32 @@ fn parse_header(
             tensor: name.clone(),
             message,
         };
-        let serde_json::Value::Object(t) = v else {
+        if !matches!(v, Json::Object(_)) {
             return Err(bad_t("header entry is not an object".into()));
-        };
-        let dtype_s = t
+        }
+        if let Some(k) = v.repeated_key() {
+            return Err(bad_t(format!(
+                "header entry has '{k}' twice (duplicate JSON key)"
+            )));
+        }
+        let dtype_s = v
             .get("dtype")
-            .and_then(|d| d.as_str())
+            .and_then(Json::as_str)
             .ok_or_else(|| bad_t("missing or non-string 'dtype'".into()))?;
         let dtype = Dtype::from_name(dtype_s);
-        let shape = t
+        let shape = v
             .get("shape")
-            .and_then(|s| s.as_array())
+            .and_then(Json::as_array)
             .ok_or_else(|| bad_t("missing or non-array 'shape'".into()))?
             .iter()
             .map(|d| d.as_u64().and_then(|d| usize::try_from(d).ok()))
             .collect::<Option<Vec<usize>>>()
             .ok_or_else(|| bad_t("'shape' has a non-integer or negative entry".into()))?;
-        let offs = t
+        let offs = v
             .get("data_offsets")
-            .and_then(|s| s.as_array())
+            .and_then(Json::as_array)
             .ok_or_else(|| bad_t("missing or non-array 'data_offsets'".into()))?;
-        let (begin, end) = match offs.as_slice() {
+        let (begin, end) = match offs {
             [a, b] => match (a.as_u64(), b.as_u64()) {
                 (Some(a), Some(b)) => (a, b),
                 _ => return Err(bad_t("'data_offsets' entries are not integers".into())),
@@ -794,9 +1046,11 @@ fn parse_header(
         }
         // A dtype this crate does not know (F8_E4M3, C64, …): kept as opaque, so that an
         // extra tensor a reader never asks for does not make the file unreadable; asking for
-        // it gives `UnknownDtype` (see `TensorSource::unknown_dtype`).
+        // it gives `UnknownDtype` (see `TensorSource::unknown_dtype`). Its bytes still count
+        // in the layout check.
         let Some(dtype) = dtype else {
-            opaque.insert(name, dtype_s.to_string());
+            opaque.insert(name.clone(), dtype_s.to_string());
+            ranges.push((begin, end, name));
             continue;
         };
         let expected = checked_nbytes(&shape, dtype.size());
@@ -817,8 +1071,14 @@ fn parse_header(
             begin: data_start + begin as usize,
             end: data_start + end as usize,
         };
-        tensors.insert(name, entry);
+        tensors.insert(name.clone(), entry);
+        ranges.push((begin, end, name));
     }
+    let mut by_offset: Vec<(u64, u64, &str)> = ranges
+        .iter()
+        .map(|(b, e, n)| (*b, *e, n.as_str()))
+        .collect();
+    check_layout(path, &mut by_offset, data_len)?;
     Ok((metadata, tensors, opaque))
 }
 
@@ -1348,6 +1608,230 @@ mod tests {
             SafeTensorsFile::open(&p),
             Err(ContainerError::BadHeader { .. })
         ));
+    }
+
+    #[test]
+    fn a_name_given_twice_in_the_header_is_refused() {
+        // serde_json alone keeps the last of two equal keys: an invalid first `poses` entry
+        // would be ignored and the second one read (review F10).
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let data = [0u8; 8];
+        let open = |name: &str, header: &str| {
+            let p = write_bytes(d, name, &raw_file(header, &data));
+            let e = SafeTensorsFile::open(&p).unwrap_err().to_string();
+            (p, e)
+        };
+        let (p, e) = open(
+            "dup.safetensors",
+            r#"{"poses":{"dtype":"I32","shape":[2],"data_offsets":[0,8]},"poses":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}}"#,
+        );
+        assert_eq!(
+            e,
+            format!(
+                "{}: tensor 'poses': appears twice in the header (duplicate JSON key)",
+                p.display()
+            )
+        );
+        let (p, e) = open(
+            "dupmeta.safetensors",
+            r#"{"__metadata__":{"version":"1"},"t":{"dtype":"F32","shape":[2],"data_offsets":[0,8]},"__metadata__":{"version":"2"}}"#,
+        );
+        assert_eq!(
+            e,
+            format!(
+                "{}: malformed header: '__metadata__' appears twice (duplicate JSON key)",
+                p.display()
+            )
+        );
+        let (_, e) = open(
+            "dupkey.safetensors",
+            r#"{"__metadata__":{"version":"2","version":"1"},"t":{"dtype":"F32","shape":[2],"data_offsets":[0,8]}}"#,
+        );
+        assert!(
+            e.ends_with("'__metadata__' key 'version' appears twice (duplicate JSON key)"),
+            "{e}"
+        );
+        let (_, e) = open(
+            "dupfield.safetensors",
+            r#"{"t":{"dtype":"I32","dtype":"F32","shape":[2],"data_offsets":[0,8]}}"#,
+        );
+        assert!(
+            e.ends_with("tensor 't': header entry has 'dtype' twice (duplicate JSON key)"),
+            "{e}"
+        );
+        // Equal once the escapes are decoded (what a reader compares).
+        let (_, e) = open(
+            "dupescape.safetensors",
+            r#"{"t":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"\u0074":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}}"#,
+        );
+        assert!(
+            e.ends_with("tensor 't': appears twice in the header (duplicate JSON key)"),
+            "{e}"
+        );
+        // Distinct names (one a prefix of another, written with an escape) are fine.
+        let p = write_bytes(
+            d,
+            "ok.safetensors",
+            &raw_file(
+                r#"{"t":{"dtype":"F32","shape":[1],"data_offsets":[0,4]},"t\u0031":{"dtype":"F32","shape":[1],"data_offsets":[4,8]}}"#,
+                &data,
+            ),
+        );
+        assert_eq!(SafeTensorsFile::open(&p).unwrap().names(), vec!["t", "t1"]);
+    }
+
+    #[test]
+    fn the_tensors_must_tile_the_data_section() {
+        // The safetensors format: each tensor has bytes of its own and every byte of the data
+        // section belongs to one. Overlaps (review F10: `disps` read from `damping`'s bytes),
+        // holes and trailing bytes are refused, naming the tensors around the fault.
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let t = |name: &str, dtype: &str, n: usize, b: usize| {
+            format!(
+                r#""{name}":{{"dtype":"{dtype}","shape":[{n}],"data_offsets":[{b},{}]}}"#,
+                b + 4 * n
+            )
+        };
+        let open = |file: &str, entries: &[String], data_len: usize| {
+            let header = format!("{{{}}}", entries.join(","));
+            let p = write_bytes(d, file, &raw_file(&header, &vec![0u8; data_len]));
+            SafeTensorsFile::open(&p).map_err(|e| (p, e.to_string()))
+        };
+        let (p, e) = open(
+            "overlap.safetensors",
+            &[t("damping", "F32", 4, 0), t("disps", "F32", 4, 8)],
+            24,
+        )
+        .unwrap_err();
+        assert_eq!(
+            e,
+            format!(
+                "{}: tensors 'damping' and 'disps' overlap: data bytes 0..16 and 8..24 (in the safetensors format each tensor has bytes of its own)",
+                p.display()
+            )
+        );
+        // Review F10's file: `disps` pointed at `damping`'s bytes, which also leaves its own
+        // bytes unclaimed; the overlap is what is named.
+        let (_, e) = open(
+            "pointed.safetensors",
+            &[
+                t("poses", "F32", 2, 0),
+                t("disps", "F32", 2, 16),
+                t("damping", "F32", 2, 16),
+            ],
+            24,
+        )
+        .unwrap_err();
+        assert!(
+            e.contains("tensors 'damping' and 'disps' overlap: data bytes 16..24 and 16..24"),
+            "{e}"
+        );
+        // The same bytes twice, and a tensor inside another (listed in either order).
+        let (_, e) = open(
+            "same.safetensors",
+            &[t("jj", "I32", 2, 0), t("ii", "I32", 2, 0)],
+            8,
+        )
+        .unwrap_err();
+        assert!(e.contains("tensors 'ii' and 'jj' overlap"), "{e}");
+        let (_, e) = open(
+            "inside.safetensors",
+            &[t("small", "F32", 1, 4), t("big", "F32", 4, 0)],
+            16,
+        )
+        .unwrap_err();
+        assert!(
+            e.contains("tensors 'big' and 'small' overlap: data bytes 0..16 and 4..8"),
+            "{e}"
+        );
+        // A tensor of unknown dtype still claims its bytes.
+        let (_, e) = open(
+            "opaque.safetensors",
+            &[t("a", "F32", 2, 0), t("fp8", "F8_E4M3", 1, 4)],
+            8,
+        )
+        .unwrap_err();
+        assert!(e.contains("tensors 'a' and 'fp8' overlap"), "{e}");
+        let (p, e) = open(
+            "hole.safetensors",
+            &[t("a", "F32", 1, 0), t("b", "F32", 1, 8)],
+            12,
+        )
+        .unwrap_err();
+        assert_eq!(
+            e,
+            format!(
+                "{}: data bytes 4..8 between tensors 'a' and 'b' belong to no tensor (the safetensors format allows no holes or trailing bytes)",
+                p.display()
+            )
+        );
+        let (_, e) = open("before.safetensors", &[t("a", "F32", 1, 4)], 8).unwrap_err();
+        assert!(
+            e.contains("data bytes 0..4 before the first tensor 'a' belong to no tensor"),
+            "{e}"
+        );
+        let (_, e) = open("trailing.safetensors", &[t("a", "F32", 1, 0)], 11).unwrap_err();
+        assert!(
+            e.contains("data bytes 4..11 after the last tensor 'a' belong to no tensor"),
+            "{e}"
+        );
+        let (_, e) = open("none.safetensors", &[], 3).unwrap_err();
+        assert!(
+            e.contains("data bytes 0..3 of a file whose header declares no tensor data"),
+            "{e}"
+        );
+        // Accepted: contiguous tensors in any header order, a zero-byte tensor anywhere (it
+        // claims no byte), an empty data section, and a header padded with spaces (as the
+        // reference library and the DROID exporter write it).
+        let f = open(
+            "ok.safetensors",
+            &[
+                t("b", "F32", 2, 4),
+                t("z", "F32", 0, 6),
+                t("a", "F32", 1, 0),
+            ],
+            12,
+        )
+        .unwrap();
+        assert_eq!(f.names(), vec!["a", "b", "z"]);
+        assert!(open("empty.safetensors", &[], 0).is_ok());
+        let padded = format!("{{{}}}{}", t("a", "F32", 1, 0), " ".repeat(13));
+        let p = write_bytes(d, "padded.safetensors", &raw_file(&padded, &[0; 4]));
+        assert!(SafeTensorsFile::open(&p).is_ok());
+    }
+
+    #[test]
+    fn another_kind_of_file_is_named_in_one_phrase() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = write_bytes(dir.path(), "x.safetensors", b"hello world, not tensors");
+        assert_eq!(
+            SafeTensorsFile::open(&p).unwrap_err().to_string(),
+            format!(
+                "{}: not a safetensors file: no JSON header after the 8-byte length",
+                p.display()
+            )
+        );
+        let p = write_bytes(dir.path(), "m.safetensors", b"ply\nformat ascii 1.0\n");
+        assert_eq!(
+            SafeTensorsFile::open(&p).unwrap_err().to_string(),
+            format!(
+                "{}: not a safetensors file: it is a PLY file (a mesh or cloud?)",
+                p.display()
+            )
+        );
+        // Missing file and folder: said in words, not as an OS error number.
+        let absent = dir.path().join("absent.safetensors");
+        let e = SafeTensorsFile::open(&absent).unwrap_err();
+        assert_eq!(e.to_string(), format!("{}: not found", absent.display()));
+        assert!(
+            matches!(e, ContainerError::Io { ref source, .. } if source.kind() == std::io::ErrorKind::NotFound)
+        );
+        assert_eq!(
+            SafeTensorsFile::open(dir.path()).unwrap_err().to_string(),
+            format!("{}: is a folder, expected a file", dir.path().display())
+        );
     }
 
     #[test]

@@ -182,8 +182,28 @@ pub fn default_frontend(dataset: &Path) -> PathBuf {
     dataset.join("frontend.safetensors")
 }
 
+/// One line when the export path is not a file — "PATH: not found" or "PATH: is a folder,
+/// expected the export file" — naming where the path came from: `--frontend` (`given`) or the
+/// default [`default_frontend`]. `None` when it is a file, or when it cannot be examined (the
+/// reader then reports why).
+pub fn frontend_path_problem(frontend: &Path, given: bool) -> Option<String> {
+    let fault = match std::fs::metadata(frontend) {
+        Ok(m) if m.is_dir() => "is a folder, expected the export file",
+        Ok(_) => return None,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => "not found",
+        Err(_) => return None,
+    };
+    let origin = if given {
+        "given by --frontend"
+    } else {
+        "the default export DATASET/frontend.safetensors; name another with --frontend"
+    };
+    Some(format!("{}: {fault} ({origin})", frontend.display()))
+}
+
 /// Checks `dataset` and its export (`frontend`, default [`default_frontend`]).
 pub fn check(dataset: &Path, frontend: Option<&Path>) -> CheckReport {
+    let given = frontend.is_some();
     let frontend = frontend
         .map(Path::to_path_buf)
         .unwrap_or_else(|| default_frontend(dataset));
@@ -206,12 +226,18 @@ pub fn check(dataset: &Path, frontend: Option<&Path>) -> CheckReport {
             None
         }
     };
-    let export = match read_export(&frontend) {
-        Ok(x) => Some(x),
-        Err(e) => {
-            report.problems.push(e.to_string());
+    let export = match frontend_path_problem(&frontend, given) {
+        Some(p) => {
+            report.problems.push(p);
             None
         }
+        None => match read_export(&frontend) {
+            Ok(x) => Some(x),
+            Err(e) => {
+                report.problems.push(e.to_string());
+                None
+            }
+        },
     };
 
     if let Some(ds) = &ds {
@@ -419,6 +445,50 @@ pub(crate) fn nearest_within(stamps: &[u64], t: u64, tol: u64) -> Option<usize> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_missing_or_folder_export_names_the_option_that_gave_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dir.path();
+        let default = default_frontend(ds);
+        let given = ds.join("mine.npz");
+        assert_eq!(
+            frontend_path_problem(&default, false),
+            Some(format!(
+                "{}: not found (the default export DATASET/frontend.safetensors; name another with --frontend)",
+                default.display()
+            ))
+        );
+        assert_eq!(
+            frontend_path_problem(&given, true),
+            Some(format!(
+                "{}: not found (given by --frontend)",
+                given.display()
+            ))
+        );
+        std::fs::create_dir(&given).unwrap();
+        assert_eq!(
+            frontend_path_problem(&given, true),
+            Some(format!(
+                "{}: is a folder, expected the export file (given by --frontend)",
+                given.display()
+            ))
+        );
+        std::fs::write(&default, b"x").unwrap();
+        assert_eq!(frontend_path_problem(&default, false), None);
+        // `check` reports it as its one export problem (the dataset's own problem aside).
+        std::fs::remove_file(&default).unwrap();
+        let r = check(ds, None);
+        let p: Vec<_> = r
+            .problems
+            .iter()
+            .filter(|p| p.contains("frontend"))
+            .collect();
+        assert_eq!(p.len(), 1, "{:?}", r.problems);
+        assert!(p[0].ends_with("name another with --frontend)"), "{}", p[0]);
+        let r = check(ds, Some(&given));
+        assert!(r.problems.iter().any(|p| p.ends_with("is a folder, expected the export file (given by --frontend)")), "{:?}", r.problems);
+    }
 
     #[test]
     fn nearest_within_tolerance() {

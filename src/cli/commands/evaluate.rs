@@ -83,11 +83,18 @@ pub fn params(a: &EvaluateArgs) -> Result<EvaluateParams> {
             tau: positive("--tau", a.tau)?,
         },
         observed_only: match (a.observed_only, &a.dataset) {
-            (true, Some(d)) => Some(
-                a.frontend
+            (true, Some(d)) => {
+                let frontend = a
+                    .frontend
                     .clone()
-                    .unwrap_or_else(|| pvfusion::pipeline::check::default_frontend(d)),
-            ),
+                    .unwrap_or_else(|| pvfusion::pipeline::check::default_frontend(d));
+                let given = a.frontend.is_some();
+                if let Some(p) = pvfusion::pipeline::check::frontend_path_problem(&frontend, given)
+                {
+                    bail!("{p}");
+                }
+                Some(frontend)
+            }
             _ => None,
         },
         uncertainty_bins: match a.uncertainty_bins {

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 use anyhow::{bail, Result};
 use pvfusion::ba::{BaParams, SolverChoice};
 use pvfusion::filter::{DroidFilterOptions, DroidNeighbours};
-use pvfusion::pipeline::check::default_frontend;
+use pvfusion::pipeline::check::{default_frontend, frontend_path_problem};
 use pvfusion::pipeline::fusion::{
     check_mesh_colors, BoundRule, DepthFilter, FusionParams, MeshColors, MeshFormat,
 };
@@ -282,6 +282,9 @@ pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
         .frontend
         .clone()
         .unwrap_or_else(|| default_frontend(&a.dataset));
+    if let Some(problem) = frontend_path_problem(&frontend, a.frontend.is_some()) {
+        bail!("{problem}");
+    }
     // Refuse before anything proportional to the export is allocated: the estimate needs
     // only the tensor shapes of the header (a malformed header is reported by the reader).
     // What the estimate leaves is the TSDF's share, checked as it grows.
