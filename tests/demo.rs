@@ -60,6 +60,14 @@ fn tiny_weighted_fusion_is_more_accurate_than_the_raw_baseline() {
         assert!(out.join(f).is_file(), "{f} not written");
     }
     let d: Value = serde_json::from_slice(&std::fs::read(out.join("demo.json")).unwrap()).unwrap();
+    // The demo's own 8 keyframes align without a warning: enough of them, and not so close
+    // to a line that the rotation about it is loose (conditioning 3.1e-3 ≥ 1e-3).
+    let err = stderr(&o);
+    assert!(!err.contains("warning: trajectory alignment"), "{err}");
+    let c = d["trajectory"]["conditioning"].as_f64().unwrap();
+    assert!(c >= pvfusion::eval::umeyama::CONDITIONING_WARN, "{c}");
+    assert_eq!(d["trajectory"]["matched"], 8);
+    assert_eq!(d["sweep"]["warnings"], serde_json::json!([]));
     let (w, b) = (
         rmse(&d, "weighted", "accuracy"),
         rmse(&d, "baseline", "accuracy"),

@@ -353,18 +353,7 @@ fn euroc_folder(root: &Path, body_from_cam: Se3) -> Vec<(u64, Se3)> {
         rate_hz: Some(20.0),
     };
     std::fs::write(cam.join("sensor.yaml"), sensor_yaml_text(&calib)).unwrap();
-    let rows: Vec<(u64, Se3)> = (0..300u64)
-        .map(|i| {
-            let a = i as f64 * 0.01;
-            (
-                1_403_636_579_000_000_000 + i * 5_000_000,
-                Se3::new(
-                    UnitQuaternion::from_scaled_axis(Vector3::new(0.1 * a, -0.05, a)),
-                    Vector3::new(1.0 + 0.5 * a.cos(), 0.7 + 0.5 * a.sin(), 0.5 + 0.1 * a),
-                ),
-            )
-        })
-        .collect();
+    let rows = helix_rows();
     let images: Vec<(u64, String)> = rows
         .iter()
         .step_by(10)
@@ -377,6 +366,23 @@ fn euroc_folder(root: &Path, body_from_cam: Se3) -> Vec<(u64, Se3)> {
     rows
 }
 
+/// The ground truth of [`euroc_folder`]: `world_from_body` at 200 Hz on a helix (radius
+/// 0.5 m, 0.01 rad and 1 mm up per sample), 300 samples.
+fn helix_rows() -> Vec<(u64, Se3)> {
+    (0..300u64)
+        .map(|i| {
+            let a = i as f64 * 0.01;
+            (
+                1_403_636_579_000_000_000 + i * 5_000_000,
+                Se3::new(
+                    UnitQuaternion::from_scaled_axis(Vector3::new(0.1 * a, -0.05, a)),
+                    Vector3::new(1.0 + 0.5 * a.cos(), 0.7 + 0.5 * a.sin(), 0.5 + 0.1 * a),
+                ),
+            )
+        })
+        .collect()
+}
+
 /// The estimate's frame: `gt_from_est` with scale 0.25 (the estimate is 4× too large).
 fn known_gt_from_est() -> Sim3 {
     Sim3 {
@@ -386,25 +392,34 @@ fn known_gt_from_est() -> Sim3 {
     }
 }
 
-/// Dataset, trajectory (keyframes 1 ms off the GT samples, in the estimate's frame), GT
-/// cloud and the same cloud in the estimate's frame.
-fn trajectory_scene(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
-    let body_from_cam = Se3::new(
+/// cam0's `T_BS` in [`trajectory_scene`]'s dataset.
+fn scene_body_from_cam() -> Se3 {
+    Se3::new(
         UnitQuaternion::from_scaled_axis(Vector3::new(-0.02, 0.01, 1.57)),
         Vector3::new(-0.02, 0.06, 0.01),
-    );
-    let rows = euroc_folder(&dir.join("ds"), body_from_cam);
+    )
+}
+
+/// Keyframes of [`trajectory_scene`] at the given ground-truth rows: stamped 1 ms after them,
+/// the true camera poses in the estimate's frame.
+fn scene_keyframes(rows: &[(u64, Se3)]) -> Vec<(i64, Se3)> {
     let est_from_gt = known_gt_from_est().inverse();
-    let kf: Vec<(i64, Se3)> = rows
-        .iter()
-        .step_by(10)
+    rows.iter()
         .map(|(t, wb)| {
             (
                 *t as i64 + 1_000_000,
-                est_from_gt.transform_pose(&wb.compose(&body_from_cam)),
+                est_from_gt.transform_pose(&wb.compose(&scene_body_from_cam())),
             )
         })
-        .collect();
+        .collect()
+}
+
+/// Dataset, trajectory (keyframes 1 ms off the GT samples, in the estimate's frame), GT
+/// cloud and the same cloud in the estimate's frame.
+fn trajectory_scene(dir: &Path) -> (std::path::PathBuf, std::path::PathBuf) {
+    let rows = euroc_folder(&dir.join("ds"), scene_body_from_cam());
+    let est_from_gt = known_gt_from_est().inverse();
+    let kf = scene_keyframes(&rows.iter().step_by(10).copied().collect::<Vec<_>>());
     let traj = dir.join("trajectory.txt");
     pvfusion::io::trajectory::write_tum_ns_file(&traj, &kf).unwrap();
     let gt_pts = box_cloud();
@@ -940,4 +955,442 @@ fn observed_only_prunes_the_ground_truth_to_what_the_keyframes_saw() {
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
+}
+
+/// `pvfusion evaluate ARGS` under `ulimit -v` (3 GB), so that a regression that reads
+/// `/dev/zero` whole fails with an allocation error instead of exhausting the machine; killed
+/// after `secs` seconds.
+fn evaluate_limited(args: &[&std::ffi::OsStr], secs: u64) -> std::process::Output {
+    let bin = assert_cmd::cargo::cargo_bin("pvfusion");
+    let mut c = std::process::Command::new("sh");
+    c.arg("-c")
+        .arg("ulimit -v 3000000; exec timeout \"$0\" \"$@\"")
+        .arg(secs.to_string())
+        .arg(bin)
+        .arg("evaluate")
+        .args(args);
+    c.env_remove("RUST_LOG");
+    c.output().unwrap()
+}
+
+#[cfg(unix)]
+#[test]
+fn inputs_that_are_not_regular_files_are_refused_at_once_naming_the_option() {
+    // Before: `--gt /dev/zero` was read until the kernel killed the process (18 GB),
+    // `/dev/urandom` as the mesh ran past every timeout, a FIFO blocked forever.
+    let dir = tempfile::tempdir().unwrap();
+    let (est, traj) = trajectory_scene(dir.path());
+    let gt = dir.path().join("gt.ply");
+    let ds = dir.path().join("ds");
+    let report = dir.path().join("r.json");
+    let fifo = dir.path().join("fifo.ply");
+    assert!(std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .unwrap()
+        .success());
+    let os = |p: &Path| p.as_os_str().to_owned();
+    let s = |x: &str| std::ffi::OsString::from(x);
+    let zero = s("/dev/zero");
+    let cases: Vec<(Vec<std::ffi::OsString>, String)> = vec![
+        (
+            vec![os(&est), s("--gt"), zero.clone(), s("--align"), s("none")],
+            "/dev/zero: --gt: not a regular file (a character device)".into(),
+        ),
+        (
+            vec![
+                s("/dev/urandom"),
+                s("--gt"),
+                os(&gt),
+                s("--align"),
+                s("none"),
+            ],
+            "/dev/urandom: MESH_OR_CLOUD: not a regular file (a character device)".into(),
+        ),
+        (
+            vec![
+                os(&est),
+                s("--gt"),
+                os(&gt),
+                s("--trajectory"),
+                zero,
+                s("--dataset"),
+                os(&ds),
+            ],
+            "/dev/zero: --trajectory: not a regular file (a character device)".into(),
+        ),
+        (
+            vec![os(&est), s("--gt"), os(&fifo), s("--align"), s("none")],
+            format!("{}: --gt: not a regular file (a FIFO)", fifo.display()),
+        ),
+        (
+            vec![os(&fifo), s("--gt"), os(&gt), s("--align"), s("none")],
+            format!(
+                "{}: MESH_OR_CLOUD: not a regular file (a FIFO)",
+                fifo.display()
+            ),
+        ),
+        (
+            vec![
+                os(&est),
+                s("--gt"),
+                os(&gt),
+                s("--trajectory"),
+                os(&fifo),
+                s("--dataset"),
+                os(&ds),
+            ],
+            format!(
+                "{}: --trajectory: not a regular file (a FIFO)",
+                fifo.display()
+            ),
+        ),
+        (
+            vec![os(&est), s("--gt"), os(&ds), s("--align"), s("none")],
+            format!("{}: --gt: not a regular file (a folder)", ds.display()),
+        ),
+    ];
+    for (args, want) in cases {
+        let mut a: Vec<&std::ffi::OsStr> = args.iter().map(|x| x.as_os_str()).collect();
+        let json_opt = s("--json");
+        a.push(&json_opt);
+        a.push(report.as_os_str());
+        let t = std::time::Instant::now();
+        let o = evaluate_limited(&a, 20);
+        let e = one_line_error(&o);
+        assert_eq!(e, format!("error: {want}"), "{args:?}");
+        assert!(t.elapsed().as_secs() < 10, "{args:?}: {:?}", t.elapsed());
+        assert!(!report.exists());
+    }
+    // The trajectory file itself (regular) is still read.
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg(&est)
+        .arg("--gt")
+        .arg(&gt)
+        .arg("--trajectory")
+        .arg(&traj)
+        .arg("--dataset")
+        .arg(&ds)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+}
+
+#[test]
+fn a_tiny_ply_of_huge_triangles_is_refused_before_sampling() {
+    // The review's 202-byte PLY: two triangles of 141 m × 141 m, 1.99·10⁸ samples at the
+    // default density, just under the sampler's limit: 10 GB after 20 s, still running
+    // after 5 min. Now refused at once by its estimated memory, with a density that fits.
+    let dir = tempfile::tempdir().unwrap();
+    let est = dir.path().join("big_square.ply");
+    let a = 141.0f32;
+    write_mesh(
+        &est,
+        &TriMesh {
+            positions: vec![[0.0, 0.0, 0.0], [a, 0.0, 0.0], [a, a, 0.0], [0.0, a, 0.0]],
+            faces: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        },
+    );
+    assert!(std::fs::metadata(&est).unwrap().len() < 300);
+    let gt = dir.path().join("gt.ply");
+    write_mesh(&gt, &grid_cloud(0.05));
+    let report = dir.path().join("r.json");
+    let run = |extra: &[&str]| {
+        pvfusion()
+            .arg("evaluate")
+            .arg(&est)
+            .arg("--gt")
+            .arg(&gt)
+            .args(["--align", "none", "--max-memory", "256M"])
+            .args(extra)
+            .arg("--json")
+            .arg(&report)
+            .timeout(std::time::Duration::from_secs(120))
+            .output()
+            .unwrap()
+    };
+    let t = std::time::Instant::now();
+    let o = run(&[]);
+    let e = one_line_error(&o);
+    assert!(t.elapsed().as_secs() < 10, "{:?}", t.elapsed());
+    assert!(!report.exists());
+    let want = format!("error: {}: evaluating needs an estimated ", est.display());
+    assert!(e.starts_with(&want), "{e}");
+    assert!(
+        e.contains("198810001 samples of the estimate")
+            && e.contains("budget is 256.0 MiB (--max-memory)")
+            && e.contains("lower --density (at most about "),
+        "{e}"
+    );
+    // The density it names fits the budget and runs.
+    let d = e
+        .split("at most about ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .unwrap()
+        .to_string();
+    let o = run(&["--density", &d]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let r = json(&report);
+    assert!(r["est_points"].as_u64().unwrap() > 1_000_000, "{r}");
+    // A malformed budget is an option error.
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg(&est)
+        .arg("--gt")
+        .arg(&gt)
+        .args(["--align", "none", "--max-memory", "lots"])
+        .output()
+        .unwrap();
+    let e = one_line_error(&o);
+    assert!(e.contains("--max-memory") && e.contains("lots"), "{e}");
+}
+
+#[test]
+fn few_or_nearly_collinear_keyframes_align_with_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let (est, traj) = trajectory_scene(dir.path());
+    let (gt, ds) = (dir.path().join("gt.ply"), dir.path().join("ds"));
+    let report = dir.path().join("r.json");
+    let run = |traj: &Path| {
+        let o = pvfusion()
+            .arg("evaluate")
+            .arg(&est)
+            .arg("--gt")
+            .arg(&gt)
+            .arg("--trajectory")
+            .arg(traj)
+            .arg("--dataset")
+            .arg(&ds)
+            .arg("--json")
+            .arg(&report)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        (stderr(&o), json(&report))
+    };
+    // 30 keyframes on the helix: no warning.
+    let (err, r) = run(&traj);
+    assert!(!err.contains("warning"), "{err}");
+    assert_eq!(r["warnings"], serde_json::json!([]));
+    assert!(f(&r, &["trajectory", "conditioning"]) > 0.05, "{r}");
+    // The first 4 keyframes: accepted (the fit is exact here) but flagged.
+    let kf = pvfusion::io::trajectory::read_tum(&traj).unwrap();
+    let few = dir.path().join("few.txt");
+    pvfusion::io::trajectory::write_tum_ns_file(&few, &kf[..4]).unwrap();
+    let (err, r) = run(&few);
+    assert!(
+        err.contains("warning: trajectory alignment: only 4 keyframes"),
+        "{err}"
+    );
+    assert_eq!(r["warnings"].as_array().unwrap().len(), 1, "{r}");
+    assert_eq!(r["trajectory"]["matched"], 4);
+    // 12 keyframes 5 ms apart: 6 cm of the helix, nearly straight (0.1 mm off the chord).
+    let rows = helix_rows();
+    let line = dir.path().join("line.txt");
+    pvfusion::io::trajectory::write_tum_ns_file(&line, &scene_keyframes(&rows[..12])).unwrap();
+    let (err, r) = run(&line);
+    assert!(err.contains("nearly collinear"), "{err}");
+    assert!(!err.contains("only"), "{err}");
+    let c = f(&r, &["trajectory", "conditioning"]);
+    assert!(c < 1e-3, "{c}");
+    let w = r["warnings"].as_array().unwrap();
+    assert_eq!(w.len(), 1, "{r}");
+    assert!(w[0]
+        .as_str()
+        .unwrap()
+        .contains("rotation about the trajectory's line"));
+    // With -q the warning stays in the report only.
+    let o = pvfusion()
+        .arg("-q")
+        .arg("evaluate")
+        .arg(&est)
+        .arg("--gt")
+        .arg(&gt)
+        .arg("--trajectory")
+        .arg(&few)
+        .arg("--dataset")
+        .arg(&ds)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0));
+    assert!(stderr(&o).is_empty(), "{}", stderr(&o));
+}
+
+#[test]
+fn obj_faults_carry_their_line_and_a_ply_named_obj_is_read_as_ply() {
+    let dir = tempfile::tempdir().unwrap();
+    let gt = dir.path().join("gt.ply");
+    write_mesh(&gt, &grid_cloud(0.01));
+    let obj = dir.path().join("est.obj");
+    let run = |mesh: &Path| {
+        pvfusion()
+            .arg("evaluate")
+            .arg(mesh)
+            .arg("--gt")
+            .arg(&gt)
+            .args(["--align", "none", "--density", "2000"])
+            .output()
+            .unwrap()
+    };
+    let quad = "v 0 0 0.02\nv 1 0 0.02\nv 0 1 0.02\nv 1 1 0.02\n";
+    for (tail, want) in [
+        // Before: dropped, and the 4 vertices scored as a cloud, exit 0.
+        (
+            "f 1 2 3\nf 1 2\n",
+            "line 6: face with 2 vertices; a face needs at least 3",
+        ),
+        // Before: tobj's "face vertex index out of bounds", no line.
+        (
+            "f 1 2 5\n",
+            "line 5: face vertex index 5 out of range (the file defines 4)",
+        ),
+        // Before: "face parse error".
+        (
+            "f 1 2 99999999999999999999\n",
+            "line 5: face vertex 3: invalid vertex index",
+        ),
+        (
+            "f 0 1 2\n",
+            "line 5: face vertex 1: vertex index 0 (OBJ indices start at 1)",
+        ),
+    ] {
+        std::fs::write(&obj, format!("{quad}{tail}")).unwrap();
+        let e = one_line_error(&run(&obj));
+        assert!(
+            e.starts_with(&format!("error: {}: {want}", obj.display())),
+            "{e}"
+        );
+    }
+    // A valid OBJ and the same mesh as PLY, also under the .obj name: the same scores
+    // (before, the PLY named .obj gave "estimate has no vertex").
+    std::fs::write(&obj, format!("{quad}f 1 2 4 3\n")).unwrap();
+    let ply = dir.path().join("est.ply");
+    write_mesh(&ply, &plane(0.02));
+    let ply_as_obj = dir.path().join("ply_inside.obj");
+    std::fs::copy(&ply, &ply_as_obj).unwrap();
+    let scores = |mesh: &Path| {
+        let o = run(mesh);
+        assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+        let t = stdout(&o);
+        t.lines()
+            .filter(|l| l.starts_with("RMSE") || l.starts_with("precision"))
+            .map(String::from)
+            .collect::<Vec<_>>()
+    };
+    let a = scores(&ply);
+    assert_eq!(a.len(), 2, "{a:?}");
+    assert_eq!(scores(&ply_as_obj), a);
+    assert_eq!(scores(&obj), a);
+}
+
+#[test]
+fn outputs_that_name_an_input_are_refused_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let (est, traj) = trajectory_scene(dir.path());
+    let (gt, ds) = (dir.path().join("gt.ply"), dir.path().join("ds"));
+    let snapshot = |p: &Path| std::fs::read(p).unwrap();
+    let (est0, gt0, traj0) = (snapshot(&est), snapshot(&gt), snapshot(&traj));
+    std::fs::create_dir(dir.path().join("sub")).unwrap();
+    let run = |output: &str, path: &Path| {
+        let o = pvfusion()
+            .arg("evaluate")
+            .arg(&est)
+            .arg("--gt")
+            .arg(&gt)
+            .arg("--trajectory")
+            .arg(&traj)
+            .arg("--dataset")
+            .arg(&ds)
+            .arg(output)
+            .arg(path)
+            .output()
+            .unwrap();
+        one_line_error(&o)
+    };
+    // Before: `--error-cloud` onto the mesh silently replaced it.
+    let e = run("--error-cloud", &est);
+    assert!(
+        e.contains("--error-cloud: is the input given to MESH_OR_CLOUD"),
+        "{e}"
+    );
+    let e = run("--json", &dir.path().join("sub/../gt.ply"));
+    assert!(e.contains("--json: is the input given to --gt"), "{e}");
+    #[cfg(unix)]
+    {
+        let link = dir.path().join("t.json");
+        std::os::unix::fs::symlink(&traj, &link).unwrap();
+        let e = run("--save-transform", &link);
+        assert!(
+            e.contains("--save-transform: is the input given to --trajectory"),
+            "{e}"
+        );
+    }
+    assert_eq!(
+        (snapshot(&est), snapshot(&gt), snapshot(&traj)),
+        (est0, gt0, traj0)
+    );
+    // The sweep's files in --out: a baseline mesh kept there as sweep.json.
+    let vol = dir.path().join("volume.safetensors");
+    half_certain_volume(&vol);
+    let out = dir.path().join("sweep");
+    std::fs::create_dir(&out).unwrap();
+    let kept = out.join("sweep.json");
+    write_mesh(&kept, &plane(0.4));
+    let before = snapshot(&kept);
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg("--sweep")
+        .arg(&vol)
+        .arg("--gt")
+        .arg(&gt)
+        .args(["--bounds", "inf", "--align", "none"])
+        .arg("--baseline")
+        .arg(&kept)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let e = one_line_error(&o);
+    assert!(e.contains("--out: is the input given to --baseline"), "{e}");
+    assert_eq!(snapshot(&kept), before);
+    assert_eq!(std::fs::read_dir(&out).unwrap().count(), 1);
+}
+
+#[test]
+fn a_sweep_is_refused_over_the_memory_budget() {
+    let dir = tempfile::tempdir().unwrap();
+    let vol = dir.path().join("volume.safetensors");
+    half_certain_volume(&vol);
+    let gt = dir.path().join("gt.ply");
+    write_mesh(&gt, &plane(0.4));
+    let out = dir.path().join("sweep");
+    let o = pvfusion()
+        .arg("evaluate")
+        .arg("--sweep")
+        .arg(&vol)
+        .arg("--gt")
+        .arg(&gt)
+        .args([
+            "--bounds",
+            "inf,0.1",
+            "--align",
+            "none",
+            "--max-memory",
+            "1M",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let e = one_line_error(&o);
+    assert!(
+        e.starts_with(&format!("error: {}: evaluating needs", gt.display()))
+            && e.contains("samples of the ground truth")
+            && e.contains("1.0 MiB (--max-memory)"),
+        "{e}"
+    );
+    assert!(!out.exists());
 }

@@ -303,6 +303,11 @@ pub struct EvaluateArgs {
     /// `uncertainty` (pvfusion's meshes carry one), with Spearman's ρ; 0 = off.
     #[arg(long, default_value_t = 4, value_name = "N")]
     pub uncertainty_bins: usize,
+    /// Memory budget (e.g. 512M, 4G, 1.5GiB): refuse, before sampling, an evaluation whose
+    /// estimated need (samples, kd-trees, distances) is larger. Default: 75% of the
+    /// available memory.
+    #[arg(long, value_name = "SIZE")]
+    pub max_memory: Option<String>,
     /// Write the report as JSON (schema in docs/evaluation.md).
     #[arg(long, value_name = "FILE", conflicts_with = "sweep")]
     pub json: Option<PathBuf>,

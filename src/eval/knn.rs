@@ -106,6 +106,18 @@ impl KdTree {
         }
     }
 
+    /// Heap bytes of a tree over `n` points, from its arrays: an [`Entry`] (point and original
+    /// index) and a `slot` per point, and a split axis (u8) and value (f64) per internal node,
+    /// of which there are `2^depth − 1 < 2n / LEAF_SIZE` (saturating). The build works in place
+    /// and needs nothing more.
+    pub fn bytes_for(n: u64) -> u64 {
+        let per_point = (std::mem::size_of::<Entry>() + std::mem::size_of::<usize>()) as u64;
+        let per_node = (std::mem::size_of::<u8>() + std::mem::size_of::<f64>()) as u64;
+        let nodes = n.saturating_mul(2) / LEAF_SIZE as u64;
+        n.saturating_mul(per_point)
+            .saturating_add(nodes.saturating_mul(per_node))
+    }
+
     /// Number of points in the tree.
     pub fn len(&self) -> usize {
         self.entries.len()

@@ -10,6 +10,7 @@ pub mod by_uncertainty;
 pub mod error_cloud;
 pub mod icp;
 pub mod knn;
+pub mod memory;
 pub mod metrics;
 pub mod observed;
 pub mod plot;
@@ -172,6 +173,17 @@ pub struct TrajectoryReport {
     pub rmse_after: f64,
     /// The fitted `gt_from_est`.
     pub gt_from_est: TransformReport,
+    /// [`Alignment::conditioning`]: second / largest singular value of the camera centres'
+    /// cross-covariance (`None` in reports written before it was recorded).
+    #[serde(default)]
+    pub conditioning: Option<f64>,
+}
+
+impl TrajectoryReport {
+    /// [`Alignment::warnings`] of the fit this report describes.
+    pub fn warnings(&self) -> Vec<String> {
+        umeyama::alignment_warnings(self.matched, self.conditioning)
+    }
 }
 
 impl From<&Alignment> for TrajectoryReport {
@@ -181,6 +193,7 @@ impl From<&Alignment> for TrajectoryReport {
             rmse_before: a.rmse_before,
             rmse_after: a.rmse_after,
             gt_from_est: (&a.gt_from_est).into(),
+            conditioning: Some(a.conditioning),
         }
     }
 }
@@ -253,6 +266,11 @@ pub struct EvalReport {
     /// ([`by_uncertainty`]; `None` without an uncertainty or with `uncertainty_bins = 0`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub accuracy_by_uncertainty: Option<AccuracyByUncertainty>,
+    /// Why the result may be wrong although the evaluation ran (e.g. a poorly determined
+    /// trajectory alignment, [`TrajectoryReport::warnings`]); empty when there is nothing to
+    /// say (and in reports written before warnings were recorded).
+    #[serde(default)]
+    pub warnings: Vec<String>,
 }
 
 /// Evaluation parameters.
@@ -587,6 +605,7 @@ pub fn evaluate_against(
         icp: icp_report,
         gt_from_est: (&final_t).into(),
         accuracy_by_uncertainty: by_u,
+        warnings: Vec::new(),
     };
     Ok(Evaluation {
         report,

@@ -23,8 +23,15 @@ use rayon::prelude::*;
 /// Faces per random stream (fixed so that results do not depend on threads).
 pub const FACE_CHUNK: usize = 4096;
 
-/// Upper bound on the number of samples one call may produce (24 bytes each).
+/// Upper bound on the number of samples one call may produce. The memory they need (an
+/// evaluation holds about 90 bytes per sample, [`crate::eval::memory`]) is checked against a
+/// budget by the caller before sampling; this bound holds whatever the budget.
 pub const MAX_SAMPLES: u64 = 200_000_000;
+
+/// Bytes per sample that [`sample_triangles`] allocates: the point and its face index, written
+/// in place (besides 8 bytes a face for the counts).
+pub const SAMPLING_PEAK_BYTES: u64 =
+    (std::mem::size_of::<[f64; 3]>() + std::mem::size_of::<u32>()) as u64;
 
 /// Points sampled on a mesh, with the face each point lies on.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -127,53 +134,83 @@ pub fn sample_triangles(
             limit: MAX_SAMPLES,
         });
     }
-    let chunks: Vec<(Vec<[f64; 3]>, Vec<u32>)> = faces
-        .par_chunks(FACE_CHUNK)
-        .zip(counts.par_chunks(FACE_CHUNK))
+    // Every chunk writes its samples straight into its own slice of the output (the counts
+    // give each chunk's offset): no per-chunk vectors to copy, so the output is the only
+    // allocation proportional to the samples. A face whose corners are out of range or not
+    // finite has area 0, hence no sample.
+    let total = usize::try_from(total).map_err(|_| EvalError::TooManySamples {
+        expected: cum,
+        limit: MAX_SAMPLES,
+    })?;
+    let mut out = Samples {
+        points: vec![[0.0; 3]; total],
+        faces: vec![0; total],
+    };
+    let mut jobs = Vec::with_capacity(faces.len().div_ceil(FACE_CHUNK));
+    let (mut pts_rest, mut ids_rest) = (&mut out.points[..], &mut out.faces[..]);
+    for (c, (fs, ns)) in faces
+        .chunks(FACE_CHUNK)
+        .zip(counts.chunks(FACE_CHUNK))
         .enumerate()
-        .map(|(c, (fs, ns))| {
-            let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            rng.set_stream(c as u64 + 1);
-            let n: u64 = ns.iter().sum();
-            let mut pts = Vec::with_capacity(n as usize);
-            let mut ids = Vec::with_capacity(n as usize);
-            for (k, (f, &nk)) in fs.iter().zip(ns).enumerate() {
-                if nk == 0 {
-                    continue;
+    {
+        let n = ns.iter().sum::<u64>() as usize;
+        let (pts, p_rest) = std::mem::take(&mut pts_rest).split_at_mut(n);
+        let (ids, i_rest) = std::mem::take(&mut ids_rest).split_at_mut(n);
+        pts_rest = p_rest;
+        ids_rest = i_rest;
+        jobs.push((c, fs, ns, pts, ids));
+    }
+    jobs.into_par_iter().for_each(|(c, fs, ns, pts, ids)| {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        rng.set_stream(c as u64 + 1);
+        let mut slots = pts.iter_mut().zip(ids.iter_mut());
+        for (k, (f, &nk)) in fs.iter().zip(ns).enumerate() {
+            if nk == 0 {
+                continue;
+            }
+            let Some([a, b, cc]) = corners(positions, f) else {
+                continue;
+            };
+            let e1 = sub(&b, &a);
+            let e2 = sub(&cc, &a);
+            let face = (c * FACE_CHUNK + k) as u32;
+            for _ in 0..nk {
+                let mut r1: f64 = rng.random();
+                let mut r2: f64 = rng.random();
+                if r1 + r2 > 1.0 {
+                    r1 = 1.0 - r1;
+                    r2 = 1.0 - r2;
                 }
-                let Some([a, b, cc]) = corners(positions, f) else {
-                    continue;
-                };
-                let e1 = sub(&b, &a);
-                let e2 = sub(&cc, &a);
-                let face = (c * FACE_CHUNK + k) as u32;
-                for _ in 0..nk {
-                    let mut r1: f64 = rng.random();
-                    let mut r2: f64 = rng.random();
-                    if r1 + r2 > 1.0 {
-                        r1 = 1.0 - r1;
-                        r2 = 1.0 - r2;
-                    }
-                    pts.push([
+                if let Some((p, id)) = slots.next() {
+                    *p = [
                         a[0] + r1 * e1[0] + r2 * e2[0],
                         a[1] + r1 * e1[1] + r2 * e2[1],
                         a[2] + r1 * e1[2] + r2 * e2[2],
-                    ]);
-                    ids.push(face);
+                    ];
+                    *id = face;
                 }
             }
-            (pts, ids)
-        })
-        .collect();
-    let mut out = Samples {
-        points: Vec::with_capacity(total as usize),
-        faces: Vec::with_capacity(total as usize),
-    };
-    for (p, f) in chunks {
-        out.points.extend(p);
-        out.faces.extend(f);
-    }
+        }
+    });
     Ok(out)
+}
+
+/// Total area of the faces of `mesh` (its frame's units squared), as [`sample_triangles`]
+/// sums it for the f64 positions, without copying them; faces with out-of-range indices or
+/// non-finite corners count 0.
+pub fn mesh_area(mesh: &TriMesh) -> f64 {
+    let p = |v: u32| {
+        mesh.positions
+            .get(v as usize)
+            .map(|q| [q[0] as f64, q[1] as f64, q[2] as f64])
+    };
+    mesh.faces
+        .iter()
+        .map(|f| match (p(f[0]), p(f[1]), p(f[2])) {
+            (Some(a), Some(b), Some(c)) => face_area(&[a, b, c], &[0, 1, 2]),
+            _ => 0.0,
+        })
+        .sum()
 }
 
 /// Positions of a mesh as f64.

@@ -11,7 +11,11 @@
 //! ```
 //!
 //! The problem is degenerate (the rotation about a line is free) when fewer than three
-//! pairs are given or when the second singular value of `Σxy` vanishes (collinear points).
+//! pairs are given or when the second singular value of `Σxy` vanishes (collinear points):
+//! that is an error. Close to it — the second singular value below [`CONDITIONING_WARN`] ×
+//! the largest, or fewer than [`MIN_WELL_DETERMINED_PAIRS`] pairs — the fit is returned with
+//! [`Alignment::warnings`]: noise in the points then turns the rotation about the line freely
+//! while the residual stays small.
 
 use super::EvalError;
 use crate::geom::{Se3, Sim3};
@@ -20,6 +24,23 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 /// Relative threshold on the second singular value of `Σxy` below which the points are
 /// considered collinear.
 pub const COLLINEAR_RTOL: f64 = 1e-10;
+
+/// Below this ratio of the second to the largest singular value of `Σxy` (the
+/// [`Alignment::conditioning`]) the fit is kept but flagged ([`Alignment::warnings`]): the
+/// points lie close to a line, and the rotation about it is poorly determined. The second,
+/// not the smallest, singular value: points in a plane (any 3 points, a trajectory at constant
+/// height) fix the rotation; only near-collinear ones leave an axis free.
+///
+/// The singular values are variances (m² for points in metres), so 10⁻³ means a spread across
+/// the main direction of about 3 % of the spread along it (√10⁻³). The synthetic presets'
+/// keyframes give 3.1·10⁻³ (`tiny`, 8 keyframes on a short arc), 0.12 (`small`) and 0.61
+/// (`euroc`); the first 3 keyframes of `tiny`, whose Sim(3) is 38° off in rotation with an ATE
+/// of 0.4 mm, give 3.2·10⁻⁴.
+pub const CONDITIONING_WARN: f64 = 1e-3;
+
+/// Fewer matched pairs than this are kept but flagged ([`Alignment::warnings`]): three or
+/// four camera centres determine a Sim(3) with no redundancy against their errors.
+pub const MIN_WELL_DETERMINED_PAIRS: usize = 5;
 
 /// Which transform group to fit.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -35,6 +56,17 @@ pub enum AlignKind {
 /// to 1 for [`AlignKind::Se3`]. The returned transform maps the `src` frame to the `dst`
 /// frame (`dst_from_src`).
 pub fn umeyama(src: &[[f64; 3]], dst: &[[f64; 3]], kind: AlignKind) -> Result<Sim3, EvalError> {
+    umeyama_conditioned(src, dst, kind).map(|(t, _)| t)
+}
+
+/// [`umeyama`] and the conditioning of the fit: the ratio of the second to the largest
+/// singular value of `Σxy` (1 for points spread evenly in a plane or in space, → 0 as they
+/// approach a line; below [`COLLINEAR_RTOL`] the fit fails).
+pub fn umeyama_conditioned(
+    src: &[[f64; 3]],
+    dst: &[[f64; 3]],
+    kind: AlignKind,
+) -> Result<(Sim3, f64), EvalError> {
     if src.len() != dst.len() {
         return Err(EvalError::Mismatch {
             what: "umeyama point pairs",
@@ -95,11 +127,14 @@ pub fn umeyama(src: &[[f64; 3]], dst: &[[f64; 3]], kind: AlignKind) -> Result<Si
     };
     let rotation = UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(r));
     let translation = mu_y - scale * (rotation * mu_x);
-    Ok(Sim3 {
-        scale,
-        rotation,
-        translation,
-    })
+    Ok((
+        Sim3 {
+            scale,
+            rotation,
+            translation,
+        },
+        d1 / d0,
+    ))
 }
 
 /// Result of a trajectory alignment.
@@ -114,6 +149,39 @@ pub struct Alignment {
     pub rmse_before: f64,
     /// The same after alignment: `sqrt(1/n Σ ‖p_gt,i − (s R p_est,i + t)‖²)`.
     pub rmse_after: f64,
+    /// The second over the largest singular value of the pairs' cross-covariance `Σxy`
+    /// ([`umeyama_conditioned`]): near 0 when the camera centres lie close to a line.
+    pub conditioning: f64,
+}
+
+impl Alignment {
+    /// Why the fit may be poorly determined although it did not fail: fewer than
+    /// [`MIN_WELL_DETERMINED_PAIRS`] pairs, or a [`Alignment::conditioning`] below
+    /// [`CONDITIONING_WARN`] (nearly collinear camera centres). Empty when neither holds.
+    pub fn warnings(&self) -> Vec<String> {
+        alignment_warnings(self.matched, Some(self.conditioning))
+    }
+}
+
+/// The warnings of [`Alignment::warnings`] from the number of pairs and the conditioning
+/// (`None`: not known, e.g. a report written before it was recorded).
+pub fn alignment_warnings(matched: usize, conditioning: Option<f64>) -> Vec<String> {
+    let mut w = Vec::new();
+    if matched < MIN_WELL_DETERMINED_PAIRS {
+        w.push(format!(
+            "trajectory alignment: only {matched} keyframes matched the ground truth (fewer \
+             than {MIN_WELL_DETERMINED_PAIRS}): the Sim(3) fit has little or no redundancy \
+             and its rotation may be wrong although the ATE after it is small"
+        ));
+    }
+    if let Some(c) = conditioning.filter(|c| *c < CONDITIONING_WARN) {
+        w.push(format!(
+            "trajectory alignment: the matched camera positions are nearly collinear (second \
+             / largest singular value of their cross-covariance {c:.2e} < {CONDITIONING_WARN:e}): \
+             the rotation about the trajectory's line is poorly determined"
+        ));
+    }
+    w
 }
 
 /// Pairs `(est index, gt index)`: each estimated timestamp is matched to the nearest
@@ -191,7 +259,7 @@ pub fn align_trajectories_with(
         .iter()
         .map(|&(_, j)| a(&gt[j].1.translation))
         .collect();
-    let gt_from_est = umeyama(&src, &dst, kind)?;
+    let (gt_from_est, conditioning) = umeyama_conditioned(&src, &dst, kind)?;
     let rmse = |f: &dyn Fn(&Vector3<f64>) -> Vector3<f64>| {
         let sum: f64 = src
             .iter()
@@ -205,6 +273,7 @@ pub fn align_trajectories_with(
         matched: pairs.len(),
         rmse_before: rmse(&|x| *x),
         rmse_after: rmse(&|x| gt_from_est.transform_point(x)),
+        conditioning,
     })
 }
 
@@ -333,6 +402,86 @@ mod tests {
                 s.rotation.angle()
             );
         }
+    }
+
+    type Poses = Vec<(i64, Se3)>;
+
+    /// `n` camera poses 1 s apart over 1 m along x, `off` metres off the line in y and z (an arc),
+    /// in the `est` frame; and the same poses mapped by [`known`] into the `gt` frame.
+    fn near_line(n: usize, off: f64) -> (Poses, Poses) {
+        let t = known();
+        let est: Vec<(i64, Se3)> = (0..n)
+            .map(|i| {
+                let x = i as f64 / (n - 1) as f64;
+                let p = Vector3::new(x, off * (std::f64::consts::PI * x).sin(), off * x * x);
+                (
+                    i as i64 * 1_000_000_000,
+                    Se3::new(UnitQuaternion::identity(), p),
+                )
+            })
+            .collect();
+        let gt = est.iter().map(|(s, p)| (*s, t.transform_pose(p))).collect();
+        (est, gt)
+    }
+
+    #[test]
+    fn near_degenerate_alignments_are_kept_with_warnings() {
+        // Well spread (the known helper's random poses): no warning.
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let est = trajectory(&mut rng, 20);
+        let t = known();
+        let gt: Vec<(i64, Se3)> = est.iter().map(|(s, p)| (*s, t.transform_pose(p))).collect();
+        let a = align_trajectories(&est, &gt, 0).unwrap();
+        assert!(a.conditioning > 0.05, "{}", a.conditioning);
+        assert!(a.warnings().is_empty(), "{:?}", a.warnings());
+        // Four matched poses: fitted, but flagged for their number.
+        let a = align_trajectories(&est[..4], &gt[..4], 0).unwrap();
+        let w = a.warnings();
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(
+            w[0].contains("only 4 keyframes") && w[0].contains("fewer than 5"),
+            "{w:?}"
+        );
+        // Twenty poses 1 cm off a 1 m line: the second singular value is ~10⁻⁴ of the
+        // largest, below the 10⁻³ threshold; noise-free, the fit is still exact.
+        let (est, gt) = near_line(20, 0.01);
+        let a = align_trajectories(&est, &gt, 0).unwrap();
+        assert!(a.conditioning < CONDITIONING_WARN, "{}", a.conditioning);
+        assert!(a.gt_from_est.rotation.angle_to(&t.rotation) < 1e-6);
+        let w = a.warnings();
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert!(w[0].contains("nearly collinear"), "{w:?}");
+        // 20 cm off the line: well conditioned, no warning.
+        let (est, gt) = near_line(20, 0.2);
+        let a = align_trajectories(&est, &gt, 0).unwrap();
+        assert!(a.conditioning > CONDITIONING_WARN, "{}", a.conditioning);
+        assert!(a.warnings().is_empty(), "{:?}", a.warnings());
+        // The near-line case is where noise turns the rotation about the line: 0.1 mm of
+        // noise on 5 poses 1 mm off a 10 cm line moves the rotation by degrees.
+        let (est, _) = near_line(5, 0.01);
+        let est: Vec<(i64, Se3)> = est
+            .iter()
+            .map(|(s, p)| (*s, Se3::new(p.rotation, p.translation * 0.1)))
+            .collect();
+        let mut gt: Vec<(i64, Se3)> = est.iter().map(|(s, p)| (*s, t.transform_pose(p))).collect();
+        for (k, (_, p)) in gt.iter_mut().enumerate() {
+            let e = 1e-4 * if k % 2 == 0 { 1.0 } else { -1.0 };
+            p.translation += Vector3::new(0.0, e, -e);
+        }
+        let a = align_trajectories(&est, &gt, 0).unwrap();
+        assert!(a.conditioning < CONDITIONING_WARN, "{}", a.conditioning);
+        assert!(
+            a.gt_from_est.rotation.angle_to(&t.rotation) > 1f64.to_radians(),
+            "{}",
+            a.gt_from_est.rotation.angle_to(&t.rotation).to_degrees()
+        );
+        assert!(!a.warnings().is_empty());
+        // Exact degeneracy stays an error.
+        let (est, gt) = near_line(10, 0.0);
+        assert!(matches!(
+            align_trajectories(&est, &gt, 0),
+            Err(EvalError::Degenerate(_))
+        ));
     }
 
     #[test]

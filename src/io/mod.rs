@@ -3,6 +3,7 @@
 pub mod atomic;
 pub mod euroc;
 pub mod frontend;
+pub mod input;
 pub mod npz;
 pub mod obj;
 pub mod ply;

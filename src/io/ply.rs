@@ -1064,9 +1064,10 @@ pub fn parse_ply(bytes: &[u8], path_for_errors: &Path) -> Result<TriMesh, PlyErr
     }
 }
 
-/// Reads a PLY file (see the module documentation for what is accepted).
+/// Reads a PLY file (see the module documentation for what is accepted). Only a regular
+/// file is read, and no more than its length ([`crate::io::input::read_regular_file`]).
 pub fn read_ply(path: &Path) -> Result<TriMesh, PlyError> {
-    let bytes = std::fs::read(path).map_err(|source| PlyError::Io {
+    let bytes = crate::io::input::read_regular_file(path).map_err(|source| PlyError::Io {
         path: path.to_path_buf(),
         source,
     })?;

@@ -223,12 +223,14 @@ pub fn parse_tum(text: &str, path_for_errors: &Path) -> Result<Vec<(i64, Se3)>, 
 }
 
 /// Reads a TUM trajectory file: `(timestamp ns, world_from_cam)` in file order, with
-/// strictly increasing timestamps.
+/// strictly increasing timestamps. Only a regular file is read, and no more than its length
+/// ([`crate::io::input::read_regular_file`]).
 pub fn read_tum(path: &Path) -> Result<Vec<(i64, Se3)>, TrajectoryError> {
-    let bytes = std::fs::read(path).map_err(|source| TrajectoryError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let bytes =
+        crate::io::input::read_regular_file(path).map_err(|source| TrajectoryError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
     let text = std::str::from_utf8(&bytes).map_err(|e| TrajectoryError::BadText {
         path: path.to_path_buf(),
         line: 1 + bytes

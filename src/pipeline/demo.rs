@@ -296,6 +296,7 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         gt_path: &gt_path,
         opts: &opts,
         trajectory: Some(trajectory.clone()),
+        memory: None,
     };
     let (kind, default_k) = BoundKind::of(p.fusion.bound);
     let mut sweep = sweep_volume(&input, &p.sweep_bounds, kind, Vec::new(), progress)?;

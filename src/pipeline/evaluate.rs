@@ -15,6 +15,7 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
+use crate::eval::memory::{self as eval_memory, EvalMemory, InputSize};
 use crate::eval::{
     align_trajectories, error_cloud, evaluate_against, sweep_plots, write_sweep_csv, Alignment,
     ErrorCloudOptions, EvalError, EvalOptions, EvalReport, Evaluation, IcpOptions, MetricOptions,
@@ -22,11 +23,13 @@ use crate::eval::{
 };
 use crate::geom::{Se3, Sim3};
 use crate::io::euroc::{EurocDataset, EurocError, StampMatch};
+use crate::io::obj::ObjError;
 use crate::io::ply::{PlyError, PlyFormat};
 use crate::io::trajectory::TrajectoryError;
 use crate::mesh::marching_cubes::{extract_mesh, MeshBound};
 use crate::mesh::TriMesh;
 use crate::pipeline::fusion::{resolve_bound, BoundRule};
+use crate::pipeline::memory::{human_bytes, Budget};
 use crate::tsdf::io::VolumeIoError;
 use crate::tsdf::Volume;
 
@@ -45,11 +48,24 @@ pub enum EvaluateError {
     #[error(transparent)]
     Ply(#[from] PlyError),
     /// An OBJ input is malformed.
-    #[error("{}: cannot read OBJ file: {msg}", path.display())]
-    Obj {
+    #[error(transparent)]
+    Obj(#[from] ObjError),
+    /// An input file cannot be used as given (missing, or not a regular file).
+    #[error("{}: {option}: {msg}", path.display())]
+    Input {
         /// The file.
         path: PathBuf,
+        /// The option (or argument) that named it.
+        option: &'static str,
         /// What is wrong.
+        msg: String,
+    },
+    /// The evaluation would need more memory than the budget allows.
+    #[error("{}: {msg}", path.display())]
+    Memory {
+        /// The input whose points need most of it.
+        path: PathBuf,
+        /// The need, the budget and what to do.
         msg: String,
     },
     /// An input is neither PLY nor OBJ.
@@ -177,6 +193,10 @@ pub struct EvaluateParams {
     pub observed_only: Option<PathBuf>,
     /// Bins of equal count for the accuracy by uncertainty (default 4; 0 = off).
     pub uncertainty_bins: usize,
+    /// Refuse, before sampling, an evaluation whose estimated memory
+    /// ([`crate::eval::memory`]) exceeds this budget; `None`: no check (the binary always
+    /// gives one, `--max-memory` or [`crate::pipeline::memory::default_budget`]).
+    pub memory_budget: Option<Budget>,
 }
 
 impl Default for EvaluateParams {
@@ -189,6 +209,7 @@ impl Default for EvaluateParams {
             metrics: MetricOptions::default(),
             observed_only: None,
             uncertainty_bins: 4,
+            memory_budget: None,
         }
     }
 }
@@ -208,22 +229,42 @@ pub struct EvaluateOutputs {
 // Reading
 // ---------------------------------------------------------------------------------------
 
-/// Reads a mesh or point cloud: PLY by [`crate::io::ply::read_ply`], OBJ (`.obj`) by
-/// `tobj` (triangulated; faces of several objects are merged). Other extensions are read
-/// as PLY when the file starts with `ply`. An OBJ without faces is read as a cloud of its
-/// `v` lines (with `v x y z r g b` colours). Positions stay in the file's frame and units.
+/// Whether `bytes` start with the PLY magic line (`ply` and a line end).
+fn is_ply_text(bytes: &[u8]) -> bool {
+    bytes.starts_with(b"ply\n") || bytes.starts_with(b"ply\r\n")
+}
+
+/// Reads a mesh or point cloud: PLY by [`crate::io::ply::parse_ply`], OBJ (`.obj`) by
+/// [`crate::io::obj::parse_obj`] (polygons fan-triangulated, objects merged; a face-less OBJ
+/// is a cloud of its `v` lines, with `v x y z r g b` colours). The file is read once, and only
+/// when it is a regular file, no further than its length
+/// ([`crate::io::input::read_regular_file`]). A `.obj` whose content starts with the `ply`
+/// line is read as the PLY file it is; other extensions are read as PLY when the file starts
+/// with `ply`. Positions stay in the file's frame and units.
 pub fn read_mesh(path: &Path) -> Result<TriMesh, EvaluateError> {
     let ext = path
         .extension()
         .map(|e| e.to_string_lossy().to_ascii_lowercase());
+    let bytes = crate::io::input::read_regular_file(path);
+    let ply_io = |source| PlyError::Io {
+        path: path.to_path_buf(),
+        source,
+    };
     match ext.as_deref() {
-        Some("ply") => Ok(crate::io::ply::read_ply(path)?),
-        Some("obj") => read_obj(path),
-        _ => {
-            let bytes = std::fs::read(path).map_err(|source| PlyError::Io {
+        Some("ply") => Ok(crate::io::ply::parse_ply(&bytes.map_err(ply_io)?, path)?),
+        Some("obj") => {
+            let bytes = bytes.map_err(|source| ObjError::Io {
                 path: path.to_path_buf(),
                 source,
             })?;
+            if is_ply_text(&bytes) {
+                Ok(crate::io::ply::parse_ply(&bytes, path)?)
+            } else {
+                Ok(crate::io::obj::parse_obj(&bytes, path)?)
+            }
+        }
+        _ => {
+            let bytes = bytes.map_err(ply_io)?;
             if bytes.starts_with(b"ply") {
                 Ok(crate::io::ply::parse_ply(&bytes, path)?)
             } else {
@@ -233,172 +274,6 @@ pub fn read_mesh(path: &Path) -> Result<TriMesh, EvaluateError> {
             }
         }
     }
-}
-
-fn obj_error(path: &Path, msg: impl Into<String>) -> EvaluateError {
-    EvaluateError::Obj {
-        path: path.to_path_buf(),
-        msg: msg.into(),
-    }
-}
-
-/// Colour component in `[0, 1]` (OBJ's convention) → u8.
-fn color_u8(c: f32) -> u8 {
-    (c.clamp(0.0, 1.0) * 255.0).round() as u8
-}
-
-/// The OBJ text with every `v` line cut to its position (`v x y z`, and `w` when there are
-/// exactly four numbers): the vertex colours of a partly coloured file dropped.
-fn strip_vertex_colors(bytes: &[u8]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(bytes.len());
-    for line in bytes.split_inclusive(|&b| b == b'\n') {
-        let toks: Vec<&[u8]> = line
-            .split(|b| b.is_ascii_whitespace())
-            .filter(|t| !t.is_empty())
-            .collect();
-        if toks.first() == Some(&&b"v"[..]) && toks.len() > 5 {
-            out.extend_from_slice(&toks[..4].join(&b' '));
-            out.push(b'\n');
-        } else {
-            out.extend_from_slice(line);
-        }
-    }
-    out
-}
-
-/// Reads an OBJ file with `tobj` (no material files are opened).
-fn read_obj(path: &Path) -> Result<TriMesh, EvaluateError> {
-    let bytes = std::fs::read(path).map_err(|e| obj_error(path, e.to_string()))?;
-    // `..Default::default()` stays: tobj's optional features add fields.
-    #[allow(clippy::needless_update)]
-    let opts = tobj::LoadOptions {
-        single_index: true,
-        triangulate: true,
-        ignore_points: true,
-        ignore_lines: true,
-        ..Default::default()
-    };
-    let load = |bytes: &[u8]| {
-        tobj::load_obj_buf(&mut &bytes[..], &opts, |_| {
-            Err(tobj::LoadError::OpenFileFailed)
-        })
-    };
-    let loaded = match load(&bytes) {
-        // Only some vertices carry a colour (`v x y z r g b` next to `v x y z`): tobj refuses
-        // the faces; the geometry is still good, so read it without the colours.
-        Err(tobj::LoadError::FaceColorOutOfBounds) => load(&strip_vertex_colors(&bytes)),
-        other => other,
-    };
-    let (models, _materials) = loaded.map_err(|e| {
-        // tobj's messages carry no line: look for the first bad `v` line ourselves.
-        match read_obj_vertices(&bytes, path) {
-            Err(located) => located,
-            Ok(_) => obj_error(path, e.to_string()),
-        }
-    })?;
-    let mut mesh = TriMesh::default();
-    let mut colors: Vec<[u8; 3]> = Vec::new();
-    let mut all_colored = true;
-    for (mi, model) in models.iter().enumerate() {
-        let m = &model.mesh;
-        if m.positions.len() % 3 != 0 || m.indices.len() % 3 != 0 {
-            return Err(obj_error(
-                path,
-                format!(
-                    "object {mi} (`{}`): malformed positions or faces",
-                    model.name
-                ),
-            ));
-        }
-        let base = u32::try_from(mesh.positions.len())
-            .map_err(|_| obj_error(path, "more than 2³² vertices"))?;
-        let n = m.positions.len() / 3;
-        mesh.positions
-            .extend(m.positions.chunks_exact(3).map(|p| [p[0], p[1], p[2]]));
-        if m.vertex_color.len() == m.positions.len() {
-            colors.extend(
-                m.vertex_color
-                    .chunks_exact(3)
-                    .map(|c| [color_u8(c[0]), color_u8(c[1]), color_u8(c[2])]),
-            );
-        } else {
-            all_colored = false;
-        }
-        for (fi, f) in m.indices.chunks_exact(3).enumerate() {
-            if let Some(&v) = f.iter().find(|&&v| v as usize >= n) {
-                return Err(obj_error(
-                    path,
-                    format!(
-                        "object {mi} (`{}`) face {fi}: vertex {v} out of range ({n} vertices)",
-                        model.name
-                    ),
-                ));
-            }
-            let face = [f[0], f[1], f[2]].map(|v| base.checked_add(v));
-            match face {
-                [Some(a), Some(b), Some(c)] => mesh.faces.push([a, b, c]),
-                _ => return Err(obj_error(path, "more than 2³² vertices")),
-            }
-        }
-    }
-    if mesh.faces.is_empty() {
-        // tobj only exports vertices referenced by faces: read a cloud's `v` lines here.
-        return read_obj_vertices(&bytes, path);
-    }
-    if mesh.positions.iter().flatten().any(|c| !c.is_finite()) {
-        // tobj accepts `nan`/`inf`: locate the first bad `v` line ourselves.
-        read_obj_vertices(&bytes, path)?;
-        return Err(obj_error(path, "non-finite vertex coordinate"));
-    }
-    if all_colored && colors.len() == mesh.positions.len() {
-        mesh.colors = Some(colors);
-    }
-    Ok(mesh)
-}
-
-/// The `v x y z [r g b]` lines of a face-less OBJ as a point cloud.
-fn read_obj_vertices(bytes: &[u8], path: &Path) -> Result<TriMesh, EvaluateError> {
-    let text = std::str::from_utf8(bytes).map_err(|e| {
-        let line = 1 + bytes
-            .get(..e.valid_up_to())
-            .map_or(0, |b| b.iter().filter(|&&c| c == b'\n').count());
-        obj_error(path, format!("line {line}: not valid text"))
-    })?;
-    let mut mesh = TriMesh::default();
-    let mut colors = Vec::new();
-    let mut all_colored = true;
-    for (i, line) in text.lines().enumerate() {
-        let mut tok = line.split_whitespace();
-        if tok.next() != Some("v") {
-            continue;
-        }
-        let vals: Vec<&str> = tok.collect();
-        let num = |k: usize| -> Result<f32, EvaluateError> {
-            let s = vals.get(k).copied().unwrap_or("");
-            s.parse::<f32>()
-                .ok()
-                .filter(|v| v.is_finite())
-                .ok_or_else(|| {
-                    obj_error(
-                        path,
-                        format!(
-                            "line {}: vertex coordinate {k}: invalid number `{s}`",
-                            i + 1
-                        ),
-                    )
-                })
-        };
-        mesh.positions.push([num(0)?, num(1)?, num(2)?]);
-        if vals.len() >= 6 {
-            colors.push([num(3)?, num(4)?, num(5)?].map(color_u8));
-        } else {
-            all_colored = false;
-        }
-    }
-    if all_colored && !colors.is_empty() {
-        mesh.colors = Some(colors);
-    }
-    Ok(mesh)
 }
 
 /// [`read_mesh`], refusing an input without points (`what` names it in the error).
@@ -411,6 +286,222 @@ pub fn read_input(path: &Path, what: &'static str) -> Result<TriMesh, EvaluateEr
         });
     }
     Ok(mesh)
+}
+
+/// The input files of `evaluate` with the argument that names each: the mesh
+/// (`MESH_OR_CLOUD`, absent for a sweep), `--gt`, and, when `params` use them,
+/// `--trajectory` and `--frontend`.
+pub fn input_files<'a>(
+    mesh: Option<&'a Path>,
+    gt: &'a Path,
+    params: &'a EvaluateParams,
+) -> Vec<(&'static str, &'a Path)> {
+    let mut v: Vec<(&'static str, &'a Path)> = Vec::new();
+    if let Some(m) = mesh {
+        v.push(("MESH_OR_CLOUD", m));
+    }
+    v.push(("--gt", gt));
+    if let AlignSpec::Trajectory { trajectory, .. } = &params.align {
+        v.push(("--trajectory", trajectory));
+    }
+    if let Some(f) = &params.observed_only {
+        v.push(("--frontend", f));
+    }
+    v
+}
+
+/// Refuses, before anything is read, an input that does not exist or is not a regular file
+/// (a folder, a FIFO, `/dev/zero`, …: reading those would block or never end), in one line
+/// naming the file and the option: `/dev/zero: --gt: not a regular file (a character
+/// device)`. Nothing is opened. `inputs` are `(option name, path)`.
+pub fn check_input_paths(inputs: &[(&'static str, &Path)]) -> Result<(), EvaluateError> {
+    for (option, path) in inputs {
+        if let Err(e) = crate::io::input::regular_file_len(path) {
+            return Err(EvaluateError::Input {
+                path: path.to_path_buf(),
+                option,
+                msg: if e.kind() == std::io::ErrorKind::NotFound {
+                    "does not exist".into()
+                } else {
+                    e.to_string()
+                },
+            });
+        }
+    }
+    Ok(())
+}
+
+/// `path` made absolute with every symbolic link resolved; for a file that does not exist
+/// yet, its folder's canonical path joined with its name. `None` when neither resolves.
+fn canonical_output(path: &Path) -> Option<PathBuf> {
+    if let Ok(p) = std::fs::canonicalize(path) {
+        return Some(p);
+    }
+    let name = path.file_name()?;
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    std::fs::canonicalize(dir).ok().map(|d| d.join(name))
+}
+
+/// Whether `a` and `b` name the same file: equal canonical paths, or (both existing) the
+/// same device and inode, which also catches a hard link.
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (canonical_output(a), canonical_output(b)) {
+        (Some(x), Some(y)) if x == y => return true,
+        _ => {}
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        if let (Ok(x), Ok(y)) = (std::fs::metadata(a), std::fs::metadata(b)) {
+            return x.dev() == y.dev() && x.ino() == y.ino();
+        }
+    }
+    false
+}
+
+/// Refuses, before any work, an output that names an input file (it would be overwritten
+/// with the result) or the same file as another output (one would replace the other).
+/// Paths are compared canonicalised (symbolic links and `..` resolved; hard links by inode).
+/// `outputs` and `inputs` are `(option name, path)`.
+pub fn check_outputs_not_inputs(
+    outputs: &[(&'static str, &Path)],
+    inputs: &[(&'static str, &Path)],
+) -> Result<(), EvaluateError> {
+    for (i, (option, path)) in outputs.iter().enumerate() {
+        let bad = |msg: String| EvaluateError::Output {
+            path: path.to_path_buf(),
+            option,
+            msg,
+        };
+        if let Some((input_option, input)) = inputs.iter().find(|(_, p)| same_file(path, p)) {
+            return Err(bad(format!(
+                "is the input given to {input_option} ({}); writing there would overwrite it",
+                input.display()
+            )));
+        }
+        if let Some((other, _)) = outputs[..i].iter().find(|(_, p)| same_file(path, p)) {
+            return Err(bad(format!("is also the file of {other}")));
+        }
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------------------------------
+// Memory
+// ---------------------------------------------------------------------------------------
+
+/// The [`InputSize`]s of an estimate and a ground truth under `opts`: the estimate's samples
+/// in the ground-truth frame (its areas × `scale²` of `gt_from_est`), with an uncertainty per
+/// point when `opts` bins by it and the mesh carries one.
+pub fn input_sizes(est: &TriMesh, gt: &TriMesh, opts: &EvalOptions) -> (InputSize, InputSize) {
+    let s = opts.gt_from_est.scale;
+    let mut e = InputSize::of(
+        est,
+        eval_memory::sample_count(est, s * s, opts.density_per_m2),
+    );
+    e.uncertainty = opts.uncertainty_bins > 0
+        && est
+            .uncertainty
+            .as_ref()
+            .is_some_and(|u| u.len() == est.positions.len());
+    let g = InputSize::of(gt, eval_memory::sample_count(gt, 1.0, opts.density_per_m2));
+    (e, g)
+}
+
+/// `x` rounded down to two significant digits, as text (`4100`, `0.0036`).
+fn two_digits_down(x: f64) -> String {
+    if !(x.is_finite() && x > 0.0) {
+        return "0".into();
+    }
+    let k = x.log10().floor() as i32 - 1;
+    let m = (x / 10f64.powi(k)).floor().max(1.0);
+    if k >= 0 {
+        format!("{}", m * 10f64.powi(k))
+    } else {
+        format!("{:.*}", (-k) as usize, m * 10f64.powi(k))
+    }
+}
+
+/// Refuses an evaluation of `est` against `gt` whose estimated memory
+/// ([`crate::eval::memory::estimate`]) plus `held` (what the caller keeps besides the two
+/// meshes: a sweep's volume and marker meshes) exceeds `budget`, before anything is sampled.
+/// The message names the input with the most points, the need and the budget, and the
+/// largest `--density` that would fit (when one does). Returns the estimate otherwise. A
+/// density that is not finite and > 0 is left to the evaluation to refuse.
+#[allow(clippy::too_many_arguments)]
+pub fn check_memory(
+    est: &InputSize,
+    est_path: &Path,
+    gt: &InputSize,
+    gt_path: &Path,
+    opts: &EvalOptions,
+    budget: &Budget,
+    held: u64,
+) -> Result<EvalMemory, EvaluateError> {
+    let icp = opts.icp.is_some();
+    let m = eval_memory::estimate(est, gt, icp);
+    let need = m.total.saturating_add(held);
+    let density = opts.density_per_m2;
+    if need <= budget.bytes || !(density.is_finite() && density > 0.0) {
+        return Ok(m);
+    }
+    // The need at a fraction `f` of the density: a mesh's points scale, a cloud's do not.
+    let scaled = |x: &InputSize, f: f64| {
+        if x.faces > 0 {
+            InputSize {
+                points: ((x.points.saturating_sub(1) as f64) * f).floor() as u64 + 1,
+                ..*x
+            }
+        } else {
+            *x
+        }
+    };
+    let need_at = |f: f64| {
+        eval_memory::estimate(&scaled(est, f), &scaled(gt, f), icp)
+            .total
+            .saturating_add(held)
+    };
+    let remedy = if need_at(0.0) > budget.bytes {
+        "the inputs need this much whatever the density; raise --max-memory".to_string()
+    } else {
+        let (mut lo, mut hi) = (0.0f64, 1.0f64);
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if need_at(mid) <= budget.bytes {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        format!(
+            "lower --density (at most about {} points/m² fits) or raise --max-memory",
+            two_digits_down(lo * density)
+        )
+    };
+    let (path, what, main, other) = if est.points >= gt.points {
+        (est_path, "the estimate", est, gt)
+    } else {
+        (gt_path, "the ground truth", gt, est)
+    };
+    let count = |x: &InputSize| {
+        let kind = if x.faces > 0 { "samples" } else { "points" };
+        format!("{} {kind}", x.points)
+    };
+    Err(EvaluateError::Memory {
+        path: path.to_path_buf(),
+        msg: format!(
+            "evaluating needs an estimated {} ({} of {what}, {} of the other input, at \
+             {density} points/m²) but the memory budget is {} ({}); {remedy}",
+            human_bytes(need),
+            count(main),
+            count(other),
+            human_bytes(budget.bytes),
+            budget.source
+        ),
+    })
 }
 
 // ---------------------------------------------------------------------------------------
@@ -650,21 +741,33 @@ pub fn evaluate_prepared(
         gt: gt_path.to_path_buf(),
         source,
     })?;
+    e.report.warnings = trajectory
+        .as_ref()
+        .map(TrajectoryReport::warnings)
+        .unwrap_or_default();
     e.report.trajectory = trajectory;
     Ok(e)
 }
 
-/// Reads both inputs, aligns and evaluates. Nothing is written.
+/// Reads both inputs, aligns and evaluates. Nothing is written. Every input file is checked
+/// first ([`check_input_paths`]), and with a [`EvaluateParams::memory_budget`] the memory
+/// the evaluation needs is checked before sampling ([`check_memory`]).
 pub fn evaluate_files(
     input: &Path,
     gt: &Path,
     params: &EvaluateParams,
 ) -> Result<Evaluation, EvaluateError> {
+    check_input_paths(&input_files(Some(input), gt, params))?;
     // The alignment first: it is cheap and its inputs are the likeliest to be wrong.
     let (g, traj) = initial_alignment(&params.align)?;
     let gt_mesh = ground_truth_for(read_input(gt, "ground truth")?, gt, params)?;
     let est = read_input(input, "estimate")?;
-    let mut e = evaluate_mesh(&est, input, &gt_mesh, gt, &eval_options(params, g), traj)?;
+    let opts = eval_options(params, g);
+    if let Some(budget) = &params.memory_budget {
+        let (es, gs) = input_sizes(&est, &gt_mesh, &opts);
+        check_memory(&es, input, &gs, gt, &opts, budget, 0)?;
+    }
+    let mut e = evaluate_mesh(&est, input, &gt_mesh, gt, &opts, traj)?;
     e.report.gt_pruned_to_observed = params.observed_only.is_some();
     Ok(e)
 }
@@ -1035,6 +1138,22 @@ pub struct SweepParams {
     pub eval: EvaluateParams,
 }
 
+impl SweepParams {
+    /// The input files of the sweep with the option that names each: `--sweep`, `--gt`,
+    /// `--baseline`, `--droid-filter`, and `--trajectory`/`--frontend` when used.
+    pub fn input_files(&self) -> Vec<(&'static str, &Path)> {
+        let mut v: Vec<(&'static str, &Path)> = vec![("--sweep", &self.volume)];
+        v.extend(input_files(None, &self.gt, &self.eval));
+        if let Some(b) = &self.baseline {
+            v.push(("--baseline", b));
+        }
+        if let Some(d) = &self.droid_filter {
+            v.push(("--droid-filter", d));
+        }
+        v
+    }
+}
+
 /// One evaluated bound.
 #[derive(Clone, Debug, PartialEq, serde::Serialize)]
 pub struct SweepEntry {
@@ -1081,6 +1200,9 @@ pub struct SweepResult {
     pub rows: Vec<SweepEntry>,
     /// Baseline and DROID-filter reports.
     pub markers: Vec<SweepMarker>,
+    /// The warnings of the trajectory alignment shared by every report
+    /// ([`TrajectoryReport::warnings`]; each report carries them too).
+    pub warnings: Vec<String>,
 }
 
 impl SweepResult {
@@ -1125,6 +1247,7 @@ pub fn run_sweep(
     p: &SweepParams,
     progress: &dyn Fn(&str, u64, u64),
 ) -> Result<SweepResult, EvaluateError> {
+    check_input_paths(&p.input_files())?;
     let (g, traj) = initial_alignment(&p.eval.align)?;
     let gt = ground_truth_for(read_input(&p.gt, "ground truth")?, &p.gt, &p.eval)?;
     // Marker meshes are read up front so that a bad path fails before the long part.
@@ -1140,6 +1263,47 @@ pub fn run_sweep(
     }
     let volume = Volume::read_safetensors(&p.volume)?;
     let opts = eval_options(&p.eval, g);
+    // The memory check: the ground truth alone, then each marker with the others and the
+    // volume held; each remeshed bound is checked in `sweep_volume`.
+    let memory = match &p.eval.memory_budget {
+        Some(budget) => {
+            let volume_bytes = crate::pipeline::fusion::volume_bytes(&volume);
+            let marker_bytes: Vec<u64> = marker_meshes
+                .iter()
+                .map(|(_, _, m)| eval_memory::mesh_bytes(m))
+                .collect();
+            let all_markers: u64 = marker_bytes.iter().sum();
+            let (_, gs) = input_sizes(&TriMesh::default(), &gt, &opts);
+            check_memory(
+                &InputSize::default(),
+                &p.volume,
+                &gs,
+                &p.gt,
+                &opts,
+                budget,
+                volume_bytes.saturating_add(all_markers),
+            )?;
+            for ((_, path, mesh), bytes) in marker_meshes.iter().zip(&marker_bytes) {
+                let (es, _) = input_sizes(mesh, &gt, &opts);
+                let others = all_markers - bytes;
+                check_memory(
+                    &es,
+                    path,
+                    &gs,
+                    &p.gt,
+                    &opts,
+                    budget,
+                    volume_bytes.saturating_add(others),
+                )?;
+            }
+            Some(SweepMemory {
+                budget: budget.clone(),
+                gt: gs,
+                held: volume_bytes.saturating_add(all_markers),
+            })
+        }
+        None => None,
+    };
     let gt = prepare_ground_truth(&gt, &p.gt, &opts)?;
     let mut markers = Vec::new();
     for (label, path, mesh) in marker_meshes {
@@ -1157,6 +1321,7 @@ pub fn run_sweep(
         gt_path: &p.gt,
         opts: &opts,
         trajectory: traj,
+        memory,
     };
     let mut result = sweep_volume(&input, &p.bounds, p.kind, markers, progress)?;
     let pruned = p.eval.observed_only.is_some();
@@ -1181,6 +1346,21 @@ pub struct SweepInput<'a> {
     pub opts: &'a EvalOptions,
     /// The trajectory alignment's report, copied into every report.
     pub trajectory: Option<TrajectoryReport>,
+    /// Check each remeshed bound's evaluation against a memory budget before sampling it
+    /// (`None`: no check).
+    pub memory: Option<SweepMemory>,
+}
+
+/// The memory check of a sweep's evaluations ([`check_memory`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct SweepMemory {
+    /// The budget.
+    pub budget: Budget,
+    /// The ground truth's sizes.
+    pub gt: InputSize,
+    /// What the sweep holds besides the ground truth and the mesh evaluated: the volume and
+    /// the marker meshes.
+    pub held: u64,
 }
 
 /// For each bound, extracts the mesh (`extract_mesh(volume, kind.mesh_bound(volume, b))`) and
@@ -1203,6 +1383,18 @@ pub fn sweep_volume(
             .map_err(|e| EvaluateError::Invalid(format!("{}: {e}", input.volume_path.display())))?;
         let mesh = extract_mesh(input.volume, bound);
         let label = PathBuf::from(format!("{} (bound {b})", input.volume_path.display()));
+        if let Some(m) = &input.memory {
+            let (es, _) = input_sizes(&mesh, &TriMesh::default(), input.opts);
+            check_memory(
+                &es,
+                &label,
+                &m.gt,
+                input.gt_path,
+                input.opts,
+                &m.budget,
+                m.held,
+            )?;
+        }
         let report = evaluate_extracted(
             &mesh,
             &label,
@@ -1225,6 +1417,11 @@ pub fn sweep_volume(
         volume: input.volume_path.to_path_buf(),
         rows,
         markers,
+        warnings: input
+            .trajectory
+            .as_ref()
+            .map(TrajectoryReport::warnings)
+            .unwrap_or_default(),
     })
 }
 
@@ -1329,7 +1526,7 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("m.obj");
         write(&p, "v 0 0 0 0.5 0.5 0.5\nv 1 0 0\nv 0 1 0\nf 1 2 3\n");
-        let m = read_obj(&p).unwrap();
+        let m = read_mesh(&p).unwrap();
         assert_eq!(
             m.positions,
             vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
@@ -1338,7 +1535,7 @@ mod tests {
         assert!(m.colors.is_none());
         // Fully coloured files keep their colours.
         write(&p, "v 0 0 0 1 0 0\nv 1 0 0 1 0 0\nv 0 1 0 1 0 0\nf 1 2 3\n");
-        assert_eq!(read_obj(&p).unwrap().colors, Some(vec![[255, 0, 0]; 3]));
+        assert_eq!(read_mesh(&p).unwrap().colors, Some(vec![[255, 0, 0]; 3]));
     }
 
     #[test]
@@ -1422,6 +1619,298 @@ mod tests {
         ));
     }
 
+    #[test]
+    fn a_ply_file_named_obj_is_read_as_ply() {
+        let dir = tempfile::tempdir().unwrap();
+        let square = TriMesh {
+            positions: vec![
+                [0.0, 0.0, 0.0],
+                [1.0, 0.0, 0.0],
+                [1.0, 1.0, 0.0],
+                [0.0, 1.0, 0.0],
+            ],
+            faces: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        };
+        for format in [PlyFormat::Ascii, PlyFormat::BinaryLittleEndian] {
+            let p = dir.path().join("m.obj");
+            crate::io::ply::write_ply_file(&p, &square, format).unwrap();
+            // Before: tobj skipped every PLY line, "estimate has no vertex".
+            let m = read_input(&p, "estimate").unwrap();
+            assert_eq!(
+                (m.positions, m.faces),
+                (square.positions.clone(), square.faces.clone())
+            );
+        }
+        // A PLY fault in it is reported as the PLY reader's.
+        let p = dir.path().join("bad.obj");
+        write(
+            &p,
+            "ply\nformat ascii 1.0\nelement vertex lots\nend_header\n",
+        );
+        let e = read_mesh(&p).unwrap_err().to_string();
+        assert!(e.contains("bad.obj") && e.contains("line 3"), "{e}");
+        // An OBJ that merely mentions ply stays an OBJ.
+        write(&p, "# ply\nv 0 0 0\n");
+        assert_eq!(read_mesh(&p).unwrap().positions.len(), 1);
+    }
+
+    #[test]
+    fn inputs_that_are_not_regular_files_are_refused_naming_the_option() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("gt.ply");
+        write(&f, "ply\n");
+        assert!(check_input_paths(&[("--gt", &f)]).is_ok());
+        let e = check_input_paths(&[("--gt", &f), ("--trajectory", dir.path())])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.ends_with(": --trajectory: not a regular file (a folder)"),
+            "{e}"
+        );
+        let e = check_input_paths(&[("MESH_OR_CLOUD", &dir.path().join("nope.ply"))])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.ends_with("nope.ply: MESH_OR_CLOUD: does not exist"),
+            "{e}"
+        );
+        #[cfg(unix)]
+        {
+            let e = check_input_paths(&[("--gt", Path::new("/dev/zero"))])
+                .unwrap_err()
+                .to_string();
+            assert_eq!(
+                e,
+                "/dev/zero: --gt: not a regular file (a character device)"
+            );
+        }
+        // The lists name what the options gave.
+        let params = EvaluateParams {
+            align: AlignSpec::Trajectory {
+                trajectory: PathBuf::from("t.txt"),
+                dataset: PathBuf::from("ds"),
+            },
+            observed_only: Some(PathBuf::from("fe.safetensors")),
+            ..Default::default()
+        };
+        let names: Vec<&str> = input_files(Some(Path::new("m.ply")), Path::new("g.ply"), &params)
+            .iter()
+            .map(|(o, _)| *o)
+            .collect();
+        assert_eq!(
+            names,
+            ["MESH_OR_CLOUD", "--gt", "--trajectory", "--frontend"]
+        );
+    }
+
+    #[test]
+    fn outputs_naming_an_input_or_each_other_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path();
+        let gt = d.join("gt.ply");
+        let mesh = d.join("mesh.ply");
+        write(&gt, "g");
+        write(&mesh, "m");
+        std::fs::create_dir(d.join("sub")).unwrap();
+        let inputs: [(&'static str, &Path); 2] = [("MESH_OR_CLOUD", &mesh), ("--gt", &gt)];
+        let refused = |outputs: &[(&'static str, &Path)]| {
+            check_outputs_not_inputs(outputs, &inputs)
+                .unwrap_err()
+                .to_string()
+        };
+        // The same path, and the same file reached through `..`.
+        let e = refused(&[("--error-cloud", &mesh)]);
+        assert!(
+            e.contains("--error-cloud: is the input given to MESH_OR_CLOUD"),
+            "{e}"
+        );
+        let e = refused(&[("--json", &d.join("sub/../gt.ply"))]);
+        assert!(e.contains("--json: is the input given to --gt"), "{e}");
+        #[cfg(unix)]
+        {
+            // A symbolic link and a hard link to the input.
+            let l = d.join("link.json");
+            std::os::unix::fs::symlink(&gt, &l).unwrap();
+            assert!(refused(&[("--json", &l)]).contains("--gt"));
+            let h = d.join("hard.json");
+            std::fs::hard_link(&mesh, &h).unwrap();
+            assert!(refused(&[("--save-transform", &h)]).contains("MESH_OR_CLOUD"));
+        }
+        // Two outputs on one (not yet existing) file.
+        let r = d.join("r.json");
+        let e = refused(&[("--json", &r), ("--save-transform", &d.join("./r.json"))]);
+        assert!(
+            e.contains("--save-transform: is also the file of --json"),
+            "{e}"
+        );
+        // Distinct files pass, and an output folder that does not exist is left to
+        // `check_output_paths`.
+        let t = d.join("t.json");
+        let missing = d.join("no/such/r.json");
+        assert!(check_outputs_not_inputs(
+            &[
+                ("--json", &r),
+                ("--save-transform", &t),
+                ("--error-cloud", &missing)
+            ],
+            &inputs
+        )
+        .is_ok());
+    }
+
+    #[test]
+    fn memory_refusal_names_the_file_and_a_density_that_fits() {
+        let big = TriMesh {
+            positions: vec![
+                [0.0, 0.0, 0.0],
+                [100.0, 0.0, 0.0],
+                [100.0, 100.0, 0.0],
+                [0.0, 100.0, 0.0],
+            ],
+            faces: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        };
+        let cloud = TriMesh {
+            positions: vec![[0.0; 3]; 1000],
+            ..Default::default()
+        };
+        let opts = EvalOptions::default();
+        // 10⁴ m² at 10⁴ points/m²: 10⁸ samples, about 7 GiB.
+        let (es, gs) = input_sizes(&big, &cloud, &opts);
+        assert_eq!(es.points, 100_000_001);
+        let budget = Budget {
+            bytes: 1 << 30,
+            source: "--max-memory".into(),
+        };
+        let est_path = Path::new("big.ply");
+        let e = check_memory(&es, est_path, &gs, Path::new("gt.ply"), &opts, &budget, 0)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("big.ply: evaluating needs an estimated "),
+            "{e}"
+        );
+        assert!(e.contains("100000001 samples of the estimate"), "{e}");
+        assert!(e.contains("budget is 1.00 GiB (--max-memory)"), "{e}");
+        // The density it suggests fits, and is within a few percent of the largest that does.
+        let d: f64 = e
+            .split("at most about ")
+            .nth(1)
+            .and_then(|r| r.split(' ').next())
+            .and_then(|x| x.parse().ok())
+            .unwrap_or_else(|| panic!("{e}"));
+        let at = |density: f64| {
+            let o = EvalOptions {
+                density_per_m2: density,
+                ..EvalOptions::default()
+            };
+            let (es, gs) = input_sizes(&big, &cloud, &o);
+            check_memory(&es, est_path, &gs, Path::new("gt.ply"), &o, &budget, 0)
+        };
+        assert!(at(d).is_ok(), "{d}");
+        assert!(at(d * 1.1).is_err(), "{d}");
+        // An alignment of scale 0.1 shrinks the area 100×: now it fits.
+        let scaled = EvalOptions {
+            gt_from_est: Sim3 {
+                scale: 0.1,
+                ..Sim3::identity()
+            },
+            ..EvalOptions::default()
+        };
+        let (es, gs) = input_sizes(&big, &cloud, &scaled);
+        assert!(check_memory(&es, est_path, &gs, Path::new("gt.ply"), &scaled, &budget, 0).is_ok());
+        // What the caller holds counts; when the inputs alone are too much, no density helps.
+        let e = check_memory(
+            &es,
+            est_path,
+            &gs,
+            Path::new("gt.ply"),
+            &scaled,
+            &budget,
+            2 << 30,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("whatever the density; raise --max-memory"),
+            "{e}"
+        );
+        // A ground truth that dominates is the file named.
+        let (es, gs) = input_sizes(&cloud, &big, &opts);
+        let e = check_memory(
+            &es,
+            Path::new("e.ply"),
+            &gs,
+            Path::new("gt.ply"),
+            &opts,
+            &budget,
+            0,
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.starts_with("gt.ply: ") && e.contains("samples of the ground truth"),
+            "{e}"
+        );
+        assert_eq!(e.lines().count(), 1);
+    }
+
+    #[test]
+    fn densities_are_rounded_down_to_two_digits() {
+        assert_eq!(two_digits_down(4187.3), "4100");
+        assert_eq!(two_digits_down(99.99), "99");
+        assert_eq!(two_digits_down(0.003681), "0.0036");
+        assert_eq!(two_digits_down(12.0), "12");
+        assert_eq!(two_digits_down(0.0), "0");
+    }
+
+    #[test]
+    fn reports_written_before_warnings_still_read() {
+        let plane = TriMesh {
+            positions: vec![
+                [0.0, 0.0, 0.0],
+                [1.0, 0.0, 0.0],
+                [1.0, 1.0, 0.0],
+                [0.0, 1.0, 0.0],
+            ],
+            faces: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        };
+        let mut e = evaluate_mesh(
+            &plane,
+            Path::new("e.ply"),
+            &plane,
+            Path::new("g.ply"),
+            &EvalOptions::default(),
+            Some(TrajectoryReport {
+                matched: 4,
+                rmse_before: 1.0,
+                rmse_after: 0.0,
+                gt_from_est: (&Sim3::identity()).into(),
+                conditioning: Some(0.5),
+            }),
+        )
+        .unwrap();
+        // Four keyframes: the report carries the alignment's warning.
+        assert_eq!(e.report.warnings.len(), 1, "{:?}", e.report.warnings);
+        assert!(e.report.warnings[0].contains("only 4 keyframes"));
+        e.report.warnings.clear();
+        let mut v = serde_json::to_value(&e.report).unwrap();
+        let obj = v.as_object_mut().unwrap();
+        obj.remove("warnings");
+        obj["trajectory"]
+            .as_object_mut()
+            .unwrap()
+            .remove("conditioning");
+        let back: EvalReport = serde_json::from_value(v).unwrap();
+        assert!(back.warnings.is_empty());
+        let t = back.trajectory.unwrap();
+        assert_eq!(t.conditioning, None);
+        // Without the conditioning only the count can be judged.
+        assert_eq!(t.warnings().len(), 1);
+    }
+
     /// A EuRoC-style folder whose ground-truth body trajectory is a helix at 200 Hz.
     fn dataset(dir: &Path, body_from_cam: Se3) -> Vec<(u64, Se3)> {
         let cam = dir.join("mav0/cam0");
@@ -1485,6 +1974,8 @@ mod tests {
         assert!(a.gt_from_est.rotation.angle_to(&known.rotation) < 1e-9);
         assert!((a.gt_from_est.translation - known.translation).norm() < 1e-9);
         assert!(a.rmse_after < 1e-9 && a.rmse_before > 0.1);
+        // 40 keyframes along 4 rad of a helix: a well-determined fit, no warning.
+        assert!(a.warnings().is_empty(), "{:?}", a.warnings());
 
         // Stamps after the end of the ground truth: no keyframe matches, the error names
         // the trajectory.

@@ -33,6 +33,9 @@ pub fn run(a: &DemoArgs, quiet: bool) -> Result<ExitCode> {
     let r = demo(&p, &|stage, done, total| bars.report(stage, done, total))?;
     drop(bars);
     if !quiet {
+        for w in r.trajectory.warnings() {
+            eprintln!("warning: {w}");
+        }
         print!("{}", demo_text(&r));
         println!();
         print!("{}", sweep_text(&r.sweep));

@@ -7,10 +7,11 @@ use anyhow::{bail, Result};
 
 use pvfusion::eval::{Cap, IcpOptions, MetricOptions};
 use pvfusion::pipeline::evaluate::{
-    check_output_paths, evaluate_files, parse_bounds, report_text, run_sweep, sweep_text,
-    write_outputs, write_sweep, AlignSpec, BoundKind, EvaluateError, EvaluateOutputs,
-    EvaluateParams, SweepParams,
+    check_output_paths, check_outputs_not_inputs, evaluate_files, input_files, parse_bounds,
+    report_text, run_sweep, sweep_text, write_outputs, write_sweep, AlignSpec, BoundKind,
+    EvaluateError, EvaluateOutputs, EvaluateParams, SweepParams, SWEEP_FILES,
 };
+use pvfusion::pipeline::memory;
 
 use crate::cli::args::{AlignArg, BoundKindArg, CapArg, EvaluateArgs};
 use crate::cli::progress::StageBars;
@@ -94,6 +95,9 @@ pub fn params(a: &EvaluateArgs) -> Result<EvaluateParams> {
             n @ 0..=1000 => n,
             n => bail!("--uncertainty-bins {n}: at most 1000"),
         },
+        memory_budget: Some(
+            memory::budget_from_option(a.max_memory.as_deref()).map_err(anyhow::Error::msg)?,
+        ),
     })
 }
 
@@ -101,6 +105,16 @@ pub fn params(a: &EvaluateArgs) -> Result<EvaluateParams> {
 /// anyhow's source chain, which would repeat the underlying I/O or evaluation error.
 fn one_line(e: EvaluateError) -> anyhow::Error {
     anyhow::Error::msg(e.to_string())
+}
+
+/// Prints each warning as a `warning:` line on stderr (unless quiet), as `reconstruct` does
+/// with its faults; the reports record them too.
+fn print_warnings(warnings: &[String], quiet: bool) {
+    if !quiet {
+        for w in warnings {
+            eprintln!("warning: {w}");
+        }
+    }
 }
 
 /// Evaluates, writes the requested files, prints the table (unless quiet).
@@ -126,8 +140,11 @@ pub fn run(a: &EvaluateArgs, quiet: bool) -> Result<ExitCode> {
     .filter_map(|(o, p)| p.as_deref().map(|p| (o, p)))
     .collect();
     check_output_paths(&named).map_err(one_line)?;
+    check_outputs_not_inputs(&named, &input_files(Some(input), &a.gt, &params))
+        .map_err(one_line)?;
     let e = evaluate_files(input, &a.gt, &params).map_err(one_line)?;
     write_outputs(&e, &outputs).map_err(one_line)?;
+    print_warnings(&e.report.warnings, quiet);
     if !quiet {
         if a.observed_only {
             println!(
@@ -177,11 +194,15 @@ fn run_sweep_cmd(
         droid_filter: s.droid_filter.clone(),
         eval: params,
     };
+    let files: Vec<_> = SWEEP_FILES.iter().map(|n| out.join(n)).collect();
+    let named: Vec<(&'static str, &Path)> = files.iter().map(|f| ("--out", f.as_path())).collect();
+    check_outputs_not_inputs(&named, &p.input_files()).map_err(one_line)?;
     let bars = StageBars::new(quiet);
     let r =
         run_sweep(&p, &|stage, done, total| bars.report(stage, done, total)).map_err(one_line)?;
     drop(bars);
     write_sweep(&r, out).map_err(one_line)?;
+    print_warnings(&r.warnings, quiet);
     if !quiet {
         print!("{}", sweep_text(&r));
         println!("wrote {}", out.display());

@@ -1,0 +1,141 @@
+//! Reading a whole input file safely: only a regular file is read, and never more than the
+//! length its metadata gives.
+//!
+//! `std::fs::read` of `/dev/zero` or `/dev/urandom` never ends (it grows its buffer until
+//! memory runs out), a FIFO blocks until some writer comes, and a file that grows while it is
+//! read is read past the size it had. The readers of whole files (PLY, OBJ, TUM trajectories)
+//! go through [`read_regular_file`] instead.
+
+use std::io::Read;
+use std::path::Path;
+
+/// What a path that is not a regular file is, for messages: `"a folder"`, `"a FIFO"`, …
+pub fn file_kind(meta: &std::fs::Metadata) -> &'static str {
+    let t = meta.file_type();
+    if t.is_file() {
+        return "a regular file";
+    }
+    if t.is_dir() {
+        return "a folder";
+    }
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::FileTypeExt;
+        if t.is_fifo() {
+            return "a FIFO";
+        }
+        if t.is_char_device() {
+            return "a character device";
+        }
+        if t.is_block_device() {
+            return "a block device";
+        }
+        if t.is_socket() {
+            return "a socket";
+        }
+    }
+    "not a file"
+}
+
+/// The error for a path that exists but is not a regular file: `not a regular file (a
+/// FIFO)`, with [`std::io::ErrorKind::InvalidInput`].
+fn not_regular(meta: &std::fs::Metadata) -> std::io::Error {
+    std::io::Error::new(
+        std::io::ErrorKind::InvalidInput,
+        format!("not a regular file ({})", file_kind(meta)),
+    )
+}
+
+/// The length of the regular file at `path` (symbolic links followed), without opening it:
+/// a FIFO, a device, a socket or a folder is refused (`not a regular file (…)`), so checking
+/// never blocks.
+pub fn regular_file_len(path: &Path) -> std::io::Result<u64> {
+    let meta = std::fs::metadata(path)?;
+    if !meta.is_file() {
+        return Err(not_regular(&meta));
+    }
+    Ok(meta.len())
+}
+
+/// Reads the regular file at `path` whole. Refuses what is not a regular file (see
+/// [`regular_file_len`]) before opening it, opens without blocking (a FIFO swapped in
+/// meanwhile is refused, not waited for), checks the opened file again, and reads at most
+/// the length the opened file's metadata gives: what a file gains while it is read is left
+/// out, and the buffer is allocated once.
+pub fn read_regular_file(path: &Path) -> std::io::Result<Vec<u8>> {
+    regular_file_len(path)?;
+    let mut opts = std::fs::OpenOptions::new();
+    opts.read(true);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        // Without it, opening a FIFO waits for a writer; a regular file ignores the flag.
+        opts.custom_flags(libc::O_NONBLOCK);
+    }
+    let file = opts.open(path)?;
+    let meta = file.metadata()?;
+    if !meta.is_file() {
+        return Err(not_regular(&meta));
+    }
+    let len = meta.len();
+    let cap = usize::try_from(len).map_err(|_| {
+        std::io::Error::new(
+            std::io::ErrorKind::OutOfMemory,
+            format!("{len} bytes do not fit in memory"),
+        )
+    })?;
+    let mut bytes = Vec::new();
+    bytes.try_reserve_exact(cap).map_err(|_| {
+        std::io::Error::new(
+            std::io::ErrorKind::OutOfMemory,
+            format!("cannot allocate {len} bytes to read the file"),
+        )
+    })?;
+    file.take(len).read_to_end(&mut bytes)?;
+    Ok(bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn regular_files_are_read_and_others_refused_without_blocking() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.txt");
+        std::fs::write(&p, b"hello").unwrap();
+        assert_eq!(read_regular_file(&p).unwrap(), b"hello");
+        assert_eq!(regular_file_len(&p).unwrap(), 5);
+        let e = read_regular_file(dir.path()).unwrap_err();
+        assert_eq!(e.kind(), std::io::ErrorKind::InvalidInput);
+        assert_eq!(e.to_string(), "not a regular file (a folder)");
+        // A symbolic link to a regular file is read through.
+        #[cfg(unix)]
+        {
+            let l = dir.path().join("link");
+            std::os::unix::fs::symlink(&p, &l).unwrap();
+            assert_eq!(read_regular_file(&l).unwrap(), b"hello");
+        }
+        let missing = dir.path().join("missing");
+        assert_eq!(
+            read_regular_file(&missing).unwrap_err().kind(),
+            std::io::ErrorKind::NotFound
+        );
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn devices_and_fifos_are_refused() {
+        // /dev/zero would be read until memory runs out; a FIFO without a writer would block.
+        let e = read_regular_file(Path::new("/dev/zero")).unwrap_err();
+        assert_eq!(e.to_string(), "not a regular file (a character device)");
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("fifo");
+        let c = std::ffi::CString::new(fifo.as_os_str().as_encoded_bytes()).unwrap();
+        // SAFETY: `c` is a valid NUL-terminated path.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        let e = read_regular_file(&fifo).unwrap_err();
+        assert_eq!(e.to_string(), "not a regular file (a FIFO)");
+        assert!(regular_file_len(&fifo).is_err());
+    }
+}
