@@ -225,4 +225,16 @@ fn a_truncated_later_image_is_refused_by_check_and_reconstruct() {
         .unwrap();
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
     assert!(stderr(&o).contains(&name), "{}", stderr(&o));
+    // Found before the bundle adjustment: the output folder is not even created.
+    assert!(!dir.path().join("rec").exists());
+    // Without colours the images are not read, and the run goes through.
+    let o = pvfusion()
+        .args(["-q", "reconstruct"])
+        .arg(&seq)
+        .arg("--out")
+        .arg(dir.path().join("rec"))
+        .arg("--no-color")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
 }

@@ -393,13 +393,38 @@ fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckRepo
             x.n
         ));
     }
+    let [w, h] = ds.cam0().camera.resolution;
+    match scan_keyframe_images(ds, &x.timestamps) {
+        Ok(mis_sized) => {
+            if let Some((k, path, (iw, ih))) = mis_sized.first() {
+                report.warnings.push(format!(
+                    "{} keyframe image(s) are not of cam0/sensor.yaml's resolution [{w}, {h}] \
+                     (they will be grey): first {} ({iw} x {ih}, keyframe {k})",
+                    mis_sized.len(),
+                    path.display()
+                ));
+            }
+        }
+        Err(e) => report.problems.push(e),
+    }
+}
+
+/// A keyframe whose cam0 image is not of cam0's resolution: `(keyframe, file, (w, h))`.
+pub type MisSizedImage = (usize, PathBuf, (u32, u32));
+
+/// Reads every keyframe's cam0 image as `reconstruct`'s colouring will: the header, and when
+/// its size is cam0's resolution the whole body (a truncated one is found, not only a bad
+/// header). Returns the keyframes whose image is of another size (`(keyframe, file, (w, h))`;
+/// they are fused grey, `image_size_mismatch`), or the first image that cannot be read, as a
+/// one-line message naming the file and the keyframe. Keyframes without an image are skipped.
+pub fn scan_keyframe_images(
+    ds: &EurocDataset,
+    timestamps: &[i64],
+) -> Result<Vec<MisSizedImage>, String> {
     let stamps: Vec<u64> = ds.images().iter().map(|(t, _)| *t).collect();
     let [w, h] = ds.cam0().camera.resolution;
-    // Every keyframe's image as `reconstruct` will read it: the header, and when its size is
-    // cam0's resolution the whole body (a truncated one is found, not only a bad header);
-    // one of another size is fused grey (`image_size_mismatch`), so it is a warning.
-    let mut mis_sized: Vec<(usize, PathBuf, (u32, u32))> = Vec::new();
-    for (k, &t) in x.timestamps.iter().enumerate() {
+    let mut mis_sized = Vec::new();
+    for (k, &t) in timestamps.iter().enumerate() {
         let Ok(t) = u64::try_from(t) else { continue };
         let Some(i) = nearest_within(&stamps, t, IMAGE_MATCH_TOLERANCE_NS) else {
             continue;
@@ -410,34 +435,15 @@ fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckRepo
         if !path.is_file() {
             continue;
         }
-        let read = image::image_dimensions(path)
-            .map_err(|e| format!("{}: cannot read image: {e}", path.display()))
-            .and_then(|(iw, ih)| {
-                if (iw as usize, ih as usize) != (w, h) {
-                    Ok(Some((iw, ih)))
-                } else {
-                    crate::io::euroc::load_gray(path)
-                        .map(|_| None)
-                        .map_err(|e| e.to_string())
-                }
-            });
-        match read {
-            Ok(Some(dims)) => mis_sized.push((k, path.clone(), dims)),
-            Ok(None) => {}
-            Err(e) => {
-                report.problems.push(format!("{e} (keyframe {k})"));
-                break;
-            }
+        let (iw, ih) = image::image_dimensions(path)
+            .map_err(|e| format!("{}: cannot read image: {e} (keyframe {k})", path.display()))?;
+        if (iw as usize, ih as usize) != (w, h) {
+            mis_sized.push((k, path.clone(), (iw, ih)));
+        } else {
+            crate::io::euroc::load_gray(path).map_err(|e| format!("{e} (keyframe {k})"))?;
         }
     }
-    if let Some((k, path, (iw, ih))) = mis_sized.first() {
-        report.warnings.push(format!(
-            "{} keyframe image(s) are not of cam0/sensor.yaml's resolution [{w}, {h}] (they \
-             will be grey): first {} ({iw} x {ih}, keyframe {k})",
-            mis_sized.len(),
-            path.display()
-        ));
-    }
+    Ok(mis_sized)
 }
 
 /// Index of the element of sorted `stamps` nearest to `t`, if within `tol` (ties go to the

@@ -516,6 +516,11 @@ pub fn reconstruct(
     {
         return Err(Error::Invalid(p));
     }
+    // A damaged image would stop the colouring after the BA: found now, as `check` does.
+    if params.fusion.colors {
+        crate::pipeline::check::scan_keyframe_images(&ds, &export.timestamps)
+            .map_err(Error::Invalid)?;
+    }
     atomic::create_output_dir(out)?;
     progress("read", 1, 1);
     stages.push(StageTime::since("read", t));
