@@ -1047,7 +1047,7 @@ fn inputs_that_are_not_regular_files_are_refused_at_once_naming_the_option() {
         ),
         (
             vec![os(&est), s("--gt"), os(&ds), s("--align"), s("none")],
-            format!("{}: --gt: not a regular file (a folder)", ds.display()),
+            format!("{}: --gt: is a folder, expected a file", ds.display()),
         ),
     ];
     for (args, want) in cases {

@@ -220,17 +220,11 @@ pub fn estimate(est: &InputSize, gt: &InputSize, icp: bool) -> EvalMemory {
 mod tests {
     use super::*;
 
-    fn square(a: f32) -> TriMesh {
-        TriMesh {
-            positions: vec![[0.0, 0.0, 0.0], [a, 0.0, 0.0], [a, a, 0.0], [0.0, a, 0.0]],
-            faces: vec![[0, 1, 2], [0, 2, 3]],
-            ..Default::default()
-        }
-    }
+    use crate::mesh::TriMesh;
 
     #[test]
     fn sample_counts_bound_the_sampler_and_follow_the_scale() {
-        let m = square(2.0);
+        let m = TriMesh::test_square(2.0);
         // 4 m² at 1000 /m²: the sampler gives ⌊4000 + u⌋ = 4000 points, the bound 4001.
         assert_eq!(sample_count(&m, 1.0, 1000.0), 4001);
         let pts = super::super::sample::sample_mesh(&m, 1000.0, 3).unwrap();
@@ -242,7 +236,10 @@ mod tests {
             ..Default::default()
         };
         assert_eq!(sample_count(&cloud, 1.0, 1e9), 7);
-        assert_eq!(sample_count(&square(f32::MAX), 1.0, 1e30), u64::MAX);
+        assert_eq!(
+            sample_count(&TriMesh::test_square(f32::MAX), 1.0, 1e30),
+            u64::MAX
+        );
     }
 
     #[test]
@@ -255,7 +252,7 @@ mod tests {
         assert!((40 * n..42 * n).contains(&tree), "{tree}");
         // A mesh estimate of n samples against a small cloud: the distance stage dominates
         // (points 24 + distances 8 + tree ≈ 40.6 bytes a sample).
-        let est = InputSize::of(&square(1.0), n);
+        let est = InputSize::of(&TriMesh::test_square(1.0), n);
         let gt = InputSize::of(
             &TriMesh {
                 positions: vec![[0.0; 3]; 1000],
@@ -275,13 +272,13 @@ mod tests {
         let per_u = (mu.total - mu.inputs - mu.ground_truth) as f64 / n as f64;
         assert!((87.0..90.0).contains(&per_u), "{per_u}");
         // A mesh ground truth keeps points, normals and its tree: ≈ 89 bytes a sample.
-        let gt_mesh = InputSize::of(&square(1.0), n);
-        let tiny = InputSize::of(&square(1.0), 1);
+        let gt_mesh = InputSize::of(&TriMesh::test_square(1.0), n);
+        let tiny = InputSize::of(&TriMesh::test_square(1.0), 1);
         let g = estimate(&tiny, &gt_mesh, false);
         let per_g = g.ground_truth as f64 / n as f64;
         assert!((88.0..90.0).contains(&per_g), "{per_g}");
         // Saturates instead of overflowing.
-        let huge = InputSize::of(&square(1.0), u64::MAX);
+        let huge = InputSize::of(&TriMesh::test_square(1.0), u64::MAX);
         assert_eq!(estimate(&huge, &gt, true).total, u64::MAX);
     }
 }

@@ -304,16 +304,7 @@ mod tests {
     #[test]
     fn uniform_within_a_face() {
         // Quadrant counts on the unit square's two triangles: area-uniform means ≈ 1/4 each.
-        let m = TriMesh {
-            positions: vec![
-                [0.0, 0.0, 0.0],
-                [1.0, 0.0, 0.0],
-                [1.0, 1.0, 0.0],
-                [0.0, 1.0, 0.0],
-            ],
-            faces: vec![[0, 1, 2], [0, 2, 3]],
-            ..Default::default()
-        };
+        let m = TriMesh::test_square(1.0);
         let pts = sample_mesh(&m, 40_000.0, 1).unwrap();
         assert_eq!(pts.len(), 40_000);
         let mut q = [0usize; 4];

@@ -550,9 +550,8 @@ impl Container {
             return Ok(c);
         }
         use std::io::Read;
-        if path.is_dir() {
-            return Err(io_error(path, std::io::ErrorKind::IsADirectory.into()).into());
-        }
+        // A folder, a FIFO (whose open would block) or a device is refused by its kind.
+        crate::io::input::regular_file_len(path).map_err(|e| io_error(path, e))?;
         let mut head = Vec::with_capacity(9);
         std::fs::File::open(path)
             .and_then(|f| f.take(9).read_to_end(&mut head))

@@ -37,18 +37,43 @@ pub fn file_kind(meta: &std::fs::Metadata) -> &'static str {
     "not a file"
 }
 
-/// The error for a path that exists but is not a regular file: `not a regular file (a
-/// FIFO)`, with [`std::io::ErrorKind::InvalidInput`].
+/// The error for a path that exists but is not a regular file: `is a folder, expected a file`
+/// ([`std::io::ErrorKind::IsADirectory`]) or `not a regular file (a FIFO)`, `… (a character
+/// device)`, … ([`std::io::ErrorKind::InvalidInput`]).
 fn not_regular(meta: &std::fs::Metadata) -> std::io::Error {
+    if meta.is_dir() {
+        return std::io::Error::new(std::io::ErrorKind::IsADirectory, IS_A_FOLDER);
+    }
     std::io::Error::new(
         std::io::ErrorKind::InvalidInput,
         format!("not a regular file ({})", file_kind(meta)),
     )
 }
 
+/// The words for a folder where a file was expected, shared by every reader.
+const IS_A_FOLDER: &str = "is a folder, expected a file";
+
+/// `e` with the crate's words for the two commonest faults instead of the bare OS texts
+/// ("No such file or directory (os error 2)", "Is a directory (os error 21)"): `not found`
+/// and `is a folder, expected a file`. The error kind is kept; other errors, and errors that
+/// carry their own message, pass unchanged.
+/// Every reader of an input file says it this way, so a missing or misplaced input reads
+/// the same whichever reader meets it.
+pub fn plain_io_error(e: std::io::Error) -> std::io::Error {
+    use std::io::ErrorKind;
+    if e.raw_os_error().is_none() {
+        return e;
+    }
+    match e.kind() {
+        ErrorKind::NotFound => std::io::Error::new(ErrorKind::NotFound, "not found"),
+        ErrorKind::IsADirectory => std::io::Error::new(ErrorKind::IsADirectory, IS_A_FOLDER),
+        _ => e,
+    }
+}
+
 /// The length of the regular file at `path` (symbolic links followed), without opening it:
-/// a FIFO, a device, a socket or a folder is refused (`not a regular file (…)`), so checking
-/// never blocks.
+/// a FIFO, a device, a socket (`not a regular file (…)`) or a folder (`is a folder, expected a
+/// file`) is refused, so checking never blocks.
 pub fn regular_file_len(path: &Path) -> std::io::Result<u64> {
     let meta = std::fs::metadata(path)?;
     if !meta.is_file() {
@@ -107,8 +132,8 @@ mod tests {
         assert_eq!(read_regular_file(&p).unwrap(), b"hello");
         assert_eq!(regular_file_len(&p).unwrap(), 5);
         let e = read_regular_file(dir.path()).unwrap_err();
-        assert_eq!(e.kind(), std::io::ErrorKind::InvalidInput);
-        assert_eq!(e.to_string(), "not a regular file (a folder)");
+        assert_eq!(e.kind(), std::io::ErrorKind::IsADirectory);
+        assert_eq!(e.to_string(), "is a folder, expected a file");
         // A symbolic link to a regular file is read through.
         #[cfg(unix)]
         {

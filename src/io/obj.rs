@@ -634,7 +634,7 @@ mod tests {
     fn non_regular_files_are_refused() {
         let dir = tempfile::tempdir().unwrap();
         let e = read_obj(dir.path()).unwrap_err().to_string();
-        assert!(e.contains("not a regular file (a folder)"), "{e}");
+        assert!(e.contains("is a folder, expected a file"), "{e}");
     }
 
     #[test]

@@ -596,27 +596,18 @@ pub(crate) fn map_file(path: &Path) -> Result<Mmap, ContainerError> {
     unsafe { Mmap::map(&file) }.map_err(|e| io_error(path, e))
 }
 
+/// The length of the regular file at `path`; a folder, a FIFO or a device is refused
+/// before it is opened or mapped ([`crate::io::input::regular_file_len`]).
 pub(crate) fn file_len(path: &Path) -> Result<u64, ContainerError> {
-    std::fs::metadata(path)
-        .map(|m| m.len())
-        .map_err(|e| io_error(path, e))
+    crate::io::input::regular_file_len(path).map_err(|e| io_error(path, e))
 }
 
-/// A [`ContainerError::Io`] about `path`, saying "not found" and "is a folder, expected a
-/// file" instead of the bare OS texts ("No such file or directory (os error 2)", "Is a
-/// directory (os error 21)"); the error kind is kept.
+/// A [`ContainerError::Io`] about `path`, in the words every reader uses
+/// ([`crate::io::input::plain_io_error`]: "not found", "is a folder, expected a file").
 pub(crate) fn io_error(path: &Path, e: std::io::Error) -> ContainerError {
-    use std::io::ErrorKind;
-    let source = match e.kind() {
-        ErrorKind::NotFound => std::io::Error::new(ErrorKind::NotFound, "not found"),
-        ErrorKind::IsADirectory => {
-            std::io::Error::new(ErrorKind::IsADirectory, "is a folder, expected a file")
-        }
-        _ => e,
-    };
     ContainerError::Io {
         path: path.to_path_buf(),
-        source,
+        source: crate::io::input::plain_io_error(e),
     }
 }
 
@@ -1831,6 +1822,12 @@ mod tests {
         assert_eq!(
             SafeTensorsFile::open(dir.path()).unwrap_err().to_string(),
             format!("{}: is a folder, expected a file", dir.path().display())
+        );
+        // A FIFO or a device is refused by its kind before it is opened or mapped (a FIFO
+        // read as 0 bytes long used to be called too short; /dev/zero could not be mapped).
+        assert_eq!(
+            SafeTensorsFile::open("/dev/zero").unwrap_err().to_string(),
+            "/dev/zero: not a regular file (a character device)"
         );
     }
 

@@ -21,6 +21,20 @@ pub struct TriMesh {
     pub faces: Vec<[u32; 3]>,
 }
 
+#[cfg(test)]
+impl TriMesh {
+    /// Test fixture: the square `[0, side]²` in z = 0 as the two counter-clockwise
+    /// triangles (0, 1, 2) and (0, 2, 3), positions only.
+    pub(crate) fn test_square(side: f32) -> TriMesh {
+        let a = side;
+        TriMesh {
+            positions: vec![[0.0, 0.0, 0.0], [a, 0.0, 0.0], [a, a, 0.0], [0.0, a, 0.0]],
+            faces: vec![[0, 1, 2], [0, 2, 3]],
+            ..Default::default()
+        }
+    }
+}
+
 impl TriMesh {
     /// The point cloud of the vertices with `keep[i]` (positions and, when present,
     /// normals, colours and uncertainties, in order); faces are dropped.

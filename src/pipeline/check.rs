@@ -182,15 +182,23 @@ pub fn default_frontend(dataset: &Path) -> PathBuf {
     dataset.join("frontend.safetensors")
 }
 
-/// One line when the export path is not a file — "PATH: not found" or "PATH: is a folder,
-/// expected the export file" — naming where the path came from: `--frontend` (`given`) or the
-/// default [`default_frontend`]. `None` when it is a file, or when it cannot be examined (the
-/// reader then reports why).
+/// One line when the export path is not a file — "PATH: not found", "PATH: is a folder,
+/// expected a file" or "PATH: not a regular file (a FIFO)", in the readers' words
+/// ([`crate::io::input::plain_io_error`]) — naming where the path came from: `--frontend`
+/// (`given`) or the default [`default_frontend`]. `None` when it is a regular file, or when
+/// it cannot be examined (the reader then reports why).
 pub fn frontend_path_problem(frontend: &Path, given: bool) -> Option<String> {
-    let fault = match std::fs::metadata(frontend) {
-        Ok(m) if m.is_dir() => "is a folder, expected the export file",
+    use std::io::ErrorKind;
+    let fault = match crate::io::input::regular_file_len(frontend) {
         Ok(_) => return None,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => "not found",
+        Err(e)
+            if matches!(
+                e.kind(),
+                ErrorKind::NotFound | ErrorKind::IsADirectory | ErrorKind::InvalidInput
+            ) =>
+        {
+            crate::io::input::plain_io_error(e)
+        }
         Err(_) => return None,
     };
     let origin = if given {
@@ -339,18 +347,28 @@ fn summarize(x: &FrontendExport) -> ExportSummary {
 /// The keyframes (indices) whose timestamp matches no cam0 image within
 /// [`IMAGE_MATCH_TOLERANCE_NS`].
 pub fn keyframes_without_image(ds: &EurocDataset, timestamps: &[i64]) -> Vec<usize> {
-    let stamps: Vec<u64> = ds.images().iter().map(|(t, _)| *t).collect();
+    let stamps = image_stamps(ds);
     timestamps
         .iter()
         .enumerate()
-        .filter(|(_, &t)| {
-            u64::try_from(t)
-                .ok()
-                .and_then(|t| nearest_within(&stamps, t, IMAGE_MATCH_TOLERANCE_NS))
-                .is_none()
-        })
+        .filter(|(_, &t)| keyframe_image(ds, &stamps, t).is_none())
         .map(|(k, _)| k)
         .collect()
+}
+
+/// The timestamps (ns) of `ds`'s cam0 images, in `data.csv`'s sorted order: what
+/// [`keyframe_image`] searches.
+pub(crate) fn image_stamps(ds: &EurocDataset) -> Vec<u64> {
+    ds.images().iter().map(|(t, _)| *t).collect()
+}
+
+/// The cam0 image listed for a keyframe stamped `t` (ns): the nearest of `stamps`
+/// ([`image_stamps`]) within [`IMAGE_MATCH_TOLERANCE_NS`]. `None` when no stamp matches
+/// (a negative timestamp matches none); the file itself may still be absent.
+pub(crate) fn keyframe_image<'a>(ds: &'a EurocDataset, stamps: &[u64], t: i64) -> Option<&'a Path> {
+    let t = u64::try_from(t).ok()?;
+    let i = nearest_within(stamps, t, IMAGE_MATCH_TOLERANCE_NS)?;
+    ds.images().get(i).map(|(_, p)| p.as_path())
 }
 
 /// The problem when fewer than half of the keyframes match a cam0 image (the export of
@@ -421,15 +439,11 @@ pub fn scan_keyframe_images(
     ds: &EurocDataset,
     timestamps: &[i64],
 ) -> Result<Vec<MisSizedImage>, String> {
-    let stamps: Vec<u64> = ds.images().iter().map(|(t, _)| *t).collect();
+    let stamps = image_stamps(ds);
     let [w, h] = ds.cam0().camera.resolution;
     let mut mis_sized = Vec::new();
     for (k, &t) in timestamps.iter().enumerate() {
-        let Ok(t) = u64::try_from(t) else { continue };
-        let Some(i) = nearest_within(&stamps, t, IMAGE_MATCH_TOLERANCE_NS) else {
-            continue;
-        };
-        let Some((_, path)) = ds.images().get(i) else {
+        let Some(path) = keyframe_image(ds, &stamps, t) else {
             continue;
         };
         if !path.is_file() {
@@ -438,7 +452,7 @@ pub fn scan_keyframe_images(
         let (iw, ih) = image::image_dimensions(path)
             .map_err(|e| format!("{}: cannot read image: {e} (keyframe {k})", path.display()))?;
         if (iw as usize, ih as usize) != (w, h) {
-            mis_sized.push((k, path.clone(), (iw, ih)));
+            mis_sized.push((k, path.to_path_buf(), (iw, ih)));
         } else {
             crate::io::euroc::load_gray(path).map_err(|e| format!("{e} (keyframe {k})"))?;
         }
@@ -490,10 +504,25 @@ mod tests {
         assert_eq!(
             frontend_path_problem(&given, true),
             Some(format!(
-                "{}: is a folder, expected the export file (given by --frontend)",
+                "{}: is a folder, expected a file (given by --frontend)",
                 given.display()
             ))
         );
+        #[cfg(unix)]
+        {
+            // A FIFO would block the reader's open: refused by its kind, never opened.
+            let fifo = ds.join("fifo.safetensors");
+            let c = std::ffi::CString::new(fifo.as_os_str().as_encoded_bytes()).unwrap();
+            // SAFETY: `c` is a valid NUL-terminated path.
+            assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+            assert_eq!(
+                frontend_path_problem(&fifo, true),
+                Some(format!(
+                    "{}: not a regular file (a FIFO) (given by --frontend)",
+                    fifo.display()
+                ))
+            );
+        }
         std::fs::write(&default, b"x").unwrap();
         assert_eq!(frontend_path_problem(&default, false), None);
         // `check` reports it as its one export problem (the dataset's own problem aside).
@@ -507,7 +536,13 @@ mod tests {
         assert_eq!(p.len(), 1, "{:?}", r.problems);
         assert!(p[0].ends_with("name another with --frontend)"), "{}", p[0]);
         let r = check(ds, Some(&given));
-        assert!(r.problems.iter().any(|p| p.ends_with("is a folder, expected the export file (given by --frontend)")), "{:?}", r.problems);
+        assert!(
+            r.problems
+                .iter()
+                .any(|p| p.ends_with("is a folder, expected a file (given by --frontend)")),
+            "{:?}",
+            r.problems
+        );
     }
 
     #[test]

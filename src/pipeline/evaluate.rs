@@ -70,7 +70,7 @@ pub enum EvaluateError {
     },
     /// An input is neither PLY nor OBJ.
     #[error(
-        "{}: unknown mesh format (expected a .ply or .obj file, or a file starting with `ply`)",
+        "{}: unknown mesh format (expected a .ply or .obj file, or a file whose first line is `ply`)",
         path.display()
     )]
     UnknownFormat {
@@ -265,7 +265,7 @@ pub fn read_mesh(path: &Path) -> Result<TriMesh, EvaluateError> {
         }
         _ => {
             let bytes = bytes.map_err(ply_io)?;
-            if bytes.starts_with(b"ply") {
+            if is_ply_text(&bytes) {
                 Ok(crate::io::ply::parse_ply(&bytes, path)?)
             } else {
                 Err(EvaluateError::UnknownFormat {
@@ -310,7 +310,7 @@ pub fn input_files<'a>(
     v
 }
 
-/// Refuses, before anything is read, an input that does not exist or is not a regular file
+/// Refuses, before anything is read, an input that is not found or is not a regular file
 /// (a folder, a FIFO, `/dev/zero`, …: reading those would block or never end), in one line
 /// naming the file and the option: `/dev/zero: --gt: not a regular file (a character
 /// device)`. Nothing is opened. `inputs` are `(option name, path)`.
@@ -320,11 +320,7 @@ pub fn check_input_paths(inputs: &[(&'static str, &Path)]) -> Result<(), Evaluat
             return Err(EvaluateError::Input {
                 path: path.to_path_buf(),
                 option,
-                msg: if e.kind() == std::io::ErrorKind::NotFound {
-                    "does not exist".into()
-                } else {
-                    e.to_string()
-                },
+                msg: crate::io::input::plain_io_error(e).to_string(),
             });
         }
     }
@@ -1540,11 +1536,7 @@ mod tests {
 
     #[test]
     fn a_mesh_too_small_to_sample_has_no_report_in_a_sweep_but_errors_alone() {
-        let square = |a: f32| TriMesh {
-            positions: vec![[0.0, 0.0, 0.0], [a, 0.0, 0.0], [a, a, 0.0], [0.0, a, 0.0]],
-            faces: vec![[0, 1, 2], [0, 2, 3]],
-            ..Default::default()
-        };
+        let square = TriMesh::test_square;
         let opts = EvalOptions::default();
         let gt = prepare_ground_truth(&square(1.0), Path::new("gt.ply"), &opts).unwrap();
         // 1 mm² at 10⁴ points/m²: 0.01 expected samples, none drawn with seed 0.
@@ -1617,21 +1609,21 @@ mod tests {
             read_mesh(&u),
             Err(EvaluateError::UnknownFormat { .. })
         ));
+        // Another extension is PLY by its first line, `ply` alone, as for a `.obj`: a file
+        // that merely starts with the letters is not taken for a damaged PLY.
+        write(&u, "plywood 1 2 3\n");
+        assert!(matches!(
+            read_mesh(&u),
+            Err(EvaluateError::UnknownFormat { .. })
+        ));
+        write(&u, "ply\r\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\nend_header\n1 2 3\n");
+        assert_eq!(read_mesh(&u).unwrap().positions, vec![[1.0, 2.0, 3.0]]);
     }
 
     #[test]
     fn a_ply_file_named_obj_is_read_as_ply() {
         let dir = tempfile::tempdir().unwrap();
-        let square = TriMesh {
-            positions: vec![
-                [0.0, 0.0, 0.0],
-                [1.0, 0.0, 0.0],
-                [1.0, 1.0, 0.0],
-                [0.0, 1.0, 0.0],
-            ],
-            faces: vec![[0, 1, 2], [0, 2, 3]],
-            ..Default::default()
-        };
+        let square = TriMesh::test_square(1.0);
         for format in [PlyFormat::Ascii, PlyFormat::BinaryLittleEndian] {
             let p = dir.path().join("m.obj");
             crate::io::ply::write_ply_file(&p, &square, format).unwrap();
@@ -1665,16 +1657,13 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            e.ends_with(": --trajectory: not a regular file (a folder)"),
+            e.ends_with(": --trajectory: is a folder, expected a file"),
             "{e}"
         );
         let e = check_input_paths(&[("MESH_OR_CLOUD", &dir.path().join("nope.ply"))])
             .unwrap_err()
             .to_string();
-        assert!(
-            e.ends_with("nope.ply: MESH_OR_CLOUD: does not exist"),
-            "{e}"
-        );
+        assert!(e.ends_with("nope.ply: MESH_OR_CLOUD: not found"), "{e}");
         #[cfg(unix)]
         {
             let e = check_input_paths(&[("--gt", Path::new("/dev/zero"))])
@@ -1761,16 +1750,7 @@ mod tests {
 
     #[test]
     fn memory_refusal_names_the_file_and_a_density_that_fits() {
-        let big = TriMesh {
-            positions: vec![
-                [0.0, 0.0, 0.0],
-                [100.0, 0.0, 0.0],
-                [100.0, 100.0, 0.0],
-                [0.0, 100.0, 0.0],
-            ],
-            faces: vec![[0, 1, 2], [0, 2, 3]],
-            ..Default::default()
-        };
+        let big = TriMesh::test_square(100.0);
         let cloud = TriMesh {
             positions: vec![[0.0; 3]; 1000],
             ..Default::default()
@@ -1867,16 +1847,7 @@ mod tests {
 
     #[test]
     fn reports_written_before_warnings_still_read() {
-        let plane = TriMesh {
-            positions: vec![
-                [0.0, 0.0, 0.0],
-                [1.0, 0.0, 0.0],
-                [1.0, 1.0, 0.0],
-                [0.0, 1.0, 0.0],
-            ],
-            faces: vec![[0, 1, 2], [0, 2, 3]],
-            ..Default::default()
-        };
+        let plane = TriMesh::test_square(1.0);
         let mut e = evaluate_mesh(
             &plane,
             Path::new("e.ply"),

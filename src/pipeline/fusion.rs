@@ -727,8 +727,8 @@ pub fn fuse(
         (true, Some(ds)) => UndistortMap::try_new(&ds.cam0().camera, export.image_size, k_full),
         _ => None,
     };
-    let stamps: Vec<u64> = dataset
-        .map(|ds| ds.images().iter().map(|(t, _)| *t).collect())
+    let stamps = dataset
+        .map(crate::pipeline::check::image_stamps)
         .unwrap_or_default();
 
     let mut report = FusionReport {
@@ -901,17 +901,7 @@ fn keyframe_color(
     t: i64,
     map: &UndistortMap,
 ) -> Result<KeyframeImage> {
-    let Ok(t) = u64::try_from(t) else {
-        return Ok(KeyframeImage::Missing);
-    };
-    let Some(best) = crate::pipeline::check::nearest_within(
-        stamps,
-        t,
-        crate::pipeline::check::IMAGE_MATCH_TOLERANCE_NS,
-    ) else {
-        return Ok(KeyframeImage::Missing);
-    };
-    let Some((_, path)) = ds.images().get(best) else {
+    let Some(path) = crate::pipeline::check::keyframe_image(ds, stamps, t) else {
         return Ok(KeyframeImage::Missing);
     };
     if !path.is_file() {

@@ -213,8 +213,11 @@ pub fn sound_export(
     // A weighted target beyond any image (no front end predicts flow 10⁶ coarse pixels away)
     // would dominate the normal equations and wreck the step for its keyframe: its weight is
     // set to 0, as for a residual the front end gave no confidence.
+    // One pass over the weights: the wild targets are zeroed, and an edge whose weights are
+    // then all ≤ 0 is marked dead (dropped below).
     let mut wild_edges = Vec::new();
     let mut wild = 0usize;
+    let mut dead = Vec::with_capacity(export.e);
     for ((w, t), id) in export
         .weight
         .chunks_exact_mut(per.max(1))
@@ -222,17 +225,22 @@ pub fn sound_export(
         .zip(ids.iter())
     {
         let mut hit = false;
+        let mut alive = false;
         for (w, t) in w.iter_mut().zip(t) {
             if *w > 0.0 && t.abs() > TARGET_LIMIT_PX {
                 *w = 0.0;
                 wild += 1;
                 hit = true;
             }
+            alive |= *w > 0.0;
         }
         if hit {
             wild_edges.push(*id);
         }
+        dead.push(!alive);
     }
+    // `chunks_exact` yields nothing for an edge of zero pixels; such an edge has no weight.
+    dead.resize(export.e, true);
     if wild > 0 {
         let mut f = Fault::new(
             "target_out_of_range",
@@ -245,13 +253,6 @@ pub fn sound_export(
         f.edges = wild_edges;
         faults.push(f);
     }
-    let dead: Vec<bool> = (0..export.e)
-        .map(|e| {
-            export.weight[e * per..(e + 1) * per]
-                .iter()
-                .all(|w| *w <= 0.0)
-        })
-        .collect();
     let mut x = export;
     if dead.iter().any(|d| *d) {
         let edges: Vec<usize> = (0..x.e).filter(|&e| dead[e]).map(|e| ids[e]).collect();
