@@ -465,7 +465,7 @@ fn fuzz_volume() {
 
 #[test]
 fn fuzz_euroc_yaml() {
-    // In memory (the file read is std's read_to_string, which refuses invalid UTF-8).
+    // In memory (the file read is io::input::read_regular_text, which refuses invalid UTF-8).
     let path = Path::new("sensor.yaml");
     fuzz("euroc_yaml", &[], |bytes| {
         let Ok(text) = std::str::from_utf8(bytes) else {

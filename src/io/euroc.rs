@@ -84,11 +84,12 @@ fn line_suffix(line: Option<usize>) -> String {
 }
 
 impl EurocError {
-    /// Wraps an I/O error with its path.
+    /// Wraps an I/O error with its path, in the readers' common words
+    /// ([`crate::io::input::plain_io_error`]).
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         EurocError::Io {
             path: path.into(),
-            source,
+            source: crate::io::input::plain_io_error(source),
         }
     }
 
@@ -516,7 +517,8 @@ pub struct GroundTruth {
 impl GroundTruth {
     /// Reads `state_groundtruth_estimate0/data.csv`.
     pub fn read(path: &Path) -> Result<GroundTruth, EurocError> {
-        let text = std::fs::read_to_string(path).map_err(|e| EurocError::io(path, e))?;
+        let text =
+            crate::io::input::read_regular_text(path).map_err(|e| EurocError::io(path, e))?;
         GroundTruth::parse(&text, path)
     }
 
@@ -786,7 +788,8 @@ impl EurocDataset {
             }
         }
         let cam0 = CameraCalib::read(&yaml)?;
-        let text = std::fs::read_to_string(&csv).map_err(|e| EurocError::io(&csv, e))?;
+        let text =
+            crate::io::input::read_regular_text(&csv).map_err(|e| EurocError::io(&csv, e))?;
         let data_dir = cam_dir.join("data");
         let images: Vec<(u64, PathBuf)> = parse_cam_csv(&text, &csv)?
             .into_iter()
@@ -1413,5 +1416,34 @@ mod tests {
             .save(&p16)
             .unwrap();
         assert_eq!(load_gray(&p16).unwrap().get_pixel(0, 0).0[0], 255);
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn text_inputs_that_are_not_regular_files_or_not_utf8_are_refused_at_once() {
+        // A FIFO in the ground truth's place used to block `check` and `reconstruct` forever
+        // (read_to_string waits for a writer); it is refused by its kind, never opened.
+        let dir = tempfile::tempdir().unwrap();
+        let fifo = dir.path().join("data.csv");
+        let c = std::ffi::CString::new(fifo.as_os_str().as_encoded_bytes()).unwrap();
+        // SAFETY: `c` is a valid NUL-terminated path.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        let e = GroundTruth::read(&fifo).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            format!("{}: not a regular file (a FIFO)", fifo.display())
+        );
+        let yaml = dir.path().join("sensor.yaml");
+        std::fs::write(&yaml, b"%YAML:1.0\ncomment: caf\xe9\n").unwrap();
+        let e = CameraCalib::read(&yaml).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            format!("{}: line 2: not valid UTF-8 text", yaml.display())
+        );
+        let e = GroundTruth::read(dir.path()).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            format!("{}: is a folder, expected a file", dir.path().display())
+        );
     }
 }

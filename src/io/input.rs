@@ -120,6 +120,19 @@ pub fn read_regular_file(path: &Path) -> std::io::Result<Vec<u8>> {
     Ok(bytes)
 }
 
+/// [`read_regular_file`] for a text file: the bytes must be UTF-8 (an error of kind
+/// [`std::io::ErrorKind::InvalidData`] names the line of the first byte that is not).
+pub fn read_regular_text(path: &Path) -> std::io::Result<String> {
+    String::from_utf8(read_regular_file(path)?).map_err(|e| {
+        let at = e.utf8_error().valid_up_to();
+        let line = 1 + e.as_bytes()[..at].iter().filter(|&&b| b == b'\n').count();
+        std::io::Error::new(
+            std::io::ErrorKind::InvalidData,
+            format!("line {line}: not valid UTF-8 text"),
+        )
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -130,7 +143,13 @@ mod tests {
         let p = dir.path().join("a.txt");
         std::fs::write(&p, b"hello").unwrap();
         assert_eq!(read_regular_file(&p).unwrap(), b"hello");
+        assert_eq!(read_regular_text(&p).unwrap(), "hello");
         assert_eq!(regular_file_len(&p).unwrap(), 5);
+        let bad = dir.path().join("latin1.txt");
+        std::fs::write(&bad, b"a\nb\ncaf\xe9\n").unwrap();
+        let e = read_regular_text(&bad).unwrap_err();
+        assert_eq!(e.kind(), std::io::ErrorKind::InvalidData);
+        assert_eq!(e.to_string(), "line 3: not valid UTF-8 text");
         let e = read_regular_file(dir.path()).unwrap_err();
         assert_eq!(e.kind(), std::io::ErrorKind::IsADirectory);
         assert_eq!(e.to_string(), "is a folder, expected a file");

@@ -77,7 +77,8 @@ impl YamlDoc {
 
     /// Reads and parses a file.
     pub fn read(path: &Path) -> Result<YamlDoc, EurocError> {
-        let text = std::fs::read_to_string(path).map_err(|e| EurocError::io(path, e))?;
+        let text =
+            crate::io::input::read_regular_text(path).map_err(|e| EurocError::io(path, e))?;
         YamlDoc::parse(&text, path)
     }
 
