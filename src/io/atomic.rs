@@ -229,7 +229,8 @@ impl Staging {
 /// Empty when there is no such report or it cannot be read: then nothing counts as stale, and
 /// files of other origin with an output's name are left alone.
 pub fn previous_outputs(report: &Path, known: &[&str]) -> Vec<String> {
-    let Ok(bytes) = std::fs::read(report) else {
+    // Only a regular file is read (a FIFO there would block, /dev/zero never end).
+    let Ok(bytes) = crate::io::input::read_regular_file(report) else {
         return Vec::new();
     };
     let Ok(v) = serde_json::from_slice::<serde_json::Value>(&bytes) else {
