@@ -14,8 +14,61 @@ fn help_lists_every_subcommand() {
         "synth",
         "check",
         "demo",
+        "completions",
     ] {
         assert!(out.contains(sub), "missing {sub} in help:\n{out}");
+    }
+}
+
+/// The completion scripts know every subcommand and option, and bash's is valid bash.
+#[test]
+fn completion_scripts_cover_the_interface() {
+    for shell in ["bash", "zsh", "fish", "elvish", "powershell"] {
+        let o = pvfusion().args(["completions", shell]).output().unwrap();
+        assert!(o.status.success(), "{shell}: {}", crate::util::stderr(&o));
+        let script = stdout(&o);
+        for word in [
+            "reconstruct",
+            "remesh",
+            "evaluate",
+            "demo",
+            "max-uncertainty-rel",
+        ] {
+            assert!(script.contains(word), "{shell}: no {word}");
+        }
+    }
+    let o = pvfusion().args(["completions", "bash"]).output().unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("pvfusion.bash");
+    std::fs::write(&p, &o.stdout).unwrap();
+    let check = std::process::Command::new("bash")
+        .arg("-n")
+        .arg(&p)
+        .output();
+    if let Ok(c) = check {
+        assert!(
+            c.status.success(),
+            "bash -n: {}",
+            String::from_utf8_lossy(&c.stderr)
+        );
+    }
+    let o = pvfusion().args(["completions", "tcsh"]).output().unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    #[cfg(target_os = "linux")]
+    {
+        // A full disk is an error line and exit code 2, not a panic.
+        let full = std::fs::File::create("/dev/full").unwrap();
+        let o = std::process::Command::new(assert_cmd::cargo::cargo_bin("pvfusion"))
+            .args(["completions", "bash"])
+            .stdout(full)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2));
+        let err = crate::util::stderr(&o);
+        assert!(
+            err.starts_with("error: standard output:") && !err.contains("panicked"),
+            "{err}"
+        );
     }
 }
 

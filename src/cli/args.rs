@@ -53,6 +53,20 @@ pub enum Command {
     /// The paper's comparison on a synthetic sequence: synthesize, reconstruct three ways
     /// (raw baseline, DROID's filter, uncertainty-weighted), evaluate, sweep the bound.
     Demo(DemoArgs),
+    /// Print a shell completion script to standard output.
+    ///
+    /// For bash: `pvfusion completions bash > ~/.local/share/bash-completion/completions/pvfusion`;
+    /// for zsh, a file `_pvfusion` in a folder of `$fpath`; for fish,
+    /// `~/.config/fish/completions/pvfusion.fish`.
+    Completions(CompletionsArgs),
+}
+
+/// `pvfusion completions`.
+#[derive(Debug, Args)]
+pub struct CompletionsArgs {
+    /// The shell to complete for.
+    #[arg(value_enum)]
+    pub shell: clap_complete::Shell,
 }
 
 /// `pvfusion reconstruct`.

@@ -2,6 +2,7 @@
 //! One file per subcommand.
 
 mod check;
+mod completions;
 mod demo;
 mod evaluate;
 mod reconstruct;
@@ -24,5 +25,6 @@ pub fn run(cli: &Cli) -> Result<ExitCode> {
         Command::Synth(a) => synth::run(a, quiet),
         Command::Check(a) => check::run(a, quiet),
         Command::Demo(a) => demo::run(a, quiet),
+        Command::Completions(a) => completions::run(a),
     }
 }
