@@ -167,6 +167,40 @@ fn missing_export_and_missing_dataset_are_both_reported() {
     assert!(lines.contains(&want.as_str()), "{err}");
 }
 
+/// A dataset path that is not a folder is one problem in words — not a second one about the
+/// default export inside it, and never `Not a directory (os error 20)`; `reconstruct` says it
+/// in the same words.
+#[test]
+fn a_dataset_that_is_not_a_folder_is_one_problem_in_words() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("afile");
+    std::fs::write(&file, b"x").unwrap();
+    let nope = dir.path().join("nope");
+    for (ds, fault) in [
+        (&file, "is a file, expected a folder"),
+        (&nope, "not found"),
+    ] {
+        let want = format!(
+            "error: {}: {fault} (the EuRoC sequence folder)",
+            ds.display()
+        );
+        let o = pvfusion().arg("check").arg(ds).output().unwrap();
+        assert_eq!(o.status.code(), Some(2));
+        let err = stderr(&o);
+        let lines: Vec<_> = err.lines().filter(|l| l.starts_with("error:")).collect();
+        assert_eq!(lines, [want.as_str()], "{err}");
+        let o = pvfusion()
+            .arg("reconstruct")
+            .arg(ds)
+            .arg("--out")
+            .arg(dir.path().join("rec"))
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2));
+        assert_eq!(stderr(&o).trim_end(), want);
+    }
+}
+
 #[test]
 fn export_of_another_sequence_is_refused() {
     let ds = mini_dataset();

@@ -191,8 +191,65 @@ fn a_missing_observed_cloud_fails_before_any_work() {
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(stderr(&o).contains("no-such-cloud.ply"), "{}", stderr(&o));
-    assert!(!out.join("trajectory.txt").exists());
+    assert_eq!(
+        stderr(&o).trim_end(),
+        format!("error: {}: --observed-gt: not found", missing.display())
+    );
+    assert!(
+        !out.exists(),
+        "nothing is written before the inputs are checked"
+    );
+    // What `--dataset` must hold is checked before the BA too, each in one line naming the
+    // file: the ground-truth cloud (found only after the BA and three fusions before, which
+    // left their folders behind), the ground-truth trajectory, the export, the folder.
+    let run = |ds: &std::path::Path| {
+        let o = pvfusion()
+            .arg("demo")
+            .arg("--dataset")
+            .arg(ds)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert!(!out.exists(), "{}", stderr(&o));
+        stderr(&o).trim_end().to_string()
+    };
+    let cloud = seq.join("mav0/pointcloud0/data.ply");
+    std::fs::rename(&cloud, dir.path().join("cloud.ply")).unwrap();
+    assert_eq!(
+        run(&seq),
+        format!(
+            "error: {}: the ground-truth cloud: not found",
+            cloud.display()
+        )
+    );
+    let gt = seq.join("mav0/state_groundtruth_estimate0/data.csv");
+    std::fs::rename(&gt, dir.path().join("gt.csv")).unwrap();
+    assert_eq!(
+        run(&seq),
+        format!(
+            "error: {}: not found (the ground-truth trajectory, needed to align the estimate)",
+            gt.display()
+        )
+    );
+    let export = seq.join("frontend.safetensors");
+    std::fs::rename(&export, dir.path().join("x.safetensors")).unwrap();
+    assert_eq!(
+        run(&seq),
+        format!(
+            "error: {}: not found (the export `demo --dataset` reads: DATASET/frontend.safetensors)",
+            export.display()
+        )
+    );
+    let nope = dir.path().join("nope");
+    assert_eq!(
+        run(&nope),
+        format!(
+            "error: {}: not found (the EuRoC sequence folder)",
+            nope.display()
+        )
+    );
 }
 
 /// `--carve-sigma` reaches the weighted volume only; the baselines stay plain TSDF fusion.

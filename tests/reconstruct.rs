@@ -607,6 +607,15 @@ fn remesh_names_its_outputs_and_refuses_bad_targets() {
             vec!["-o".into(), "/nonexistent-pvf/x.ply".into()],
             "does not exist",
         ),
+        (
+            // As reconstruct: --ascii with an OBJ output is refused, not silently ignored.
+            vec![
+                "-o".into(),
+                dir.path().join("a.obj").display().to_string(),
+                "--ascii".into(),
+            ],
+            "--ascii applies to PLY output",
+        ),
     ] {
         let o = pvfusion()
             .arg("remesh")

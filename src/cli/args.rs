@@ -55,9 +55,10 @@ pub enum Command {
     Demo(DemoArgs),
     /// Print a shell completion script to standard output.
     ///
-    /// For bash: `pvfusion completions bash > ~/.local/share/bash-completion/completions/pvfusion`;
-    /// for zsh, a file `_pvfusion` in a folder of `$fpath`; for fish,
-    /// `~/.config/fish/completions/pvfusion.fish`.
+    /// For bash: `mkdir -p ~/.local/share/bash-completion/completions`, then `pvfusion
+    /// completions bash > ~/.local/share/bash-completion/completions/pvfusion`; for zsh, a
+    /// file `_pvfusion` in a folder of `$fpath`; for fish,
+    /// `~/.config/fish/completions/pvfusion.fish` (its folder created first).
     Completions(CompletionsArgs),
 }
 

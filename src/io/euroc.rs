@@ -39,13 +39,17 @@ pub enum EurocError {
         /// The underlying error.
         source: std::io::Error,
     },
-    /// A required file or folder is absent.
-    #[error("{}: missing {what}", path.display())]
+    /// A required file or folder is absent or of the wrong kind: `PATH: not found (the cam0
+    /// calibration)`, `PATH: is a folder, expected a file (…)`, `PATH: not a regular file (a
+    /// FIFO) (…)`, `PATH: is a file, expected a folder (…)`.
+    #[error("{}: {fault} ({what})", path.display())]
     Missing {
         /// The path that was looked for.
         path: PathBuf,
-        /// What it should have been.
+        /// What it should have been (`the cam0 calibration`).
         what: String,
+        /// What is wrong with it, in the readers' words ([`crate::io::input::plain_io_error`]).
+        fault: String,
     },
     /// A syntax error at a line of a text file.
     #[error("{}:{line}: {msg}", path.display())]
@@ -743,49 +747,76 @@ pub struct EurocDataset {
     pointcloud: Option<PathBuf>,
 }
 
+/// Why `root` cannot be a dataset folder at all — it does not exist, or it is a file —
+/// as [`EurocError::Missing`] (`PATH: not found (the EuRoC sequence folder)`); `None`
+/// when it is a folder (whose content [`EurocDataset::open`] then checks). Every
+/// subcommand that takes a dataset says it in these words.
+pub fn dataset_folder_problem(root: &Path) -> Option<EurocError> {
+    let fault = match std::fs::metadata(root) {
+        Ok(m) if m.is_dir() => return None,
+        Ok(_) => "is a file, expected a folder".to_string(),
+        Err(e) => crate::io::input::plain_io_error(e).to_string(),
+    };
+    Some(EurocError::Missing {
+        path: root.to_path_buf(),
+        what: "the EuRoC sequence folder".into(),
+        fault,
+    })
+}
+
+/// `Ok` when `p` is a regular file (or a link to one); otherwise [`EurocError::Missing`]
+/// naming `what` it should be, with the fault in the readers' words (`not found`, `is a
+/// folder, expected a file`, `not a regular file (a FIFO)`). Nothing is opened.
+fn required_file(p: &Path, what: &str) -> Result<(), EurocError> {
+    crate::io::input::regular_file_len(p)
+        .map(|_| ())
+        .map_err(|e| EurocError::Missing {
+            path: p.to_path_buf(),
+            what: what.into(),
+            fault: e.to_string(),
+        })
+}
+
 impl EurocDataset {
     /// Opens `root`, which is either the sequence folder (containing `mav0/`) or `mav0`
     /// itself. Reads `cam0/data.csv` and `cam0/sensor.yaml` (required) and
     /// `state_groundtruth_estimate0/data.csv` when present. Image files are not opened
     /// (see [`EurocDataset::missing_images`]).
     pub fn open(root: &Path) -> Result<EurocDataset, EurocError> {
+        if let Some(e) = dataset_folder_problem(root) {
+            return Err(e);
+        }
         let mav0 = if root.join("mav0").is_dir() {
             root.join("mav0")
         } else if root.join("cam0").is_dir() {
             root.to_path_buf()
-        } else if !root.exists() {
-            return Err(EurocError::Missing {
-                path: root.to_path_buf(),
-                what: "EuRoC sequence folder".into(),
-            });
         } else {
             return Err(EurocError::Missing {
                 path: root.join("mav0"),
-                what: "EuRoC `mav0/` folder (with cam0/)".into(),
+                what: "the EuRoC `mav0/` folder, with cam0/".into(),
+                fault: "not found".into(),
             });
         };
         let cam_dir = mav0.join("cam0");
         if !cam_dir.is_dir() {
             return Err(EurocError::Missing {
+                fault: if cam_dir.exists() {
+                    "is a file, expected a folder"
+                } else {
+                    "not found"
+                }
+                .into(),
                 path: cam_dir,
-                what: "cam0 folder".into(),
+                what: "the cam0 folder".into(),
             });
         }
         let csv = cam_dir.join("data.csv");
         let yaml = cam_dir.join("sensor.yaml");
-        for (p, what) in [(&csv, "cam0 image list"), (&yaml, "cam0 calibration")] {
-            if p.is_dir() {
-                return Err(EurocError::Missing {
-                    path: p.clone(),
-                    what: format!("{what} (found a folder, expected a file)"),
-                });
-            }
-            if !p.is_file() {
-                return Err(EurocError::Missing {
-                    path: p.clone(),
-                    what: what.into(),
-                });
-            }
+        for (p, what) in [
+            (&csv, "the cam0 image list"),
+            (&yaml, "the cam0 calibration"),
+        ] {
+            required_file(p, what)?;
         }
         let cam0 = CameraCalib::read(&yaml)?;
         let text =
@@ -1359,21 +1390,66 @@ mod tests {
     #[test]
     fn open_errors_name_missing_paths() {
         let dir = tempfile::tempdir().unwrap();
-        let e = EurocDataset::open(&dir.path().join("nope"))
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("nope") && e.contains("missing"), "{e}");
-        let e = EurocDataset::open(dir.path()).unwrap_err().to_string();
-        assert!(e.contains("mav0") && e.contains("missing"), "{e}");
+        let open_err = |p: &Path| EurocDataset::open(p).unwrap_err().to_string();
+        let nope = dir.path().join("nope");
+        assert_eq!(
+            open_err(&nope),
+            format!("{}: not found (the EuRoC sequence folder)", nope.display())
+        );
+        let file = dir.path().join("afile");
+        std::fs::write(&file, b"x").unwrap();
+        assert_eq!(
+            open_err(&file),
+            format!(
+                "{}: is a file, expected a folder (the EuRoC sequence folder)",
+                file.display()
+            )
+        );
+        assert_eq!(
+            open_err(dir.path()),
+            format!(
+                "{}: not found (the EuRoC `mav0/` folder, with cam0/)",
+                dir.path().join("mav0").display()
+            )
+        );
         let cam = dir.path().join("mav0/cam0");
         std::fs::create_dir_all(&cam).unwrap();
-        let e = EurocDataset::open(dir.path()).unwrap_err().to_string();
-        assert!(e.contains("cam0/data.csv") && e.contains("missing"), "{e}");
-        std::fs::write(cam.join("data.csv"), "#h\n1,1.png\n2,2.png\n").unwrap();
-        let e = EurocDataset::open(dir.path()).unwrap_err().to_string();
-        assert!(
-            e.contains("cam0/sensor.yaml") && e.contains("missing"),
-            "{e}"
+        let csv = cam.join("data.csv");
+        assert_eq!(
+            open_err(dir.path()),
+            format!("{}: not found (the cam0 image list)", csv.display())
+        );
+        // A folder or a FIFO where a file belongs: said as such, not as "missing".
+        std::fs::create_dir(&csv).unwrap();
+        assert_eq!(
+            open_err(dir.path()),
+            format!(
+                "{}: is a folder, expected a file (the cam0 image list)",
+                csv.display()
+            )
+        );
+        std::fs::remove_dir(&csv).unwrap();
+        #[cfg(unix)]
+        {
+            let c = std::ffi::CString::new(csv.as_os_str().as_encoded_bytes()).unwrap();
+            // SAFETY: `c` is a valid NUL-terminated path.
+            assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+            assert_eq!(
+                open_err(dir.path()),
+                format!(
+                    "{}: not a regular file (a FIFO) (the cam0 image list)",
+                    csv.display()
+                )
+            );
+            std::fs::remove_file(&csv).unwrap();
+        }
+        std::fs::write(&csv, "#h\n1,1.png\n2,2.png\n").unwrap();
+        assert_eq!(
+            open_err(dir.path()),
+            format!(
+                "{}: not found (the cam0 calibration)",
+                cam.join("sensor.yaml").display()
+            )
         );
         std::fs::write(cam.join("sensor.yaml"), cam0_yaml()).unwrap();
         let ds = EurocDataset::open(dir.path()).unwrap();

@@ -53,9 +53,10 @@ fn not_regular(meta: &std::fs::Metadata) -> std::io::Error {
 /// The words for a folder where a file was expected, shared by every reader.
 const IS_A_FOLDER: &str = "is a folder, expected a file";
 
-/// `e` with the crate's words for the two commonest faults instead of the bare OS texts
-/// ("No such file or directory (os error 2)", "Is a directory (os error 21)"): `not found`
-/// and `is a folder, expected a file`. The error kind is kept; other errors, and errors that
+/// `e` with the crate's words for the commonest faults instead of the bare OS texts
+/// ("No such file or directory (os error 2)", "Is a directory (os error 21)", "Not a
+/// directory (os error 20)"): `not found`, `is a folder, expected a file` and `not found (a
+/// folder in its path is a file)`. The error kind is kept; other errors, and errors that
 /// carry their own message, pass unchanged.
 /// Every reader of an input file says it this way, so a missing or misplaced input reads
 /// the same whichever reader meets it.
@@ -67,6 +68,10 @@ pub fn plain_io_error(e: std::io::Error) -> std::io::Error {
     match e.kind() {
         ErrorKind::NotFound => std::io::Error::new(ErrorKind::NotFound, "not found"),
         ErrorKind::IsADirectory => std::io::Error::new(ErrorKind::IsADirectory, IS_A_FOLDER),
+        ErrorKind::NotADirectory => std::io::Error::new(
+            ErrorKind::NotADirectory,
+            "not found (a folder in its path is a file)",
+        ),
         _ => e,
     }
 }
@@ -74,8 +79,10 @@ pub fn plain_io_error(e: std::io::Error) -> std::io::Error {
 /// The length of the regular file at `path` (symbolic links followed), without opening it:
 /// a FIFO, a device, a socket (`not a regular file (…)`) or a folder (`is a folder, expected a
 /// file`) is refused, so checking never blocks.
+///
+/// Errors are in the words of [`plain_io_error`].
 pub fn regular_file_len(path: &Path) -> std::io::Result<u64> {
-    let meta = std::fs::metadata(path)?;
+    let meta = std::fs::metadata(path).map_err(plain_io_error)?;
     if !meta.is_file() {
         return Err(not_regular(&meta));
     }
@@ -86,8 +93,12 @@ pub fn regular_file_len(path: &Path) -> std::io::Result<u64> {
 /// [`regular_file_len`]) before opening it, opens without blocking (a FIFO swapped in
 /// meanwhile is refused, not waited for), checks the opened file again, and reads at most
 /// the length the opened file's metadata gives: what a file gains while it is read is left
-/// out, and the buffer is allocated once.
+/// out, and the buffer is allocated once. Errors are in the words of [`plain_io_error`].
 pub fn read_regular_file(path: &Path) -> std::io::Result<Vec<u8>> {
+    read_regular_file_raw(path).map_err(plain_io_error)
+}
+
+fn read_regular_file_raw(path: &Path) -> std::io::Result<Vec<u8>> {
     regular_file_len(path)?;
     let mut opts = std::fs::OpenOptions::new();
     opts.read(true);
@@ -161,10 +172,12 @@ mod tests {
             assert_eq!(read_regular_file(&l).unwrap(), b"hello");
         }
         let missing = dir.path().join("missing");
-        assert_eq!(
-            read_regular_file(&missing).unwrap_err().kind(),
-            std::io::ErrorKind::NotFound
-        );
+        let e = read_regular_file(&missing).unwrap_err();
+        assert_eq!(e.kind(), std::io::ErrorKind::NotFound);
+        assert_eq!(e.to_string(), "not found");
+        // A file where a folder of the path should be: ENOTDIR, in words.
+        let e = regular_file_len(&p.join("x")).unwrap_err();
+        assert_eq!(e.to_string(), "not found (a folder in its path is a file)");
     }
 
     #[cfg(unix)]

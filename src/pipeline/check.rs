@@ -234,7 +234,11 @@ pub fn check(dataset: &Path, frontend: Option<&Path>) -> CheckReport {
             None
         }
     };
+    // The default export is inside the dataset folder: when that is not a folder, its own
+    // problem says all (and probing DATASET/frontend.safetensors would only repeat it).
+    let default_unreachable = !given && crate::io::euroc::dataset_folder_problem(dataset).is_some();
     let export = match frontend_path_problem(&frontend, given) {
+        _ if default_unreachable => None,
         Some(p) => {
             report.problems.push(p);
             None

@@ -33,7 +33,7 @@
 //! `weighted/volume.safetensors`, `weighted-paper/mesh.ply`, `sweep/` (CSV, JSON, two SVG
 //! plots), `demo.json` and `demo.txt` (the printed table). Every file is written atomically.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use serde::Serialize;
@@ -178,6 +178,9 @@ pub const DEMO_SCHEMA: &str = "pvfusion-demo/1";
 pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Result<DemoResult> {
     let mut stages = Vec::new();
     let mut stage = |name: &str, t: Instant| stages.push(StageTime::since(name, t));
+    if let DemoInput::Dataset(d) = &p.input {
+        preflight_dataset(d, p.observed_gt.as_deref())?;
+    }
     crate::io::atomic::create_output_dir(&p.out)?;
 
     // 1. The sequence.
@@ -443,6 +446,37 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
 /// A length in metres, or `-` when absent.
 fn m(x: Option<f64>) -> String {
     x.map_or_else(|| "-".into(), |v| format!("{v:.4}"))
+}
+
+/// Refuses, before anything is written or computed, a given dataset that lacks what the
+/// demo needs: the folder itself, its cam0 data (opened as `reconstruct` opens it), the
+/// export `DATASET/frontend.safetensors`, the ground-truth trajectory (for the alignment),
+/// the ground-truth cloud `mav0/pointcloud0/data.ply` and a given `--observed-gt` — each
+/// in one line naming the file, in the readers' words. Without it a missing cloud was found
+/// only after the bundle adjustment and three fusions, which left their folders behind.
+fn preflight_dataset(dataset: &Path, observed_gt: Option<&Path>) -> Result<()> {
+    let ds = EurocDataset::open(dataset)?;
+    let frontend = crate::pipeline::check::default_frontend(dataset);
+    if let Err(e) = crate::io::input::regular_file_len(&frontend) {
+        return Err(Error::Invalid(format!(
+            "{}: {e} (the export `demo --dataset` reads: DATASET/frontend.safetensors)",
+            frontend.display()
+        )));
+    }
+    if ds.groundtruth().is_none() {
+        let path = ds
+            .mav0_dir()
+            .join("state_groundtruth_estimate0")
+            .join("data.csv");
+        return Err(crate::pipeline::evaluate::EvaluateError::NoGroundTruth { path }.into());
+    }
+    let cloud = dataset.join("mav0").join("pointcloud0").join("data.ply");
+    let mut inputs: Vec<(&'static str, &Path)> = vec![("the ground-truth cloud", &cloud)];
+    if let Some(o) = observed_gt {
+        inputs.push(("--observed-gt", o));
+    }
+    crate::pipeline::evaluate::check_input_paths(&inputs)?;
+    Ok(())
 }
 
 /// The table `pvfusion demo` prints, in the shape of the paper's Tables 1 and 2.

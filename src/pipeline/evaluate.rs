@@ -95,7 +95,7 @@ pub enum EvaluateError {
     #[error(transparent)]
     Volume(#[from] VolumeIoError),
     /// The dataset has no ground-truth trajectory.
-    #[error("{}: missing ground-truth trajectory (needed to align the estimate)", path.display())]
+    #[error("{}: not found (the ground-truth trajectory, needed to align the estimate)", path.display())]
     NoGroundTruth {
         /// The ground-truth CSV that was looked for.
         path: PathBuf,

@@ -269,13 +269,8 @@ pub fn mesh_colors(c: &ColorArgs) -> Result<MeshColors> {
 /// Runs the pipeline and prints a short summary.
 pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
     let mut p = params(a)?;
-    if !a.dataset.is_dir() {
-        let what = if a.dataset.exists() {
-            "is not a folder"
-        } else {
-            "does not exist"
-        };
-        bail!("{}: the dataset folder {what}", a.dataset.display());
+    if let Some(e) = pvfusion::io::euroc::dataset_folder_problem(&a.dataset) {
+        bail!(e);
     }
     let budget = memory::budget_from_option(a.max_memory.as_deref()).map_err(anyhow::Error::msg)?;
     let frontend = a

@@ -67,6 +67,12 @@ fn targets(a: &RemeshArgs, bounds: &[BoundRule]) -> Result<Vec<(BoundRule, PathB
                 bail!("-o {} is a .{ext} file but --format is {f}", path.display());
             }
         }
+        if a.ascii && ext == "obj" {
+            bail!(
+                "-o {}: --ascii applies to PLY output; OBJ is always text",
+                path.display()
+            );
+        }
         if bounds.len() > 1 {
             bail!(
                 "-o {}: several bounds write several meshes; give a folder",
