@@ -16,7 +16,7 @@
 //! formed (NeRF-SLAM's approach; its code also multiplies by `L⁻¹` on the wrong side and
 //! computes `diag(C⁻¹ Eᵀ L⁻¹ L⁻ᵀ E C⁻¹)`, whereas `S⁻¹ = (L Lᵀ)⁻¹ = L⁻ᵀ L⁻¹`).
 //!
-//! `Σ_T` blocks: for `6P ≤ 1200` (or [`SolverChoice::Dense`]) the full dense inverse via
+//! `Σ_T` blocks: for `6P ≤ 1200` (or [`crate::ba::SolverChoice::Dense`]) the full dense inverse via
 //! faer's Cholesky; otherwise a block selected inversion (Takahashi recurrences on a 6×6-block
 //! sparse Cholesky factor in AMD order), which gives exactly the blocks inside the factor's
 //! pattern — a superset of every `N(k) × N(k)`.

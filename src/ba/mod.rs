@@ -5,12 +5,12 @@
 //! weights of the export are fixed, so the problem is a plain nonlinear least-squares
 //! problem, iterated towards convergence with Gauss–Newton:
 //!
-//! 1. [`linearize`](self::linearize): residuals `r = target − π(T_j T_i⁻¹ X_i)`, Jacobians,
+//! 1. [`linearize`]: residuals `r = target − π(T_j T_i⁻¹ X_i)`, Jacobians,
 //!    per-edge pose blocks and per-pixel depth terms (parallel, deterministic).
-//! 2. [`schur`](self::schur): `C = Σ w J_d² + η`, `η = eta_scale·damping + eta_eps`;
+//! 2. [`schur`]: `C = Σ w J_d² + η`, `η = eta_scale·damping + eta_eps`;
 //!    `S = H_pp − E C⁻¹ Eᵀ`, `rhs = g − E C⁻¹ b_d`.
 //! 3. LM terms on the reduced system only, `S_ii ← S_ii (1 + lm) + ep`, and the solve
-//!    ([`solve`](self::solve): dense faer Cholesky for `6P ≤ 1200`, else sparse Cholesky
+//!    ([`solve`](mod@self::solve): dense faer Cholesky for `6P ≤ 1200`, else sparse Cholesky
 //!    with the symbolic factorisation reused).
 //! 4. Back-substitution `Δd = C⁻¹ (b_d − Eᵀ Δξ)` over all free poses, retraction
 //!    `T ← Exp(Δξ)·T`, `d ← max(d + Δd, min_disp)`.
@@ -698,7 +698,7 @@ pub fn solve(
     solve_impl(export, params, on_iter).map(|r| (r.state, r.report))
 }
 
-/// [`solve`] followed by the covariance at the returned state
+/// [`solve()`] followed by the covariance at the returned state
 /// ([`crate::covariance::compute`]), reusing the BA's last linearisation, which was taken
 /// exactly at that state (identical results, one linearisation less).
 pub fn solve_with_covariance(

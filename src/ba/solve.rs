@@ -4,7 +4,7 @@
 //! * Sparse: faer's sparse Cholesky (AMD ordering, simplicial or supernodal as faer picks);
 //!   the symbolic factorisation depends only on the graph, so it is computed once and reused
 //!   for every Gauss–Newton iteration.
-//! * [`BlockCholesky`]: a 6×6-block sparse Cholesky in AMD order of the pose graph, used for
+//! * `BlockCholesky`: a 6×6-block sparse Cholesky in AMD order of the pose graph, used for
 //!   the *selected inversion* of the covariance (Takahashi recurrences): it yields exactly the
 //!   blocks of `S⁻¹` inside the factor's pattern, which contains every `N(k) × N(k)` block.
 //!

@@ -240,7 +240,7 @@ pub struct RemeshArgs {
     #[arg(long, value_name = "K[,K...]", group = "bound")]
     pub max_std_rel: Option<String>,
     /// Output: a mesh file `.ply`/`.obj` (one bound), or a folder, existing or new, for
-    /// the meshes named mesh_<kind>_<bound>.<ext> (one or several bounds). Default: those
+    /// the meshes named `mesh_<kind>_<bound>.<ext>` (one or several bounds). Default: those
     /// names beside the volume, so reconstruct's mesh.ply is never overwritten.
     #[arg(short = 'o', long, value_name = "FILE|DIR")]
     pub output: Option<PathBuf>,

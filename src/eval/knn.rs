@@ -106,7 +106,7 @@ impl KdTree {
         }
     }
 
-    /// Heap bytes of a tree over `n` points, from its arrays: an [`Entry`] (point and original
+    /// Heap bytes of a tree over `n` points, from its arrays: an `Entry` (point and original
     /// index) and a `slot` per point, and a split axis (u8) and value (f64) per internal node,
     /// of which there are `2^depth − 1 < 2n / LEAF_SIZE` (saturating). The build works in place
     /// and needs nothing more.

@@ -1186,7 +1186,7 @@ fn fill_tensor(x: &FrontendExport, sink: &mut TensorSink<'_>) -> Result<(), Fron
 
 /// Writes `export` to `path` atomically, in `opts.container`, streaming `upmask` one keyframe
 /// at a time. Metadata is `export.metadata`, with `format` and `version` added when absent.
-/// Layout: `poses` [N, 7] (`opts.pose_dtype`), `disps` F32, `intrinsics` F64 [4],
+/// Layout: `poses` \[N, 7\] (`opts.pose_dtype`), `disps` F32, `intrinsics` F64 \[4\],
 /// `image_size` I64, `timestamps` I64, `ii`/`jj` I64, `target` F32, `weight`
 /// (`opts.weight_dtype`), then `damping` F32 and `upmask` (`opts.upmask_dtype`) if present.
 pub fn write_export(

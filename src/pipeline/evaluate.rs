@@ -796,7 +796,7 @@ pub fn check_output_paths(outputs: &[(&'static str, &Path)]) -> Result<(), Evalu
 
 /// The error cloud of an evaluation: estimated points (ground-truth frame, after ICP)
 /// coloured by accuracy distance, ramp up to 5 cm, grey up to the cap (see
-/// [`crate::eval::error_cloud`]).
+/// [`crate::eval::error_cloud()`]).
 pub fn error_cloud_of(e: &Evaluation) -> Result<TriMesh, EvalError> {
     let m = &e.report.metrics_options;
     error_cloud(

@@ -1,7 +1,7 @@
 //! `pvfusion reconstruct`: the whole pipeline on a dataset folder and its export.
 //!
 //! Stages, in order: read and validate the inputs, dense bundle adjustment
-//! ([`crate::ba::solve`]), marginal covariances at the final state
+//! ([`crate::ba::solve()`]), marginal covariances at the final state
 //! ([`crate::covariance::compute`]), then the outputs. Every output is written atomically
 //! into a staging folder inside the output folder, and the outputs are renamed into place
 //! together once all are complete (report.json last; [`atomic::Staging`]): an interrupted or
@@ -731,7 +731,7 @@ pub fn write_trajectory(
 /// | `disps` | [N, h, w] | inverse depths (export units⁻¹) |
 /// | `disps_var` | [N, h, w] | marginal variance of each inverse depth; NaN where not optimised |
 /// | `pose_cov` | [N, 6, 6] | marginal pose covariance, tangent `[translation, rotation]`, left perturbation; zeros for fixed poses |
-/// | `timestamps` | [N] | I64, the export's keyframe timestamps |
+/// | `timestamps` | \[N\] | I64, the export's keyframe timestamps |
 /// | `depth` | [N, H, W] | F32: full-resolution depth after upsampling and the depth range (0 = invalid) |
 /// | `depth_sigma` | [N, H, W] | F32: its standard deviation σ_z = σ_d / d² (+∞ = invalid) |
 ///
