@@ -199,6 +199,16 @@ fn a_missing_observed_cloud_fails_before_any_work() {
         !out.exists(),
         "nothing is written before the inputs are checked"
     );
+    // So without --dataset: before the synthetic sequence is written.
+    let o = pvfusion()
+        .args(["demo", "--preset", "tiny", "--observed-gt"])
+        .arg(&missing)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+    assert!(!out.exists(), "{}", stderr(&o));
     // What `--dataset` must hold is checked before the BA too, each in one line naming the
     // file: the ground-truth cloud (found only after the BA and three fusions before, which
     // left their folders behind), the ground-truth trajectory, the export, the folder.
@@ -215,6 +225,16 @@ fn a_missing_observed_cloud_fails_before_any_work() {
         assert!(!out.exists(), "{}", stderr(&o));
         stderr(&o).trim_end().to_string()
     };
+    // An export that is present but damaged is read, and refused, before OUT is created.
+    let export = seq.join("frontend.safetensors");
+    let good = std::fs::read(&export).unwrap();
+    std::fs::write(&export, &good[..good.len() / 2]).unwrap();
+    let e = run(&seq);
+    assert!(
+        e.starts_with(&format!("error: {}: ", export.display())),
+        "{e}"
+    );
+    std::fs::write(&export, &good).unwrap();
     let cloud = seq.join("mav0/pointcloud0/data.ply");
     std::fs::rename(&cloud, dir.path().join("cloud.ply")).unwrap();
     assert_eq!(
@@ -233,12 +253,11 @@ fn a_missing_observed_cloud_fails_before_any_work() {
             gt.display()
         )
     );
-    let export = seq.join("frontend.safetensors");
     std::fs::rename(&export, dir.path().join("x.safetensors")).unwrap();
     assert_eq!(
         run(&seq),
         format!(
-            "error: {}: not found (the export `demo --dataset` reads: DATASET/frontend.safetensors)",
+            "error: {}: the export (demo --dataset reads DATASET/frontend.safetensors): not found",
             export.display()
         )
     );

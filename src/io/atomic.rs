@@ -275,6 +275,38 @@ mod tests {
     /// A staged set that is dropped without commit (a failed run) leaves the folder as it
     /// was; a commit moves every file in and replaces a folder output whole.
     #[test]
+    fn previous_outputs_reads_only_a_regular_report() {
+        let dir = tempfile::tempdir().unwrap();
+        let report = dir.path().join("report.json");
+        let known = ["mesh.ply", "previews/", "depths.safetensors"];
+        std::fs::write(
+            &report,
+            br#"{"outputs": ["mesh.ply", "previews/", "other"]}"#,
+        )
+        .unwrap();
+        assert_eq!(previous_outputs(&report, &known), ["mesh.ply", "previews/"]);
+        std::fs::remove_file(&report).unwrap();
+        assert!(previous_outputs(&report, &known).is_empty());
+        #[cfg(unix)]
+        {
+            // A FIFO would block the read: it counts as no report (nothing is stale).
+            let c = std::ffi::CString::new(report.as_os_str().as_encoded_bytes()).unwrap();
+            // SAFETY: `c` is a valid NUL-terminated path.
+            assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+            let (tx, rx) = std::sync::mpsc::channel();
+            let (r, k) = (report.clone(), known.map(String::from));
+            std::thread::spawn(move || {
+                let k: Vec<&str> = k.iter().map(String::as_str).collect();
+                let _ = tx.send(previous_outputs(&r, &k));
+            });
+            let got = rx
+                .recv_timeout(std::time::Duration::from_secs(20))
+                .expect("reading a FIFO report.json blocked");
+            assert!(got.is_empty());
+        }
+    }
+
+    #[test]
     fn staging_commits_all_or_nothing() {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path();

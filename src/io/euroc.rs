@@ -791,10 +791,16 @@ impl EurocDataset {
         } else if root.join("cam0").is_dir() {
             root.to_path_buf()
         } else {
+            let mav0 = root.join("mav0");
             return Err(EurocError::Missing {
-                path: root.join("mav0"),
+                fault: if mav0.exists() {
+                    "is a file, expected a folder"
+                } else {
+                    "not found"
+                }
+                .into(),
+                path: mav0,
                 what: "the EuRoC `mav0/` folder, with cam0/".into(),
-                fault: "not found".into(),
             });
         };
         let cam_dir = mav0.join("cam0");

@@ -2176,6 +2176,33 @@ pub(crate) mod tests {
     }
 
     #[test]
+    #[cfg(unix)]
+    fn fifo_export_is_refused_without_blocking() {
+        // Without an extension the container is sniffed from the first bytes; opening a FIFO
+        // for that blocked until a writer came. Run in a thread so a regression fails here
+        // instead of hanging the test run.
+        let dir = tempfile::tempdir().unwrap();
+        for name in ["export", "export.safetensors", "export.npz"] {
+            let fifo = dir.path().join(name);
+            let c = std::ffi::CString::new(fifo.as_os_str().as_encoded_bytes()).unwrap();
+            // SAFETY: `c` is a valid NUL-terminated path.
+            assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+            let (tx, rx) = std::sync::mpsc::channel();
+            let p = fifo.clone();
+            std::thread::spawn(move || {
+                let _ = tx.send(read_export(&p).map(|_| ()).map_err(|e| e.to_string()));
+            });
+            let got = rx
+                .recv_timeout(std::time::Duration::from_secs(20))
+                .unwrap_or_else(|_| panic!("{name}: reading a FIFO export blocked"));
+            assert_eq!(
+                got.unwrap_err(),
+                format!("{}: not a regular file (a FIFO)", fifo.display())
+            );
+        }
+    }
+
+    #[test]
     fn container_faults_are_reported_with_the_path() {
         let dir = tempfile::tempdir().unwrap();
         let d = dir.path();

@@ -55,8 +55,8 @@ const IS_A_FOLDER: &str = "is a folder, expected a file";
 
 /// `e` with the crate's words for the commonest faults instead of the bare OS texts
 /// ("No such file or directory (os error 2)", "Is a directory (os error 21)", "Not a
-/// directory (os error 20)"): `not found`, `is a folder, expected a file` and `not found (a
-/// folder in its path is a file)`. The error kind is kept; other errors, and errors that
+/// directory (os error 20)"): `not found`, `is a folder, expected a file` and `not found: a
+/// folder in its path is a file`. The error kind is kept; other errors, and errors that
 /// carry their own message, pass unchanged.
 /// Every reader of an input file says it this way, so a missing or misplaced input reads
 /// the same whichever reader meets it.
@@ -70,7 +70,7 @@ pub fn plain_io_error(e: std::io::Error) -> std::io::Error {
         ErrorKind::IsADirectory => std::io::Error::new(ErrorKind::IsADirectory, IS_A_FOLDER),
         ErrorKind::NotADirectory => std::io::Error::new(
             ErrorKind::NotADirectory,
-            "not found (a folder in its path is a file)",
+            "not found: a folder in its path is a file",
         ),
         _ => e,
     }
@@ -177,7 +177,7 @@ mod tests {
         assert_eq!(e.to_string(), "not found");
         // A file where a folder of the path should be: ENOTDIR, in words.
         let e = regular_file_len(&p.join("x")).unwrap_err();
-        assert_eq!(e.to_string(), "not found (a folder in its path is a file)");
+        assert_eq!(e.to_string(), "not found: a folder in its path is a file");
     }
 
     #[cfg(unix)]

@@ -194,10 +194,13 @@ pub fn frontend_path_problem(frontend: &Path, given: bool) -> Option<String> {
         Err(e)
             if matches!(
                 e.kind(),
-                ErrorKind::NotFound | ErrorKind::IsADirectory | ErrorKind::InvalidInput
+                ErrorKind::NotFound
+                    | ErrorKind::IsADirectory
+                    | ErrorKind::NotADirectory
+                    | ErrorKind::InvalidInput
             ) =>
         {
-            crate::io::input::plain_io_error(e)
+            e
         }
         Err(_) => return None,
     };
@@ -529,6 +532,15 @@ mod tests {
         }
         std::fs::write(&default, b"x").unwrap();
         assert_eq!(frontend_path_problem(&default, false), None);
+        // A file where a folder of the path should be (ENOTDIR): in words, with the origin.
+        let under_file = default.join("x.safetensors");
+        assert_eq!(
+            frontend_path_problem(&under_file, true),
+            Some(format!(
+                "{}: not found: a folder in its path is a file (given by --frontend)",
+                under_file.display()
+            ))
+        );
         // `check` reports it as its one export problem (the dataset's own problem aside).
         std::fs::remove_file(&default).unwrap();
         let r = check(ds, None);

@@ -178,15 +178,19 @@ pub const DEMO_SCHEMA: &str = "pvfusion-demo/1";
 pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Result<DemoResult> {
     let mut stages = Vec::new();
     let mut stage = |name: &str, t: Instant| stages.push(StageTime::since(name, t));
-    if let DemoInput::Dataset(d) = &p.input {
-        preflight_dataset(d, p.observed_gt.as_deref())?;
+    // A given `--observed-gt` and a given dataset are checked before anything is written.
+    if let Some(o) = &p.observed_gt {
+        crate::pipeline::evaluate::check_input_paths(&[("--observed-gt", o)])?;
     }
-    crate::io::atomic::create_output_dir(&p.out)?;
+    if let DemoInput::Dataset(d) = &p.input {
+        preflight_dataset(d)?;
+    }
 
     // 1. The sequence.
     let t = Instant::now();
     let (dataset, synth_desc) = match &p.input {
         DemoInput::Synth(o) => {
+            crate::io::atomic::create_output_dir(&p.out)?;
             let dir = p.out.join("sequence");
             synth::generate(o, &dir, progress)?;
             (dir, Some(format!("{} seed {}", o.preset, o.seed)))
@@ -199,7 +203,7 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
     let export = read_export(&frontend)?;
     let ds = EurocDataset::open(&dataset)?;
     // The observed-region cloud given or found, read before the long stages so that a bad
-    // file fails fast.
+    // file fails fast (and, for a given dataset, before OUT is created).
     let observed_given = match &p.observed_gt {
         Some(o) => Some(o.clone()),
         None => Some(dataset.join("truth").join("observed.ply")).filter(|o| o.is_file()),
@@ -211,6 +215,9 @@ pub fn demo(p: &DemoParams, progress: &(dyn Fn(&str, u64, u64) + Sync)) -> Resul
         }
         None => None,
     };
+    if let DemoInput::Dataset(_) = &p.input {
+        crate::io::atomic::create_output_dir(&p.out)?;
+    }
 
     // 2. BA and covariance, once, on the sound part of the export (as `reconstruct`: edges
     //    without weight and keyframes that make the system indefinite are left out and
@@ -450,19 +457,18 @@ fn m(x: Option<f64>) -> String {
 
 /// Refuses, before anything is written or computed, a given dataset that lacks what the
 /// demo needs: the folder itself, its cam0 data (opened as `reconstruct` opens it), the
-/// export `DATASET/frontend.safetensors`, the ground-truth trajectory (for the alignment),
-/// the ground-truth cloud `mav0/pointcloud0/data.ply` and a given `--observed-gt` — each
-/// in one line naming the file, in the readers' words. Without it a missing cloud was found
-/// only after the bundle adjustment and three fusions, which left their folders behind.
-fn preflight_dataset(dataset: &Path, observed_gt: Option<&Path>) -> Result<()> {
+/// export `DATASET/frontend.safetensors`, the ground-truth trajectory (for the alignment)
+/// and the ground-truth cloud `mav0/pointcloud0/data.ply` — each in one line naming the
+/// file, in the readers' words. Without it a missing cloud was found only after the bundle
+/// adjustment and three fusions, which left their folders behind. (The export's content
+/// and the observed-region cloud are read, and refused if bad, before OUT is created.)
+fn preflight_dataset(dataset: &Path) -> Result<()> {
     let ds = EurocDataset::open(dataset)?;
     let frontend = crate::pipeline::check::default_frontend(dataset);
-    if let Err(e) = crate::io::input::regular_file_len(&frontend) {
-        return Err(Error::Invalid(format!(
-            "{}: {e} (the export `demo --dataset` reads: DATASET/frontend.safetensors)",
-            frontend.display()
-        )));
-    }
+    crate::pipeline::evaluate::check_input_paths(&[(
+        "the export (demo --dataset reads DATASET/frontend.safetensors)",
+        &frontend,
+    )])?;
     if ds.groundtruth().is_none() {
         let path = ds
             .mav0_dir()
@@ -471,11 +477,7 @@ fn preflight_dataset(dataset: &Path, observed_gt: Option<&Path>) -> Result<()> {
         return Err(crate::pipeline::evaluate::EvaluateError::NoGroundTruth { path }.into());
     }
     let cloud = dataset.join("mav0").join("pointcloud0").join("data.ply");
-    let mut inputs: Vec<(&'static str, &Path)> = vec![("the ground-truth cloud", &cloud)];
-    if let Some(o) = observed_gt {
-        inputs.push(("--observed-gt", o));
-    }
-    crate::pipeline::evaluate::check_input_paths(&inputs)?;
+    crate::pipeline::evaluate::check_input_paths(&[("the ground-truth cloud", &cloud)])?;
     Ok(())
 }
 

@@ -239,8 +239,8 @@ fn is_ply_text(bytes: &[u8]) -> bool {
 /// is a cloud of its `v` lines, with `v x y z r g b` colours). The file is read once, and only
 /// when it is a regular file, no further than its length
 /// ([`crate::io::input::read_regular_file`]). A `.obj` whose content starts with the `ply`
-/// line is read as the PLY file it is; other extensions are read as PLY when the file starts
-/// with `ply`. Positions stay in the file's frame and units.
+/// line is read as the PLY file it is; other extensions are read as PLY when the file's first
+/// line is `ply`. Positions stay in the file's frame and units.
 pub fn read_mesh(path: &Path) -> Result<TriMesh, EvaluateError> {
     let ext = path
         .extension()

@@ -85,6 +85,10 @@ pub fn params(a: &EvaluateArgs) -> Result<EvaluateParams> {
         },
         observed_only: match (a.observed_only, &a.dataset) {
             (true, Some(d)) => {
+                // The dataset first: its default export is inside it.
+                if let Some(e) = pvfusion::io::euroc::dataset_folder_problem(d) {
+                    bail!(e);
+                }
                 let frontend = a
                     .frontend
                     .clone()

@@ -67,12 +67,6 @@ fn targets(a: &RemeshArgs, bounds: &[BoundRule]) -> Result<Vec<(BoundRule, PathB
                 bail!("-o {} is a .{ext} file but --format is {f}", path.display());
             }
         }
-        if a.ascii && ext == "obj" {
-            bail!(
-                "-o {}: --ascii applies to PLY output; OBJ is always text",
-                path.display()
-            );
-        }
         if bounds.len() > 1 {
             bail!(
                 "-o {}: several bounds write several meshes; give a folder",
@@ -117,7 +111,11 @@ fn targets(a: &RemeshArgs, bounds: &[BoundRule]) -> Result<Vec<(BoundRule, PathB
 /// Writes one mesh per bound.
 pub fn run(a: &RemeshArgs, quiet: bool) -> Result<ExitCode> {
     let asked = bounds(a)?;
-    if a.ascii && a.format.as_deref() == Some("obj") {
+    // Before the volume is read: --ascii with an OBJ output, named by --format or -o FILE.obj.
+    let obj_file = a.output.as_ref().is_some_and(|p| {
+        !p.is_dir() && p.extension().is_some_and(|e| e.eq_ignore_ascii_case("obj"))
+    });
+    if a.ascii && (a.format.as_deref() == Some("obj") || obj_file) {
         bail!("--ascii applies to PLY output; OBJ is always text");
     }
     let colors = mesh_colors(&a.color)?;
