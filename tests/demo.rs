@@ -180,35 +180,29 @@ fn a_missing_observed_cloud_fails_before_any_work() {
     let seq = crate::util::synth_tiny(dir.path());
     let missing = dir.path().join("no-such-cloud.ply");
     let out = dir.path().join("demo");
-    let o = pvfusion()
-        .arg("demo")
-        .arg("--dataset")
-        .arg(&seq)
-        .arg("--observed-gt")
-        .arg(&missing)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert_eq!(
-        stderr(&o).trim_end(),
-        format!("error: {}: --observed-gt: not found", missing.display())
-    );
-    assert!(
-        !out.exists(),
-        "nothing is written before the inputs are checked"
-    );
-    // So without --dataset: before the synthetic sequence is written.
-    let o = pvfusion()
-        .args(["demo", "--preset", "tiny", "--observed-gt"])
-        .arg(&missing)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
-    assert!(!out.exists(), "{}", stderr(&o));
+    // With --dataset and without (then before the synthetic sequence is written).
+    let with_dataset = ["--dataset".as_ref(), seq.as_os_str()];
+    let with_synth = ["--preset".as_ref(), "tiny".as_ref()];
+    for source in [&with_dataset, &with_synth] {
+        let o = pvfusion()
+            .arg("demo")
+            .args(source)
+            .arg("--observed-gt")
+            .arg(&missing)
+            .arg("--out")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert_eq!(o.status.code(), Some(2), "{}", stderr(&o));
+        assert_eq!(
+            stderr(&o).trim_end(),
+            format!("error: {}: --observed-gt: not found", missing.display())
+        );
+        assert!(
+            !out.exists(),
+            "nothing is written before the inputs are checked"
+        );
+    }
     // What `--dataset` must hold is checked before the BA too, each in one line naming the
     // file: the ground-truth cloud (found only after the BA and three fusions before, which
     // left their folders behind), the ground-truth trajectory, the export, the folder.
