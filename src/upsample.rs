@@ -623,4 +623,50 @@ mod tests {
         assert_eq!(to_depth(-1.0, 0.1), (0.0, f32::INFINITY));
         assert_eq!(to_depth(1.0, f64::NAN), (0.0, f32::INFINITY));
     }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(48))]
+
+        /// Convex upsampling is a convex combination of the 3×3 neighbourhood, for any mask:
+        /// every output inverse depth lies within its neighbours' range, the propagated
+        /// variance `Σ w² σ²` is at most their largest variance, and depth and σ_z follow
+        /// from them (`z = 1/d`, `σ_z = σ_d / d²`).
+        #[test]
+        fn convex_upsampling_stays_within_its_neighbourhood(
+            h in 1usize..5,
+            w in 1usize..5,
+            spread in 0.01f32..30.0,
+            seed in proptest::prelude::any::<u64>(),
+        ) {
+            let d = random_field(h * w, seed, 0.2, 3.0);
+            let v = random_field(h * w, seed ^ 1, 0.0, 0.1);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 2);
+            let mask: Vec<f32> = (0..MASK_CHANNELS * h * w)
+                .map(|_| rng.random_range(-spread..spread))
+                .collect();
+            let up = upsample(&d, &v, h, w, Some(&mask), &UpsampleOptions::default()).unwrap();
+            for y in 0..8 * h {
+                for x in 0..8 * w {
+                    let (i, j) = (y / 8, x / 8);
+                    let (mut lo, mut hi, mut vmax) = (f64::INFINITY, 0.0f64, 0.0f64);
+                    for ii in i.saturating_sub(1)..=(i + 1).min(h - 1) {
+                        for jj in j.saturating_sub(1)..=(j + 1).min(w - 1) {
+                            lo = lo.min(d[ii * w + jj]);
+                            hi = hi.max(d[ii * w + jj]);
+                            vmax = vmax.max(v[ii * w + jj]);
+                        }
+                    }
+                    let o = y * 8 * w + x;
+                    let (dd, vv) = (up.inv_depth[o] as f64, up.inv_depth_var[o] as f64);
+                    proptest::prop_assert!(dd >= lo * (1.0 - 1e-6) && dd <= hi * (1.0 + 1e-6),
+                        "({x}, {y}): {dd} outside [{lo}, {hi}]");
+                    proptest::prop_assert!(vv <= vmax * (1.0 + 1e-5) + 1e-12, "({x}, {y}): {vv} > {vmax}");
+                    let z = up.depth[o] as f64;
+                    proptest::prop_assert!((z * dd - 1.0).abs() < 1e-5);
+                    let sz = up.depth_sigma[o] as f64;
+                    proptest::prop_assert!((sz - vv.sqrt() / (dd * dd)).abs() <= 1e-4 * sz + 1e-9);
+                }
+            }
+        }
+    }
 }

@@ -521,4 +521,44 @@ mod tests {
         );
         assert!(match_timestamps(&[i64::MAX], &[i64::MIN], i64::MAX).is_empty());
     }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+        /// Noise-free correspondences under any Sim(3) — scale over 2.6 decades, any
+        /// rotation, far translations — give that Sim(3) back, and the SE(3) fit of a rigid
+        /// motion its rotation and translation with scale 1.
+        #[test]
+        fn recovers_any_sim3_from_noise_free_points(
+            scale in 0.05f64..20.0,
+            axis in proptest::array::uniform3(-3.0f64..3.0),
+            t in proptest::array::uniform3(-100.0f64..100.0),
+            n in 4usize..40,
+            seed in proptest::prelude::any::<u64>(),
+        ) {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let src: Vec<[f64; 3]> = (0..n)
+                .map(|_| std::array::from_fn(|_| rng.random_range(-1.0..1.0)))
+                .collect();
+            let truth = Sim3 {
+                scale,
+                rotation: UnitQuaternion::from_scaled_axis(Vector3::from(axis)),
+                translation: Vector3::from(t),
+            };
+            let map = |s: &Sim3| -> Vec<[f64; 3]> {
+                src.iter()
+                    .map(|p| s.transform_point(&Vector3::from(*p)).into())
+                    .collect()
+            };
+            let fit = umeyama(&src, &map(&truth), AlignKind::Sim3).unwrap();
+            proptest::prop_assert!((fit.scale / scale - 1.0).abs() < 1e-9, "{} vs {scale}", fit.scale);
+            proptest::prop_assert!(fit.rotation.angle_to(&truth.rotation) < 1e-8);
+            proptest::prop_assert!((fit.translation - truth.translation).norm() < 1e-8 * (1.0 + scale));
+            let rigid = Sim3 { scale: 1.0, ..truth };
+            let fit = umeyama(&src, &map(&rigid), AlignKind::Se3).unwrap();
+            proptest::prop_assert_eq!(fit.scale, 1.0);
+            proptest::prop_assert!(fit.rotation.angle_to(&truth.rotation) < 1e-8);
+            proptest::prop_assert!((fit.translation - truth.translation).norm() < 1e-8);
+        }
+    }
 }

@@ -661,4 +661,34 @@ mod tests {
             .to_string()
             .contains("vertex 0"));
     }
+
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(64))]
+
+        /// What the writer writes the reader reads back: positions bit for bit (shortest
+        /// round-trip decimals), faces, and colours (written as c/255 with 6 decimals).
+        #[test]
+        fn written_meshes_read_back(
+            positions in proptest::collection::vec(
+                proptest::array::uniform3(-1e6f32..1e6), 1..30),
+            with_colors in proptest::prelude::any::<bool>(),
+            seed in proptest::prelude::any::<u64>(),
+        ) {
+            use rand::{Rng, SeedableRng};
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let n = positions.len() as u32;
+            let faces: Vec<[u32; 3]> = (0..rng.random_range(0..20))
+                .map(|_| std::array::from_fn(|_| rng.random_range(0..n)))
+                .collect();
+            let colors: Vec<[u8; 3]> = (0..n).map(|_| rng.random()).collect();
+            let m = TriMesh {
+                positions,
+                colors: with_colors.then_some(colors),
+                faces,
+                ..Default::default()
+            };
+            let back = parse(&obj_text(&m)).unwrap();
+            proptest::prop_assert_eq!(back, m);
+        }
+    }
 }
