@@ -611,6 +611,35 @@ mod tests {
         assert!(mesh.colors.is_none());
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(24))]
+
+        /// Any sphere that fits the grid, at any sub-voxel offset and radius: one closed,
+        /// outward-oriented surface of Euler characteristic 2 whose vertices lie on it.
+        #[test]
+        fn any_sphere_is_one_closed_surface_on_the_sphere(
+            c in proptest::array::uniform3(-0.3f64..0.3),
+            r in 0.35f64..1.4,
+        ) {
+            let s = 0.1;
+            let vol = sphere_volume(c, r, s);
+            let mesh = extract_mesh(&vol, MeshBound::MaxUncertainty(f64::INFINITY));
+            assert_closed_oriented(&mesh);
+            let e = mesh.faces.len() * 3 / 2;
+            proptest::prop_assert_eq!(mesh.len() as i64 - e as i64 + mesh.faces.len() as i64, 2);
+            for p in &mesh.positions {
+                let dist = ((p[0] as f64 - c[0]).powi(2)
+                    + (p[1] as f64 - c[1]).powi(2)
+                    + (p[2] as f64 - c[2]).powi(2))
+                .sqrt();
+                // Linear interpolation of the exact distance along a cube edge errs by at
+                // most ≈ s²/(8r); the bound allows twice that plus f32 rounding.
+                proptest::prop_assert!((dist - r).abs() < s * s / (4.0 * r) + 1e-5,
+                    "vertex {p:?} off by {}", dist - r);
+            }
+        }
+    }
+
     #[test]
     fn tilted_plane_is_exact() {
         let s = 0.05;
