@@ -551,10 +551,9 @@ impl Container {
         }
         use std::io::Read;
         // A folder, a FIFO (whose open would block) or a device is refused by its kind.
-        crate::io::input::regular_file_len(path).map_err(|e| io_error(path, e))?;
         let mut head = Vec::with_capacity(9);
-        std::fs::File::open(path)
-            .and_then(|f| f.take(9).read_to_end(&mut head))
+        crate::io::input::open_regular_file(path)
+            .and_then(|(f, _)| f.take(9).read_to_end(&mut head))
             .map_err(|e| io_error(path, e))?;
         if head.starts_with(b"PK") {
             Ok(Container::Npz)

@@ -89,16 +89,15 @@ pub fn regular_file_len(path: &Path) -> std::io::Result<u64> {
     Ok(meta.len())
 }
 
-/// Reads the regular file at `path` whole. Refuses what is not a regular file (see
-/// [`regular_file_len`]) before opening it, opens without blocking (a FIFO swapped in
-/// meanwhile is refused, not waited for), checks the opened file again, and reads at most
-/// the length the opened file's metadata gives: what a file gains while it is read is left
-/// out, and the buffer is allocated once. Errors are in the words of [`plain_io_error`].
-pub fn read_regular_file(path: &Path) -> std::io::Result<Vec<u8>> {
-    read_regular_file_raw(path).map_err(plain_io_error)
+/// Opens the regular file at `path` for reading, with its length. Refuses what is not a
+/// regular file (see [`regular_file_len`]) before opening it, opens without blocking (a FIFO
+/// swapped in meanwhile is refused, not waited for) and checks the opened file again; the
+/// length is the opened file's. Errors are in the words of [`plain_io_error`].
+pub fn open_regular_file(path: &Path) -> std::io::Result<(std::fs::File, u64)> {
+    open_regular_file_raw(path).map_err(plain_io_error)
 }
 
-fn read_regular_file_raw(path: &Path) -> std::io::Result<Vec<u8>> {
+fn open_regular_file_raw(path: &Path) -> std::io::Result<(std::fs::File, u64)> {
     regular_file_len(path)?;
     let mut opts = std::fs::OpenOptions::new();
     opts.read(true);
@@ -113,7 +112,18 @@ fn read_regular_file_raw(path: &Path) -> std::io::Result<Vec<u8>> {
     if !meta.is_file() {
         return Err(not_regular(&meta));
     }
-    let len = meta.len();
+    Ok((file, meta.len()))
+}
+
+/// Reads the regular file at `path` whole ([`open_regular_file`]), at most the length the
+/// opened file's metadata gives: what a file gains while it is read is left out, and the
+/// buffer is allocated once. Errors are in the words of [`plain_io_error`].
+pub fn read_regular_file(path: &Path) -> std::io::Result<Vec<u8>> {
+    read_regular_file_raw(path).map_err(plain_io_error)
+}
+
+fn read_regular_file_raw(path: &Path) -> std::io::Result<Vec<u8>> {
+    let (file, len) = open_regular_file_raw(path)?;
     let cap = usize::try_from(len).map_err(|_| {
         std::io::Error::new(
             std::io::ErrorKind::OutOfMemory,

@@ -582,16 +582,11 @@ impl std::fmt::Debug for SafeTensorsFile {
     }
 }
 
-/// Memory-maps a whole file read-only (a zero-length file is reported as too short by callers
-/// before mapping).
+/// Memory-maps a whole regular file read-only (a zero-length file is reported as too short by
+/// callers before mapping); a folder, a FIFO or a device is refused, never waited for
+/// ([`crate::io::input::open_regular_file`]).
 pub(crate) fn map_file(path: &Path) -> Result<Mmap, ContainerError> {
-    if path.is_dir() {
-        return Err(io_error(
-            path,
-            std::io::Error::from(std::io::ErrorKind::IsADirectory),
-        ));
-    }
-    let file = File::open(path).map_err(|e| io_error(path, e))?;
+    let (file, _) = crate::io::input::open_regular_file(path).map_err(|e| io_error(path, e))?;
     // SAFETY: read-only map; see the module note about concurrent modification.
     unsafe { Mmap::map(&file) }.map_err(|e| io_error(path, e))
 }
