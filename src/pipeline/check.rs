@@ -447,24 +447,52 @@ pub fn scan_keyframe_images(
     timestamps: &[i64],
 ) -> Result<Vec<MisSizedImage>, String> {
     let stamps = image_stamps(ds);
-    let [w, h] = ds.cam0().camera.resolution;
     let mut mis_sized = Vec::new();
     for (k, &t) in timestamps.iter().enumerate() {
-        let Some(path) = keyframe_image(ds, &stamps, t) else {
-            continue;
-        };
-        if !path.is_file() {
-            continue;
-        }
-        let (iw, ih) = image::image_dimensions(path)
-            .map_err(|e| format!("{}: cannot read image: {e} (keyframe {k})", path.display()))?;
-        if (iw as usize, ih as usize) != (w, h) {
-            mis_sized.push((k, path.to_path_buf(), (iw, ih)));
-        } else {
-            crate::io::euroc::load_gray(path).map_err(|e| format!("{e} (keyframe {k})"))?;
+        let read = keyframe_gray(ds, &stamps, t).map_err(|e| format!("{e} (keyframe {k})"))?;
+        if let KeyframeGray::WrongSize(path, size) = read {
+            mis_sized.push((k, path, size));
         }
     }
     Ok(mis_sized)
+}
+
+/// A keyframe's cam0 image as [`keyframe_gray`] reads it.
+pub(crate) enum KeyframeGray {
+    /// No image within the matching tolerance, or its file is absent (or not a regular file).
+    Missing,
+    /// The image's size `(w, h)` is not cam0's `resolution` (it is not decoded).
+    WrongSize(PathBuf, (u32, u32)),
+    /// The decoded image, 8-bit grey.
+    Gray(image::GrayImage),
+}
+
+/// Reads the cam0 image of the keyframe stamped `t` (ns): the header first — an image of
+/// another size than the calibration's would be remapped with the wrong geometry, and a
+/// huge one is not decoded at all — then, when its size is cam0's, the whole body (a
+/// truncated image is found, not only a bad header). An error, one line naming the file,
+/// when the file exists but cannot be read. `check`, `reconstruct`'s pre-BA scan and the
+/// fusion's colouring all read images through it.
+pub(crate) fn keyframe_gray(
+    ds: &EurocDataset,
+    stamps: &[u64],
+    t: i64,
+) -> Result<KeyframeGray, String> {
+    let Some(path) = keyframe_image(ds, stamps, t) else {
+        return Ok(KeyframeGray::Missing);
+    };
+    if !path.is_file() {
+        return Ok(KeyframeGray::Missing);
+    }
+    let [w, h] = ds.cam0().camera.resolution;
+    let (iw, ih) = image::image_dimensions(path)
+        .map_err(|e| format!("{}: cannot read image: {e}", path.display()))?;
+    if (iw as usize, ih as usize) != (w, h) {
+        return Ok(KeyframeGray::WrongSize(path.to_path_buf(), (iw, ih)));
+    }
+    crate::io::euroc::load_gray(path)
+        .map(KeyframeGray::Gray)
+        .map_err(|e| e.to_string())
 }
 
 /// Index of the element of sorted `stamps` nearest to `t`, if within `tol` (ties go to the

@@ -891,36 +891,27 @@ pub fn volume_bytes(volume: &Volume) -> u64 {
 }
 
 /// The keyframe's colour image as the front end saw it: the cam0 image with the keyframe's
-/// stamp (within 1 ms), remapped (undistorted and resized), grey to RGB. `None` when no
-/// image has the stamp or its file is absent (the keyframe is then fused without colour);
-/// an error when the file exists but cannot be decoded (a corrupt input is reported, not
-/// silently replaced by grey; `--no-color` skips the images).
+/// stamp (within 1 ms), remapped (undistorted and resized), grey to RGB
+/// ([`crate::pipeline::check::keyframe_gray`]). `Missing` when no image has the stamp or its
+/// file is absent (the keyframe is then fused without colour); an error when the file exists
+/// but cannot be decoded (a corrupt input is reported, not silently replaced by grey;
+/// `--no-color` skips the images).
 fn keyframe_color(
     ds: &EurocDataset,
     stamps: &[u64],
     t: i64,
     map: &UndistortMap,
 ) -> Result<KeyframeImage> {
-    let Some(path) = crate::pipeline::check::keyframe_image(ds, stamps, t) else {
-        return Ok(KeyframeImage::Missing);
-    };
-    if !path.is_file() {
-        return Ok(KeyframeImage::Missing);
-    }
-    // The header first: an image of another size than the calibration's would be remapped
-    // with the wrong geometry (and a huge one is not decoded at all).
-    let [w, h] = ds.cam0().camera.resolution;
-    let (iw, ih) = image::image_dimensions(path).map_err(|e| {
-        crate::Error::Invalid(format!("{}: cannot read image: {e}", path.display()))
-    })?;
-    if (iw as usize, ih as usize) != (w, h) {
-        return Ok(KeyframeImage::WrongSize);
-    }
-    let gray = crate::io::euroc::load_gray(path)?;
-    let out = map.remap_gray(&gray);
-    Ok(KeyframeImage::Colour(
-        image::DynamicImage::ImageLuma8(out).to_rgb8(),
-    ))
+    use crate::pipeline::check::{keyframe_gray, KeyframeGray};
+    Ok(
+        match keyframe_gray(ds, stamps, t).map_err(crate::Error::Invalid)? {
+            KeyframeGray::Missing => KeyframeImage::Missing,
+            KeyframeGray::WrongSize(..) => KeyframeImage::WrongSize,
+            KeyframeGray::Gray(gray) => KeyframeImage::Colour(
+                image::DynamicImage::ImageLuma8(map.remap_gray(&gray)).to_rgb8(),
+            ),
+        },
+    )
 }
 
 /// The colour of one keyframe, or why there is none.
