@@ -752,14 +752,21 @@ pub struct EurocDataset {
 /// when it is a folder (whose content [`EurocDataset::open`] then checks). Every
 /// subcommand that takes a dataset says it in these words.
 pub fn dataset_folder_problem(root: &Path) -> Option<EurocError> {
-    let fault = match std::fs::metadata(root) {
+    folder_problem(root, "the EuRoC sequence folder")
+}
+
+/// `None` when `p` is a folder (or a link to one); otherwise [`EurocError::Missing`] naming
+/// `what` it should be: `not found`, `is a file, expected a folder`, or the reader's words
+/// for another fault ([`crate::io::input::plain_io_error`]).
+fn folder_problem(p: &Path, what: &str) -> Option<EurocError> {
+    let fault = match std::fs::metadata(p) {
         Ok(m) if m.is_dir() => return None,
         Ok(_) => "is a file, expected a folder".to_string(),
         Err(e) => crate::io::input::plain_io_error(e).to_string(),
     };
     Some(EurocError::Missing {
-        path: root.to_path_buf(),
-        what: "the EuRoC sequence folder".into(),
+        path: p.to_path_buf(),
+        what: what.into(),
         fault,
     })
 }
@@ -786,35 +793,20 @@ impl EurocDataset {
         if let Some(e) = dataset_folder_problem(root) {
             return Err(e);
         }
-        let mav0 = if root.join("mav0").is_dir() {
-            root.join("mav0")
-        } else if root.join("cam0").is_dir() {
+        // `root` is the sequence folder (with mav0/) or mav0 itself (with cam0/).
+        let mav0 = if !root.join("mav0").is_dir() && root.join("cam0").is_dir() {
             root.to_path_buf()
         } else {
-            let mav0 = root.join("mav0");
-            return Err(EurocError::Missing {
-                fault: if mav0.exists() {
-                    "is a file, expected a folder"
-                } else {
-                    "not found"
-                }
-                .into(),
-                path: mav0,
-                what: "the EuRoC `mav0/` folder, with cam0/".into(),
-            });
+            root.join("mav0")
         };
         let cam_dir = mav0.join("cam0");
-        if !cam_dir.is_dir() {
-            return Err(EurocError::Missing {
-                fault: if cam_dir.exists() {
-                    "is a file, expected a folder"
-                } else {
-                    "not found"
-                }
-                .into(),
-                path: cam_dir,
-                what: "the cam0 folder".into(),
-            });
+        for (p, what) in [
+            (&mav0, "the EuRoC `mav0/` folder, with cam0/"),
+            (&cam_dir, "the cam0 folder"),
+        ] {
+            if let Some(e) = folder_problem(p, what) {
+                return Err(e);
+            }
         }
         let csv = cam_dir.join("data.csv");
         let yaml = cam_dir.join("sensor.yaml");
