@@ -373,6 +373,7 @@ fn main() {
                 depth: &kf.depths[k],
                 depth_sigma: &kf.sigmas[k],
                 color: None,
+                color_valid: None,
                 intrinsics: kf.intrinsics,
                 cam_from_world: *pose,
             };

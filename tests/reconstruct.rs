@@ -143,6 +143,16 @@ fn outputs_are_byte_identical_across_threads_and_remesh_reproduces_the_mesh() {
     let mesh = pvfusion::io::ply::read_ply(&outs[0].join("mesh.ply")).unwrap();
     assert!(!mesh.faces.is_empty());
     assert!(mesh.uncertainty.is_some() && mesh.normals.is_some() && mesh.colors.is_some());
+    // The front end's view is taller than the undistorted raw image (docs/synthetic.md):
+    // those border pixels carry no colour and must not paint the mesh black (4–5 % of the
+    // vertices were near-black when they did; the room's darkest albedo is far above that).
+    let cols = mesh.colors.as_deref().unwrap();
+    let dark = cols.iter().filter(|c| c.iter().all(|&v| v < 20)).count();
+    assert!(
+        dark * 200 < cols.len(),
+        "{dark} of {} vertices near-black",
+        cols.len()
+    );
     let (models, _) =
         tobj::load_obj(outs[0].join("mesh.obj"), &tobj::LoadOptions::default()).unwrap();
     assert_eq!(models[0].mesh.positions.len(), 3 * mesh.positions.len());

@@ -415,7 +415,8 @@ pub struct SynthArgs {
     /// Front-end image size HxW, multiples of 8 (default: the preset's), e.g. 384x512.
     #[arg(long, value_name = "HxW")]
     pub resolution: Option<String>,
-    /// Multiplier of the emulated flow noise.
+    /// Multiplier of the emulated flow noise (the confidence weights stay those of the
+    /// nominal noise, so S ≠ 1 emulates a miscalibrated front end).
     #[arg(long, default_value_t = 1.0, value_name = "S")]
     pub noise: f64,
     /// Multiplier of the emulated gross-outlier rate.

@@ -834,6 +834,7 @@ mod tests {
                 depth: &depth,
                 depth_sigma: &sigma,
                 color: None,
+                color_valid: None,
                 intrinsics: k,
                 cam_from_world: pose,
             };

@@ -727,6 +727,9 @@ pub fn fuse(
         (true, Some(ds)) => UndistortMap::try_new(&ds.cam0().camera, export.image_size, k_full),
         _ => None,
     };
+    // The export's pixels whose source lies inside the raw image: the others (the borders
+    // of a front-end view wider than the undistorted camera) fuse their depth, not a colour.
+    let color_valid = remap.as_ref().map(UndistortMap::valid_mask);
     let stamps = dataset
         .map(crate::pipeline::check::image_stamps)
         .unwrap_or_default();
@@ -815,6 +818,7 @@ pub fn fuse(
             depth: &up.depth,
             depth_sigma: &up.depth_sigma,
             color: color.as_ref(),
+            color_valid: color_valid.as_deref(),
             intrinsics: k_full.to_array(),
             cam_from_world: state.poses[k],
         })?;
@@ -1010,6 +1014,7 @@ mod tests {
                 depth: &depth,
                 depth_sigma: sigma,
                 color: None,
+                color_valid: None,
                 intrinsics: [50.0, 50.0, 31.5, 23.5],
                 cam_from_world: Se3::identity(),
             })

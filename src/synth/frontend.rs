@@ -491,7 +491,7 @@ pub fn upmask_logits(depth: &[f32], hw_full: [usize; 2], seed: u64, kf: usize) -
 /// plus 5 mm white noise, all zero at keyframe 0 (which fixes the export frame), every
 /// magnitude times `px_scale`. The front end's pose error is commensurate with the angle of
 /// one coarse pixel, so `px_scale = max(1, 64 / w)` for a coarse grid `w` pixels wide: 1 for a
-/// 512-pixel-wide front end, 4 for `tiny`'s 128. Input and output are `world_from_cam` in
+/// 512-pixel-wide front end, 2 for `tiny`'s 32 coarse pixels (256 full resolution). Input and output are `world_from_cam` in
 /// metres.
 pub fn perturb_poses(world_from_cam: &[Se3], seed: u64, px_scale: f64) -> Vec<Se3> {
     let mut rng = ChaCha8Rng::seed_from_u64(stream_seed(seed, 0x706f_7365, 0, 0));

@@ -269,6 +269,17 @@ pub struct Scene {
 /// Number of room faces (materials 0..6).
 pub const ROOM_FACES: usize = 6;
 
+/// The inward (into the room) unit normal of each room face, in [`Scene::sample_surfaces`]'s
+/// order: x = min, x = max, y = min, y = max, the floor, the ceiling.
+const ROOM_FACE_INWARD: [[f64; 3]; ROOM_FACES] = [
+    [1.0, 0.0, 0.0],
+    [-1.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0],
+    [0.0, -1.0, 0.0],
+    [0.0, 0.0, 1.0],
+    [0.0, 0.0, -1.0],
+];
+
 impl Scene {
     /// The fixed scene of every preset (the seed changes only noise, not the room).
     pub fn room() -> Scene {
@@ -610,9 +621,17 @@ impl Scene {
         let mut out = Vec::with_capacity(pts.len());
         let mut albedo = Vec::with_capacity(pts.len());
         for (p, s) in pts.iter().zip(&surf) {
-            // Drop points hidden inside a solid object (floor under a box, faces touching).
+            // Drop points hidden by a solid object: inside one (faces touching, the walls
+            // behind the panels, which are sunk into their wall), or, on a room face, with
+            // an object just in front of it (the floor under a box, the cylinder and the
+            // cabinet: it lies on the object's bottom face, which the strict test misses).
             if self.inside_object(p, 1e-4) {
                 continue;
+            }
+            if let Some(n) = ROOM_FACE_INWARD.get(*s) {
+                if self.inside_object(&(p + Vector3::from(*n) * 1e-3), 1e-4) {
+                    continue;
+                }
             }
             if (0..3).any(|a| p[a] < mn[a] - 1e-9 || p[a] > mx[a] + 1e-9) {
                 continue;
@@ -744,6 +763,43 @@ mod tests {
         // Every hit point lies on its surface: re-casting from slightly before it hits at ~0.
         assert!(s.visible(&o, &Vector3::new(0.0, 0.0, 2.8), 1e-6));
         assert!(!s.visible(&o2, &Vector3::new(3.0, 0.7, 0.4), 1e-3));
+    }
+
+    #[test]
+    fn no_ground_truth_point_lies_under_an_object_standing_on_the_floor() {
+        let s = Scene::room();
+        let (pts, _) = s.sample_surfaces(0.01);
+        let floor_z = s.room_min.z as f32;
+        let on_floor: Vec<_> = pts
+            .iter()
+            .filter(|p| (p[2] - floor_z).abs() < 1e-6)
+            .collect();
+        assert!(on_floor.len() > 100_000, "{}", on_floor.len());
+        let mut standing = 0;
+        for o in &s.objects {
+            // Footprints shrunk by 1 cm, so boundary jitter does not count.
+            let under = |p: &&&[f32; 3]| -> bool {
+                let (x, y) = (p[0] as f64, p[1] as f64);
+                match *o {
+                    Shape::Box { min, max } if min.z <= s.room_min.z => {
+                        x > min.x + 0.01 && x < max.x - 0.01 && y > min.y + 0.01 && y < max.y - 0.01
+                    }
+                    Shape::Cylinder { base, radius, .. } if base.z <= s.room_min.z => {
+                        (x - base.x).hypot(y - base.y) < radius - 0.01
+                    }
+                    _ => false,
+                }
+            };
+            if matches!(*o, Shape::Box { min, .. } if min.z <= s.room_min.z)
+                || matches!(*o, Shape::Cylinder { base, .. } if base.z <= s.room_min.z)
+            {
+                standing += 1;
+            }
+            let n = on_floor.iter().filter(under).count();
+            assert_eq!(n, 0, "{n} floor points under {o:?}");
+        }
+        // Both boxes, the cylinder and the cabinet stand on the floor.
+        assert_eq!(standing, 4);
     }
 
     #[test]

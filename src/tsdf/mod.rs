@@ -303,6 +303,10 @@ pub fn std_voxels(q: f32, weight: f32, voxel_size: f64) -> f64 {
     }
 }
 
+/// The colour of an observed voxel of a coloured volume that no coloured pixel updated (a
+/// keyframe without an image, or pixels outside the raw image): mid-grey, not black.
+pub const NO_COLOR: [f32; 3] = [128.0; 3];
+
 /// One keyframe's full-resolution inputs to [`Volume::integrate`].
 #[derive(Clone, Copy, Debug)]
 pub struct DepthFrame<'a> {
@@ -316,6 +320,10 @@ pub struct DepthFrame<'a> {
     pub depth_sigma: &'a [f32],
     /// Optional colour image, `W × H`.
     pub color: Option<&'a image::RgbImage>,
+    /// Which pixels of `color` hold a colour, row-major `[H · W]` (`None`: all of them). A
+    /// pixel marked `false` (e.g. one whose source lies outside the raw camera image) still
+    /// fuses its depth but leaves the voxels' colour averages alone.
+    pub color_valid: Option<&'a [bool]>,
     /// Full-resolution pinhole intrinsics `[fx, fy, cx, cy]` (pixels).
     pub intrinsics: [f64; 4],
     /// Pose of the keyframe, `cam_from_world`.
@@ -494,6 +502,16 @@ impl Volume {
                 )));
             }
         }
+        if let Some(m) = frame.color_valid {
+            if m.len() != n {
+                return Err(TsdfError::Frame(format!(
+                    "colour mask has {} values, expected {ht}x{wd}",
+                    m.len()
+                )));
+            }
+        }
+        // A mask that keeps every pixel is no mask.
+        let color_valid = frame.color_valid.filter(|m| m.iter().any(|v| !v));
         let [fx, fy, cx, cy] = frame.intrinsics;
         if !(fx.is_finite() && fy.is_finite() && cx.is_finite() && cy.is_finite())
             || fx == 0.0
@@ -504,7 +522,7 @@ impl Volume {
                 frame.intrinsics
             )));
         }
-        if frame.color.is_none() && !self.track_color_weight {
+        if (frame.color.is_none() || color_valid.is_some()) && !self.track_color_weight {
             // From now on a voxel's coloured weight can fall behind its W: start tracking it,
             // from W, which it equals so far in every block that has colour.
             self.track_color_weight = true;
@@ -661,6 +679,7 @@ impl Volume {
             meas_w: &meas[n..2 * n],
             meas_q: &meas[2 * n..],
             color: frame.color,
+            color_valid,
             track_color_weight: self.track_color_weight,
         };
         let updated: u64 = self
@@ -702,11 +721,39 @@ impl Volume {
     }
 
     /// Frees the state only integration needs (the colour-average weights, 2 KiB per
-    /// coloured block, allocated only once a frame without colour was integrated).
-    /// Integrating again afterwards treats the colours as averaged with weight `W`, as for a
-    /// volume read from a file.
+    /// coloured block, allocated only once a frame without colour, or with masked pixels,
+    /// was integrated). In a coloured volume, an observed voxel that no coloured pixel
+    /// updated gets [`NO_COLOR`] instead of black. Integrating again afterwards treats the
+    /// colours as averaged with weight `W`, as for a volume read from a file.
     pub fn end_integration(&mut self) {
+        let (has_color, tracked) = (self.has_color, self.track_color_weight);
         for b in &mut self.blocks {
+            if has_color && tracked {
+                match b.color_weight.as_deref() {
+                    Some(cw) => {
+                        let (w, c) = (&b.weight, b.color.as_deref_mut());
+                        if let Some(c) = c {
+                            for i in 0..BLOCK_VOXELS {
+                                if w[i] > 0.0 && cw[i] <= 0.0 {
+                                    c[i] = NO_COLOR;
+                                }
+                            }
+                        }
+                    }
+                    // A block no coloured frame touched, or one coloured before the tracking
+                    // started (its colour weight is then W; only the former has no colour).
+                    None if b.color.is_none() && b.weight.iter().any(|&w| w > 0.0) => {
+                        let mut c: Box<[[f32; 3]; BLOCK_VOXELS]> = zeroed();
+                        for (c, &w) in c.iter_mut().zip(b.weight.iter()) {
+                            if w > 0.0 {
+                                *c = NO_COLOR;
+                            }
+                        }
+                        b.color = Some(c);
+                    }
+                    None => {}
+                }
+            }
             b.color_weight = None;
         }
         self.track_color_weight = false;
@@ -902,6 +949,8 @@ struct UpdateCtx<'a> {
     meas_w: &'a [f32],
     meas_q: &'a [f32],
     color: Option<&'a image::RgbImage>,
+    /// [`DepthFrame::color_valid`], `None` when every pixel is valid.
+    color_valid: Option<&'a [bool]>,
     /// [`Volume`]'s `track_color_weight`.
     track_color_weight: bool,
 }
@@ -1012,7 +1061,7 @@ fn update_block<const CAP: bool>(blk: &mut Block, hb: [f32; 3], c: &UpdateCtx) -
         }
         if let (Some(img), Some((b_color, b_cw))) = (c.color, b_color.as_mut()) {
             for l in 0..BLOCK {
-                if !upd[l] {
+                if !upd[l] || c.color_valid.is_some_and(|m| !m[pix[l] as usize]) {
                     continue;
                 }
                 let (u, v) = (pix[l] % wd as u32, pix[l] / wd as u32);
@@ -1093,6 +1142,7 @@ pub(crate) mod tests {
             depth: &depth,
             depth_sigma: &sigma,
             color: None,
+            color_valid: None,
             intrinsics: [50.0, 50.0, 31.5, 23.5],
             cam_from_world: Se3::identity(),
         })
@@ -1153,6 +1203,7 @@ pub(crate) mod tests {
                 depth: &depth,
                 depth_sigma: sig,
                 color: Some(img),
+                color_valid: None,
                 intrinsics: [20.0, 20.0, 15.5, 11.5],
                 cam_from_world: Se3::identity(),
             };
@@ -1212,6 +1263,7 @@ pub(crate) mod tests {
                     depth: &depth,
                     depth_sigma: sig,
                     color: img,
+                    color_valid: None,
                     intrinsics: [20.0, 20.0, 15.5, 11.5],
                     cam_from_world: Se3::identity(),
                 };
@@ -1229,6 +1281,120 @@ pub(crate) mod tests {
                 );
             }
         }
+    }
+
+    #[test]
+    fn voxels_only_uncoloured_frames_saw_end_mid_grey() {
+        // A coloured frame sees the plane z = 1, a frame without an image the plane z = 2:
+        // the second plane's blocks never get a colour array while fusing, and end grey.
+        let (w, h) = (32, 24);
+        let sig = vec![0.1f32; w * h];
+        let img = image::RgbImage::from_pixel(w as u32, h as u32, image::Rgb([10, 20, 30]));
+        let mut vol = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
+        for (z, color) in [(1.0f32, Some(&img)), (2.0, None)] {
+            let depth = vec![z; w * h];
+            vol.integrate(&DepthFrame {
+                width: w,
+                height: h,
+                depth: &depth,
+                depth_sigma: &sig,
+                color,
+                color_valid: None,
+                intrinsics: [20.0, 20.0, 15.5, 11.5],
+                cam_from_world: Se3::identity(),
+            })
+            .unwrap();
+        }
+        assert!(vol.block([0, 0, 5]).unwrap().color.is_none());
+        vol.end_integration();
+        assert_eq!(
+            vol.block([0, 0, 2])
+                .unwrap()
+                .color_at(Block::index(0, 0, 4)),
+            [10.0, 20.0, 30.0]
+        );
+        let far = vol.block([0, 0, 5]).unwrap();
+        assert_eq!(far.color_at(Block::index(0, 0, 0)), NO_COLOR);
+    }
+
+    #[test]
+    fn masked_pixels_fuse_their_depth_but_not_their_colour_on_both_kernels() {
+        // Frame 1 is black in its left half and marked invalid there (the border of a
+        // front-end view wider than the raw image); frame 2 is coloured everywhere. Left-half
+        // voxels take frame 2's colour alone, right-half voxels the average of both; every
+        // voxel has both frames' weight.
+        let (w, h) = (32, 24);
+        let depth = vec![1.0f32; w * h];
+        let sig = vec![0.1f32; w * h];
+        let mut img1 = image::RgbImage::from_pixel(w as u32, h as u32, image::Rgb([100, 100, 100]));
+        for y in 0..h as u32 {
+            for x in 0..w as u32 / 2 {
+                img1.put_pixel(x, y, image::Rgb([0, 0, 0]));
+            }
+        }
+        let mask: Vec<bool> = (0..w * h).map(|i| i % w >= w / 2).collect();
+        let img2 = image::RgbImage::from_pixel(w as u32, h as u32, image::Rgb([200, 200, 200]));
+        for simd in [false, true] {
+            let mut vol = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
+            vol.set_simd(simd);
+            for (img, m) in [(&img1, Some(&mask[..])), (&img2, None)] {
+                let frame = DepthFrame {
+                    width: w,
+                    height: h,
+                    depth: &depth,
+                    depth_sigma: &sig,
+                    color: Some(img),
+                    color_valid: m,
+                    intrinsics: [20.0, 20.0, 15.5, 11.5],
+                    cam_from_world: Se3::identity(),
+                };
+                vol.integrate(&frame).unwrap();
+            }
+            // Voxel centres at x = ±0.225 m, z = 0.975 m: columns ≈ 11 and 20 of 32.
+            for (coord, want) in [([-1, 0, 2], 200.0f32), ([0, 0, 2], 150.0)] {
+                let b = vol.block(coord).unwrap();
+                let i = Block::index(if coord[0] < 0 { 3 } else { 4 }, 0, 4);
+                assert!((b.weight[i] - 20.0).abs() < 1e-4, "{}", b.weight[i]);
+                let c = b.color_at(i);
+                assert!(
+                    c.iter().all(|&v| (v - want).abs() < 1e-3),
+                    "simd {simd}: {c:?}"
+                );
+            }
+        }
+        // Seen only through masked pixels: once integration ends, mid-grey, not black.
+        let mut vol = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
+        vol.integrate(&DepthFrame {
+            width: w,
+            height: h,
+            depth: &depth,
+            depth_sigma: &sig,
+            color: Some(&img1),
+            color_valid: Some(&mask),
+            intrinsics: [20.0, 20.0, 15.5, 11.5],
+            cam_from_world: Se3::identity(),
+        })
+        .unwrap();
+        vol.end_integration();
+        let (left, right) = (
+            vol.block([-1, 0, 2]).unwrap(),
+            vol.block([0, 0, 2]).unwrap(),
+        );
+        assert_eq!(left.color_at(Block::index(3, 0, 4)), NO_COLOR);
+        assert_eq!(right.color_at(Block::index(4, 0, 4)), [100.0; 3]);
+        // A mask of the wrong length is refused.
+        let mut vol = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
+        let frame = DepthFrame {
+            width: w,
+            height: h,
+            depth: &depth,
+            depth_sigma: &sig,
+            color: Some(&img2),
+            color_valid: Some(&mask[1..]),
+            intrinsics: [20.0, 20.0, 15.5, 11.5],
+            cam_from_world: Se3::identity(),
+        };
+        assert!(vol.integrate(&frame).is_err());
     }
 
     #[test]
@@ -1296,6 +1462,7 @@ pub(crate) mod tests {
                 depth: &depth,
                 depth_sigma: &sigma,
                 color: None,
+                color_valid: None,
                 intrinsics: [10.0, 10.0, 7.5, 5.5],
                 cam_from_world: Se3::identity(),
             };
@@ -1492,6 +1659,7 @@ pub(crate) mod tests {
                 depth: &depth,
                 depth_sigma: &sigma,
                 color: None,
+                color_valid: None,
                 intrinsics: k,
                 cam_from_world: *pose,
             };
@@ -1574,6 +1742,7 @@ pub(crate) mod tests {
             depth: &depth,
             depth_sigma: &sigma,
             color: None,
+            color_valid: None,
             intrinsics: [fx, fy, cx, cy],
             cam_from_world: pose,
         })
@@ -1778,6 +1947,7 @@ pub(crate) mod tests {
                 depth: &depth,
                 depth_sigma: &sigma,
                 color: Some(&img),
+                color_valid: None,
                 intrinsics: k,
                 cam_from_world: pose,
             })
@@ -1832,6 +2002,7 @@ pub(crate) mod tests {
             depth: &d,
             depth_sigma: &d,
             color: None,
+            color_valid: None,
             intrinsics: [1.0, 1.0, 1.0, 1.0],
             cam_from_world: Se3::identity(),
         };

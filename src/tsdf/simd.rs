@@ -165,7 +165,8 @@ pub(super) unsafe fn update_block_avx2<const CAP: bool>(
             let wd_u = c.wd as u32;
             let cap_s = c.cap.unwrap_or(f32::INFINITY);
             for l in 0..BLOCK {
-                if upd_bits & (1 << l) == 0 {
+                if upd_bits & (1 << l) == 0 || c.color_valid.is_some_and(|m| !m[pix_a[l] as usize])
+                {
                     continue;
                 }
                 let (u, v) = (pix_a[l] % wd_u, pix_a[l] / wd_u);
