@@ -25,6 +25,22 @@ fn good_pair_is_usable_and_summarised() {
     ] {
         assert!(out.contains(needle), "missing {needle:?} in\n{out}");
     }
+    // A listed image whose file is missing gives that keyframe no colour, as reconstruct
+    // counts it: before, check still said "3 of 3".
+    let first = std::fs::read_dir(ds.path().join("mav0/cam0/data"))
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .min()
+        .unwrap();
+    std::fs::remove_file(first).unwrap();
+    let o = pvfusion().arg("check").arg(ds.path()).output().unwrap();
+    let out = stdout(&o);
+    assert!(
+        out.contains("with image:        2 of 3"),
+        "{out}\n{}",
+        stderr(&o)
+    );
 }
 
 #[test]

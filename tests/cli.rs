@@ -123,3 +123,32 @@ fn a_closed_stdout_is_not_a_panic() {
         assert_ne!(o.status.code(), Some(101), "{err}");
     }
 }
+
+/// A path that is not UTF-8 is refused in one line before any work: before, `reconstruct`
+/// ran the BA, the fusion and the meshing and then failed on report.json ("path contains
+/// invalid UTF-8 characters", naming no argument), and `demo` left partial folders.
+#[cfg(unix)]
+#[test]
+fn a_path_that_is_not_utf8_is_refused_before_any_work() {
+    use std::os::unix::ffi::OsStrExt;
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join(std::ffi::OsStr::from_bytes(b"bad\xffname"));
+    let o = crate::util::pvfusion()
+        .arg("reconstruct")
+        .arg(&bad)
+        .arg("--out")
+        .arg(dir.path().join("r"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = crate::util::stderr(&o);
+    assert!(err.contains("bad\u{FFFD}name: not valid UTF-8"), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+    let o = crate::util::pvfusion()
+        .args(["demo", "--preset", "tiny", "--out"])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(!bad.exists(), "demo wrote into the refused folder");
+}

@@ -1332,6 +1332,49 @@ fn outputs_that_name_an_input_are_refused_before_any_work() {
         (snapshot(&est), snapshot(&gt), snapshot(&traj)),
         (est0, gt0, traj0)
     );
+    // Before: the files --dataset reads were replaced with the JSON (exit 0), and so was the
+    // dataset's default export.
+    let cam_csv = ds.join("mav0/cam0/data.csv");
+    let gt_csv = ds.join("mav0/state_groundtruth_estimate0/data.csv");
+    let export = ds.join("frontend.safetensors");
+    std::fs::write(&export, b"not read here").unwrap();
+    let (cam0, gtc0) = (snapshot(&cam_csv), snapshot(&gt_csv));
+    let e = run("--json", &cam_csv);
+    assert!(
+        e.contains("--json: is inside the recordings of the dataset given to --dataset"),
+        "{e}"
+    );
+    let e = run("--save-transform", &gt_csv);
+    assert!(
+        e.contains("--save-transform: is inside the recordings of the dataset"),
+        "{e}"
+    );
+    let e = run("--error-cloud", &ds.join("mav0/new.ply"));
+    assert!(e.contains("is inside the recordings of the dataset"), "{e}");
+    let e = run("--json", &export);
+    assert!(
+        e.contains("--json: is the front-end export of the dataset given to --dataset"),
+        "{e}"
+    );
+    assert_eq!(
+        (snapshot(&cam_csv), snapshot(&gt_csv), snapshot(&export)),
+        (cam0, gtc0, b"not read here".to_vec())
+    );
+    // Beside the recordings is fine.
+    let o = pvfusion()
+        .args(["-q", "evaluate"])
+        .arg(&est)
+        .arg("--gt")
+        .arg(&gt)
+        .arg("--trajectory")
+        .arg(&traj)
+        .arg("--dataset")
+        .arg(&ds)
+        .arg("--json")
+        .arg(ds.join("eval.json"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     // The sweep's files in --out: a baseline mesh kept there as sweep.json.
     let vol = dir.path().join("volume.safetensors");
     half_certain_volume(&vol);

@@ -221,6 +221,26 @@ fn outputs_are_byte_identical_across_threads_and_remesh_reproduces_the_mesh() {
     // Previews exist for every keyframe.
     let previews = std::fs::read_dir(outs[0].join("previews")).unwrap().count();
     assert_eq!(previews, 16);
+    // The σ previews show the uncertainty: before they were scaled in DROID's information
+    // units (σ_z/z ≫ 100 %) and every valid pixel was white.
+    for entry in std::fs::read_dir(outs[0].join("previews")).unwrap() {
+        let path = entry.unwrap().path();
+        if !path.to_string_lossy().ends_with("_sigma.png") {
+            continue;
+        }
+        let img = image::open(&path).unwrap().to_rgb8();
+        let greys: std::collections::BTreeSet<u8> = img
+            .pixels()
+            .filter(|p| p[0] == p[1] && p[1] == p[2])
+            .map(|p| p[0])
+            .collect();
+        assert!(
+            greys.len() > 30,
+            "{}: {} grey levels",
+            path.display(),
+            greys.len()
+        );
+    }
 }
 
 #[test]
@@ -1021,4 +1041,36 @@ fn a_rerun_leaves_only_its_own_outputs() {
         }
         assert!(d.join("mesh.ply").is_file() && d.join("report.json").is_file());
     }
+    // With --save-depths the user's previews/ would be replaced whole: refused before any
+    // work (before, my_figure.png was deleted), and the folder is left as it was.
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(&seq)
+        .arg("--out")
+        .arg(&fresh)
+        .arg("--save-depths")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        stderr(&o).contains("previews: a folder that no previous reconstruct run"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(
+        std::fs::read_to_string(fresh.join("previews/my_figure.png")).unwrap(),
+        "mine"
+    );
+    // Another tool's report.json with an `outputs` list is not a previous run's: before, it
+    // got the user's mesh.obj deleted as stale.
+    let foreign = dir.path().join("foreign");
+    std::fs::create_dir(&foreign).unwrap();
+    std::fs::write(foreign.join("report.json"), r#"{"outputs": ["mesh.obj"]}"#).unwrap();
+    std::fs::write(foreign.join("mesh.obj"), "mine").unwrap();
+    let r = reconstruct_ok(&seq, &foreign, &[]);
+    assert_eq!(r["schema"], "pvfusion-reconstruct/1");
+    assert_eq!(
+        std::fs::read_to_string(foreign.join("mesh.obj")).unwrap(),
+        "mine"
+    );
 }

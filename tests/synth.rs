@@ -106,3 +106,54 @@ fn synth_refuses_a_foreign_dataset_and_replaces_its_own() {
         "the dataset was changed"
     );
 }
+
+/// Ctrl-C (SIGINT) or SIGTERM in the middle of writing removes the run's staging folder and
+/// exits with 128 + the signal: before, a hidden `.synth.tmp-<pid>` (or reconstruct's
+/// `.reconstruct.tmp-<pid>`, hundreds of MB) stayed behind until a later successful run into
+/// the same folder.
+#[cfg(unix)]
+#[test]
+fn an_interrupted_run_leaves_no_staging_folder_behind() {
+    use std::time::{Duration, Instant};
+    for (signal, code) in [(libc::SIGINT, 130), (libc::SIGTERM, 143)] {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("seq");
+        let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("pvfusion"))
+            .args([
+                "-q",
+                "synth",
+                "--preset",
+                "tiny",
+                "--keyframes",
+                "40",
+                "--out",
+            ])
+            .arg(&out)
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let staging = |out: &std::path::Path| {
+            std::fs::read_dir(out).ok().is_some_and(|d| {
+                d.flatten()
+                    .any(|e| e.file_name().to_string_lossy().starts_with(".synth.tmp-"))
+            })
+        };
+        let t0 = Instant::now();
+        while !staging(&out) {
+            assert!(t0.elapsed() < Duration::from_secs(60), "no staging folder");
+            assert!(child.try_wait().unwrap().is_none(), "synth ended first");
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        // SAFETY: kill(2) on our own child's pid.
+        assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, signal) }, 0);
+        let o = child.wait_with_output().unwrap();
+        assert_eq!(o.status.code(), Some(code), "{}", stderr(&o));
+        assert_eq!(stderr(&o).trim(), "error: interrupted");
+        let left: Vec<_> = std::fs::read_dir(&out)
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name())
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
+    }
+}

@@ -17,6 +17,17 @@ pub const EXIT_FAILURE: u8 = 2;
 /// Parses the command line, runs the subcommand and maps errors to exit code 2.
 pub fn main() -> ExitCode {
     restore_sigpipe();
+    handle_interrupts();
+    // Paths go into the reports (report.json, demo.json, check --json) as text: a path that
+    // is not UTF-8 is refused before any work, not after it when the report is written.
+    if let Some(bad) = std::env::args_os().skip(1).find(|a| a.to_str().is_none()) {
+        eprintln!(
+            "error: {}: not valid UTF-8 (pvfusion writes the paths it is given into its \
+             reports as text; rename the file or folder)",
+            bad.to_string_lossy()
+        );
+        return ExitCode::from(EXIT_FAILURE);
+    }
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
@@ -96,6 +107,50 @@ fn restore_sigpipe() {
     // valid disposition for SIGPIPE.
     unsafe {
         libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+/// Ctrl-C, SIGTERM and SIGHUP end the run as before, but first remove its temporary files
+/// and staging folders (`io::atomic::remove_pending`, which lets a commit in progress
+/// finish), with one `error: interrupted` line and the shell's exit code 128 + signal. The
+/// signals are blocked in every thread and taken by one waiting thread (`sigwait`), so the
+/// cleanup runs as ordinary code, not in a signal handler. A second signal during the
+/// cleanup ends the process at once.
+fn handle_interrupts() {
+    #[cfg(unix)]
+    // SAFETY: called in `main` before any other thread exists, so the blocked mask is
+    // inherited by every thread spawned later (rayon's included); the sigset is initialised
+    // by sigemptyset before use; sigwait and _exit are sound from an ordinary thread.
+    unsafe {
+        let mut set: libc::sigset_t = std::mem::zeroed();
+        libc::sigemptyset(&mut set);
+        for sig in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
+            libc::sigaddset(&mut set, sig);
+        }
+        if libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut()) != 0 {
+            return;
+        }
+        let waiter = std::thread::Builder::new()
+            .name("interrupts".into())
+            .spawn(move || {
+                let mut sig: libc::c_int = 0;
+                if libc::sigwait(&set, &mut sig) != 0 {
+                    return;
+                }
+                let _ = std::thread::Builder::new().spawn(move || {
+                    let mut again: libc::c_int = 0;
+                    if libc::sigwait(&set, &mut again) == 0 {
+                        libc::_exit(128 + again);
+                    }
+                });
+                pvfusion::io::atomic::remove_pending();
+                eprintln!("error: interrupted");
+                std::process::exit(128 + sig);
+            });
+        if waiter.is_err() {
+            // Without the waiting thread the signals would be ignored: restore them.
+            libc::pthread_sigmask(libc::SIG_UNBLOCK, &set, std::ptr::null_mut());
+        }
     }
 }
 

@@ -6,8 +6,49 @@
 use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
 
 use crate::error::{Error, Result};
+
+/// This process's temporary files and staging folders that exist right now: what an
+/// interrupted run removes ([`remove_pending`]).
+static PENDING: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+/// Held while a [`Staging`] commit renames outputs into place, so that an interrupt lets it
+/// finish: the outputs are then all the previous ones or all the new ones.
+static COMMIT: Mutex<()> = Mutex::new(());
+
+fn register(path: &Path) {
+    if let Ok(mut p) = PENDING.lock() {
+        p.push(path.to_path_buf());
+    }
+}
+
+fn unregister(path: &Path) {
+    if let Ok(mut p) = PENDING.lock() {
+        if let Some(i) = p.iter().rposition(|q| q == path) {
+            p.swap_remove(i);
+        }
+    }
+}
+
+/// Removes this process's temporary files and staging folders — for an interrupted run
+/// (the binary calls it from its Ctrl-C / SIGTERM handler, then exits). A commit in
+/// progress is let finish first. The registry stays locked afterwards, so no thread of this
+/// process starts another temporary file before it exits; call it only on the way out.
+pub fn remove_pending() {
+    let commit = COMMIT.lock();
+    let pending = PENDING.lock();
+    if let Ok(mut pending) = pending {
+        for p in pending.drain(..) {
+            // A writer may still be adding a file to a staging folder: try again once.
+            if remove_path(&p).is_err() {
+                let _ = remove_path(&p);
+            }
+        }
+        std::mem::forget(pending);
+    }
+    std::mem::forget(commit);
+}
 
 /// The temporary name used for `path` while it is being written: `.<name>.tmp-<pid>` in the
 /// same folder (same file system, so the final rename is atomic).
@@ -31,6 +72,7 @@ where
     F: FnOnce(&mut BufWriter<File>) -> Result<()>,
 {
     let tmp = temp_path_for(path);
+    register(&tmp);
     // Errors name the output asked for, not the hidden temporary file beside it.
     let result = (|| {
         let file = File::create(&tmp).map_err(|e| Error::io(path, e))?;
@@ -48,6 +90,7 @@ where
     } else {
         remove_stale_temps(path);
     }
+    unregister(&tmp);
     result
 }
 
@@ -58,7 +101,6 @@ where
 /// writer of many files in one folder (synth's images) linear.
 pub fn remove_stale_temps(path: &Path) {
     use std::collections::HashSet;
-    use std::sync::Mutex;
     static SWEPT: Mutex<Option<HashSet<PathBuf>>> = Mutex::new(None);
     if !Path::new("/proc/self").exists() {
         return;
@@ -145,10 +187,17 @@ impl Staging {
     pub fn new(out: &Path, label: &str) -> Result<Staging> {
         remove_stale_temps(&out.join(label));
         let dir = out.join(format!(".{label}.tmp-{}", std::process::id()));
-        if dir.exists() {
-            std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        register(&dir);
+        let made = (|| {
+            if dir.exists() {
+                std::fs::remove_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+            }
+            std::fs::create_dir(&dir).map_err(|e| Error::io(out, e))
+        })();
+        if let Err(e) = made {
+            unregister(&dir);
+            return Err(e);
         }
-        std::fs::create_dir(&dir).map_err(|e| Error::io(out, e))?;
         Ok(Staging {
             out: out.to_path_buf(),
             dir,
@@ -175,6 +224,7 @@ impl Staging {
     /// removed. A name is removed only if it is of its kind (a folder for `…/`, a file
     /// otherwise).
     pub fn commit_replacing(mut self, names: &[String], stale: &[String]) -> Result<()> {
+        let _commit = COMMIT.lock();
         // What would make a rename fail half-way through is refused before the first one: a
         // folder where a file goes, or a file that was not staged.
         for name in names {
@@ -224,11 +274,12 @@ impl Staging {
     }
 }
 
-/// The outputs a previous run recorded in `report` (a `report.json` with an `outputs` list of
-/// names), restricted to `known` (the names a run of this kind writes; folders end in `/`).
-/// Empty when there is no such report or it cannot be read: then nothing counts as stale, and
-/// files of other origin with an output's name are left alone.
-pub fn previous_outputs(report: &Path, known: &[&str]) -> Vec<String> {
+/// The outputs a previous run recorded in `report` (a `report.json` whose `schema` is
+/// `schema`, with an `outputs` list of names), restricted to `known` (the names a run of
+/// this kind writes; folders end in `/`). Empty when there is no such report, it cannot be
+/// read or it is of another schema (a report of some other tool): then nothing counts as
+/// stale, and files of other origin with an output's name are left alone.
+pub fn previous_outputs(report: &Path, schema: &str, known: &[&str]) -> Vec<String> {
     // Only a regular file is read (a FIFO there would block, /dev/zero never end).
     let Ok(bytes) = crate::io::input::read_regular_file(report) else {
         return Vec::new();
@@ -236,6 +287,9 @@ pub fn previous_outputs(report: &Path, known: &[&str]) -> Vec<String> {
     let Ok(v) = serde_json::from_slice::<serde_json::Value>(&bytes) else {
         return Vec::new();
     };
+    if v.get("schema").and_then(|s| s.as_str()) != Some(schema) {
+        return Vec::new();
+    }
     let Some(list) = v.get("outputs").and_then(|o| o.as_array()) else {
         return Vec::new();
     };
@@ -251,6 +305,7 @@ impl Drop for Staging {
         if !self.committed {
             let _ = std::fs::remove_dir_all(&self.dir);
         }
+        unregister(&self.dir);
     }
 }
 
@@ -281,12 +336,19 @@ mod tests {
         let known = ["mesh.ply", "previews/", "depths.safetensors"];
         std::fs::write(
             &report,
-            br#"{"outputs": ["mesh.ply", "previews/", "other"]}"#,
+            br#"{"schema": "s/1", "outputs": ["mesh.ply", "previews/", "other"]}"#,
         )
         .unwrap();
-        assert_eq!(previous_outputs(&report, &known), ["mesh.ply", "previews/"]);
+        assert_eq!(
+            previous_outputs(&report, "s/1", &known),
+            ["mesh.ply", "previews/"]
+        );
+        // Another tool's report with an `outputs` list is not ours.
+        assert!(previous_outputs(&report, "s/2", &known).is_empty());
+        std::fs::write(&report, br#"{"outputs": ["mesh.ply"]}"#).unwrap();
+        assert!(previous_outputs(&report, "s/1", &known).is_empty());
         std::fs::remove_file(&report).unwrap();
-        assert!(previous_outputs(&report, &known).is_empty());
+        assert!(previous_outputs(&report, "s/1", &known).is_empty());
         #[cfg(unix)]
         {
             // A FIFO would block the read: it counts as no report (nothing is stale).
@@ -297,7 +359,7 @@ mod tests {
             let (r, k) = (report.clone(), known.map(String::from));
             std::thread::spawn(move || {
                 let k: Vec<&str> = k.iter().map(String::as_str).collect();
-                let _ = tx.send(previous_outputs(&r, &k));
+                let _ = tx.send(previous_outputs(&r, "s/1", &k));
             });
             let got = rx
                 .recv_timeout(std::time::Duration::from_secs(20))

@@ -793,12 +793,7 @@ impl EurocDataset {
         if let Some(e) = dataset_folder_problem(root) {
             return Err(e);
         }
-        // `root` is the sequence folder (with mav0/) or mav0 itself (with cam0/).
-        let mav0 = if !root.join("mav0").is_dir() && root.join("cam0").is_dir() {
-            root.to_path_buf()
-        } else {
-            root.join("mav0")
-        };
+        let mav0 = mav0_of(root);
         let cam_dir = mav0.join("cam0");
         for (p, what) in [
             (&mav0, "the EuRoC `mav0/` folder, with cam0/"),
@@ -931,6 +926,16 @@ pub fn load_gray(path: &Path) -> Result<image::GrayImage, EurocError> {
         msg: e.to_string(),
     })?;
     Ok(img.into_luma8())
+}
+
+/// The `mav0/` folder of a dataset argument: `root` is the sequence folder (with `mav0/`)
+/// or `mav0/` itself (with `cam0/`).
+pub fn mav0_of(root: &Path) -> PathBuf {
+    if !root.join("mav0").is_dir() && root.join("cam0").is_dir() {
+        root.to_path_buf()
+    } else {
+        root.join("mav0")
+    }
 }
 
 #[cfg(test)]

@@ -28,7 +28,7 @@ pub struct CheckReport {
     pub export: Option<ExportSummary>,
     /// Dataset contents, when the dataset could be read.
     pub data: Option<DatasetSummary>,
-    /// Keyframes whose timestamp matches a cam0 image (within 1 ms).
+    /// Keyframes whose timestamp matches a cam0 image (within 1 ms) whose file is there.
     pub keyframes_with_image: usize,
     /// Keyframes with a ground-truth camera pose (nearest GT sample within 2.5 ms).
     pub keyframes_with_groundtruth: usize,
@@ -393,7 +393,14 @@ pub fn image_mismatch_problem(frontend: &Path, n: usize, unmatched: usize) -> Op
 /// Matches keyframes to cam0 images (nearest within 1 ms) and to ground-truth poses.
 fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckReport) {
     let unmatched = keyframes_without_image(ds, &x.timestamps);
-    report.keyframes_with_image = x.n - unmatched.len();
+    let stamps = image_stamps(ds);
+    let absent = x
+        .timestamps
+        .iter()
+        .filter(|&&t| keyframe_image(ds, &stamps, t).is_some_and(|p| !p.is_file()))
+        .count();
+    // As reconstruct counts them: a listed image whose file is missing gives no colour.
+    report.keyframes_with_image = x.n - unmatched.len() - absent;
     for &t in &x.timestamps {
         if let Ok(t) = u64::try_from(t) {
             if ds.world_from_cam_at(t, StampMatch::default()).is_some() {

@@ -385,6 +385,47 @@ pub fn check_outputs_not_inputs(
     Ok(())
 }
 
+/// Refuses, before any work, an output inside the recordings of the dataset given to
+/// `--dataset` (its `mav0/`: the cam0 list and calibration and the ground-truth CSV that
+/// the alignment reads, the images and clouds beside them) or onto its default front-end
+/// export: writing there would replace the dataset's own files.
+pub fn check_outputs_outside_dataset(
+    outputs: &[(&'static str, &Path)],
+    params: &EvaluateParams,
+) -> Result<(), EvaluateError> {
+    let AlignSpec::Trajectory { dataset, .. } = &params.align else {
+        return Ok(());
+    };
+    let mav0 = crate::io::euroc::mav0_of(dataset);
+    let Ok(mav0_c) = std::fs::canonicalize(&mav0) else {
+        return Ok(()); // no recordings to protect (the dataset's reader says why)
+    };
+    let export = crate::pipeline::check::default_frontend(dataset);
+    for (option, path) in outputs {
+        let msg = if canonical_output(path).is_some_and(|p| p.starts_with(&mav0_c)) {
+            format!(
+                "is inside the recordings of the dataset given to --dataset ({}); writing \
+                 there would replace its files",
+                mav0.display()
+            )
+        } else if same_file(path, &export) {
+            format!(
+                "is the front-end export of the dataset given to --dataset ({}); writing \
+                 there would overwrite it",
+                dataset.display()
+            )
+        } else {
+            continue;
+        };
+        return Err(EvaluateError::Output {
+            path: path.to_path_buf(),
+            option,
+            msg,
+        });
+    }
+    Ok(())
+}
+
 // ---------------------------------------------------------------------------------------
 // Memory
 // ---------------------------------------------------------------------------------------

@@ -94,9 +94,15 @@ pub struct CovarianceSummary {
     pub redundancy: i64,
 }
 
+/// `report.json`'s `schema`: what tells a previous run's report from another tool's file of
+/// that name before its `outputs` are removed as stale.
+pub const REPORT_SCHEMA: &str = "pvfusion-reconstruct/1";
+
 /// The content of `report.json`.
 #[derive(Clone, Debug, Serialize)]
 pub struct ReconstructReport {
+    /// [`REPORT_SCHEMA`].
+    pub schema: &'static str,
     /// pvfusion's version.
     pub version: String,
     /// The dataset folder.
@@ -522,6 +528,23 @@ pub fn reconstruct(
         crate::pipeline::check::scan_keyframe_images(&ds, &export.timestamps)
             .map_err(Error::Invalid)?;
     }
+    // `previews/` is committed whole, replacing the folder there: refused now, before any
+    // work, when that folder is not a previous run's (its report does not list it), so a
+    // user's files in it are never deleted.
+    let previews = out.join("previews");
+    if params.save_depths
+        && previews.is_dir()
+        && !atomic::previous_outputs(&out.join("report.json"), REPORT_SCHEMA, &OUTPUT_NAMES)
+            .iter()
+            .any(|n| n == "previews/")
+    {
+        return Err(Error::Invalid(format!(
+            "{}: a folder that no previous reconstruct run into --out wrote (its report.json \
+             does not list it); --save-depths would replace it whole: move it or choose \
+             another --out",
+            previews.display()
+        )));
+    }
     atomic::create_output_dir(out)?;
     progress("read", 1, 1);
     stages.push(StageTime::since("read", t));
@@ -663,7 +686,10 @@ pub fn reconstruct(
             &full,
         )?;
         outputs.push("depths.safetensors".to_string());
-        if write_previews(&stage.join("previews"), &export, &full)? > 0 {
+        // σ̂₀ σ_z is the depth std in physical units (σ_z alone is in DROID's information
+        // scale, ~300× larger on the synthetic sequences).
+        let sigma_scale = cov.variance_factor.map_or(1.0, f64::sqrt);
+        if write_previews(&stage.join("previews"), &export, &full, sigma_scale)? > 0 {
             outputs.push("previews/".to_string());
         }
     }
@@ -671,6 +697,7 @@ pub fn reconstruct(
     outputs.push("report.json".to_string());
 
     let report = ReconstructReport {
+        schema: REPORT_SCHEMA,
         version: env!("CARGO_PKG_VERSION").to_string(),
         dataset: dataset.to_path_buf(),
         frontend: frontend.to_path_buf(),
@@ -702,7 +729,7 @@ pub fn reconstruct(
     // A previous run's outputs that this run did not write (another --format, no
     // --save-depths) would sit beside a report that does not describe them: removed — only
     // those the previous report lists, never a user's file that merely has such a name.
-    let stale = atomic::previous_outputs(&out.join("report.json"), &OUTPUT_NAMES);
+    let stale = atomic::previous_outputs(&out.join("report.json"), REPORT_SCHEMA, &OUTPUT_NAMES);
     staging.commit_replacing(&report.outputs, &stale)?;
     Ok(report)
 }
@@ -834,12 +861,15 @@ fn sigma_stats(state: &BaState, cov: &Covariance) -> SigmaStats {
 
 /// Writes colour-mapped previews of every reconstructed keyframe's depth and uncertainty
 /// (like the paper's Fig. 2): `previews/<timestamp>_depth.png` (near = warm, far = blue)
-/// and `previews/<timestamp>_sigma.png` (relative σ_z/z on a log scale, 0.1 % black …
-/// 100 % white; invalid pixels red). Returns the number of keyframes written.
+/// and `previews/<timestamp>_sigma.png` (the relative depth std in physical units,
+/// `sigma_scale · σ_z / z` with `sigma_scale = σ̂₀` (the BA's variance of unit weight, 1
+/// without redundancy), on a log scale, 0.1 % black … 100 % white; invalid pixels red).
+/// Returns the number of keyframes written.
 pub fn write_previews(
     dir: &Path,
     export: &FrontendExport,
     full: &dyn Fn(usize) -> Result<Option<crate::upsample::UpsampledDepth>>,
+    sigma_scale: f64,
 ) -> Result<usize> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let mut written = 0;
@@ -860,7 +890,7 @@ pub fn write_previews(
             if *z > 0.0 {
                 let t = 1.0 - ((z - lo) / span).clamp(0.0, 1.0);
                 depth_img.put_pixel(x, y, image::Rgb(crate::mesh::color::ramp(t as f64)));
-                let rel = (s / z).max(1e-12);
+                let rel = (sigma_scale as f32 * s / z).max(1e-12);
                 let g = (255.0 * ((rel.log10() + 3.0) / 3.0).clamp(0.0, 1.0)) as u8;
                 sigma_img.put_pixel(x, y, image::Rgb([g, g, g]));
             } else {

@@ -7,9 +7,9 @@ use anyhow::{bail, Result};
 
 use pvfusion::eval::{Cap, IcpOptions, MetricOptions};
 use pvfusion::pipeline::evaluate::{
-    check_output_paths, check_outputs_not_inputs, evaluate_files, input_files, parse_bounds,
-    report_text, run_sweep, sweep_text, write_outputs, write_sweep, AlignSpec, BoundKind,
-    EvaluateError, EvaluateOutputs, EvaluateParams, SweepParams, SWEEP_FILES,
+    check_output_paths, check_outputs_not_inputs, check_outputs_outside_dataset, evaluate_files,
+    input_files, parse_bounds, report_text, run_sweep, sweep_text, write_outputs, write_sweep,
+    AlignSpec, BoundKind, EvaluateError, EvaluateOutputs, EvaluateParams, SweepParams, SWEEP_FILES,
 };
 use pvfusion::pipeline::memory;
 
@@ -153,6 +153,7 @@ pub fn run(a: &EvaluateArgs, quiet: bool) -> Result<ExitCode> {
     check_output_paths(&named).map_err(one_line)?;
     check_outputs_not_inputs(&named, &input_files(Some(input), &a.gt, &params))
         .map_err(one_line)?;
+    check_outputs_outside_dataset(&named, &params).map_err(one_line)?;
     let e = evaluate_files(input, &a.gt, &params).map_err(one_line)?;
     write_outputs(&e, &outputs).map_err(one_line)?;
     print_warnings(&e.report.warnings, quiet);
@@ -208,6 +209,7 @@ fn run_sweep_cmd(
     let files: Vec<_> = SWEEP_FILES.iter().map(|n| out.join(n)).collect();
     let named: Vec<(&'static str, &Path)> = files.iter().map(|f| ("--out", f.as_path())).collect();
     check_outputs_not_inputs(&named, &p.input_files()).map_err(one_line)?;
+    check_outputs_outside_dataset(&named, &p.eval).map_err(one_line)?;
     let bars = StageBars::new(quiet);
     let r =
         run_sweep(&p, &|stage, done, total| bars.report(stage, done, total)).map_err(one_line)?;
