@@ -41,6 +41,15 @@ fn good_pair_is_usable_and_summarised() {
         "{out}\n{}",
         stderr(&o)
     );
+    // The dataset given as its mav0/ (docs/formats.md): the default export is the one
+    // beside mav0/, not mav0/frontend.safetensors.
+    let o = pvfusion()
+        .arg("check")
+        .arg(ds.path().join("mav0"))
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}\n{}", stdout(&o), stderr(&o));
+    assert!(stdout(&o).contains("usable: yes"), "{}", stdout(&o));
 }
 
 #[test]

@@ -152,3 +152,26 @@ fn a_path_that_is_not_utf8_is_refused_before_any_work() {
     assert_eq!(o.status.code(), Some(2));
     assert!(!bad.exists(), "demo wrote into the refused folder");
 }
+
+/// clap's tip for a negative option value ("use '-- -1'") would turn the value into a
+/// positional argument; the one-line error gives the form that works.
+#[test]
+fn a_negative_option_value_gets_a_tip_that_works() {
+    let o = crate::util::pvfusion()
+        .args(["reconstruct", "x", "--out", "y", "--voxel-size", "-1"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    let err = crate::util::stderr(&o);
+    assert!(err.contains("write it as --option=-1"), "{err}");
+    assert!(!err.contains("'-- -1'"), "{err}");
+    let o = crate::util::pvfusion()
+        .args(["reconstruct", "x", "--out", "y", "--voxel-size=-1"])
+        .output()
+        .unwrap();
+    assert!(
+        crate::util::stderr(&o).contains("--voxel-size"),
+        "{}",
+        crate::util::stderr(&o)
+    );
+}

@@ -646,6 +646,11 @@ fn remesh_names_its_outputs_and_refuses_bad_targets() {
             ],
             "--ascii applies to PLY output",
         ),
+        (
+            // Before: the same mesh was written, and printed, twice.
+            vec!["--max-uncertainty".into(), "1,1".into()],
+            "bound 1 is given twice",
+        ),
     ] {
         let o = pvfusion()
             .arg("remesh")

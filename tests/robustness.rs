@@ -740,6 +740,27 @@ fn catalogue_export_safetensors() {
             expect: &["frontend.safetensors", "'intrinsics'", "row 2"],
         },
         Case {
+            // Before: the auto voxel size was refused as if the user had passed it
+            // ("--voxel-size 1.3e29: larger than the median depth").
+            name: "a focal length of 1e-30 coarse pixels",
+            corrupt: |s| {
+                edit_raw(&st(s), |_, t| {
+                    let k = tensor(t, "intrinsics");
+                    let n = k.dtype.size();
+                    for at in [0, n] {
+                        match k.dtype {
+                            Dtype::F32 => {
+                                k.bytes[at..at + 4].copy_from_slice(&1e-30f32.to_le_bytes())
+                            }
+                            _ => k.bytes[at..at + 8].copy_from_slice(&1e-30f64.to_le_bytes()),
+                        }
+                    }
+                })
+            },
+            cmd: RECON_ST,
+            expect: &["the export's intrinsics", "no voxel size fits"],
+        },
+        Case {
             name: "upmask of the wrong shape",
             corrupt: |s| {
                 edit_raw(&st(s), |_, t| {
@@ -2033,4 +2054,30 @@ fn fault_depth_map_entirely_filtered_out() {
     assert!(frames.contains(&k), "{frames:?} lacks {k}");
     assert!(frames.len() < n, "every keyframe filtered out");
     assert_eq!(r["fusion"]["keyframes"], n - frames.len());
+}
+
+/// A focal length of 1e30 coarse pixels projects every voxel onto the principal point: the
+/// keyframes are fused, no voxel is observed and the mesh is empty. Before, that ended with
+/// exit 0 and "0 vertices" and no word of why; now a warning names the likely cause.
+#[test]
+fn an_export_whose_depths_observe_no_voxel_says_why_the_mesh_is_empty() {
+    let dir = tempfile::tempdir().unwrap();
+    let seq = synth_tiny(dir.path());
+    let export = seq.join("frontend.safetensors");
+    let mut x = pvfusion::io::frontend::read_export(&export).unwrap();
+    x.intrinsics[0] = 1e30;
+    x.intrinsics[1] = 1e30;
+    crate::util::write(&dir.path().join("x.safetensors"), &x);
+    std::fs::rename(dir.path().join("x.safetensors"), &export).unwrap();
+    let out = dir.path().join("rec");
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(&seq)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    assert!(err.contains("no voxel was observed"), "{err}");
 }

@@ -166,7 +166,16 @@ pub fn usage_error_line(rendered: &str) -> String {
         rendered
             .lines()
             .map(str::trim)
-            .filter(|l| l.starts_with("tip:")),
+            .filter(|l| l.starts_with("tip:"))
+            .map(|l| {
+                // clap's "use '-- -1'" would make the value a positional argument; an
+                // option's negative value is written `--option=-1`.
+                if l.contains("as a value, use '-- ") {
+                    "tip: to give an option a negative value, write it as --option=-1"
+                } else {
+                    l
+                }
+            }),
     );
     let mut msg = parts.join(" ");
     if !msg.starts_with("error:") {

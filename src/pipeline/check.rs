@@ -177,9 +177,17 @@ impl CheckReport {
     }
 }
 
-/// The export a dataset uses when none is given: `DATASET/frontend.safetensors`.
+/// The export a dataset uses when none is given: `DATASET/frontend.safetensors` — beside
+/// `mav0/` when DATASET is that `mav0/` folder itself.
 pub fn default_frontend(dataset: &Path) -> PathBuf {
-    dataset.join("frontend.safetensors")
+    // A dataset given as its `mav0/` (docs/formats.md) has the export beside that folder.
+    let mav0 = crate::io::euroc::mav0_of(dataset);
+    let root = if mav0 == dataset {
+        dataset.parent().unwrap_or(Path::new(""))
+    } else {
+        dataset
+    };
+    root.join("frontend.safetensors")
 }
 
 /// One line when the export path is not a file — "PATH: not found", "PATH: is a folder,
@@ -266,7 +274,7 @@ pub fn check(dataset: &Path, frontend: Option<&Path>) -> CheckReport {
             ));
         }
         if ds.groundtruth().is_none() {
-            report.warnings.push("no ground truth (mav0/state_groundtruth_estimate0/data.csv): evaluation will need --align none".into());
+            report.warnings.push("no ground truth (mav0/state_groundtruth_estimate0/data.csv): `evaluate` cannot align the (monocular, scale-free) estimate to a ground-truth cloud without it".into());
         }
         report.data = Some(DatasetSummary {
             images: ds.images().len(),

@@ -825,6 +825,14 @@ pub fn check_output_paths(outputs: &[(&'static str, &Path)]) -> Result<(), Evalu
         if path.is_dir() {
             return Err(bad("is a folder, expected a file name"));
         }
+        // The error cloud is a PLY (per-point colours and distances): another extension would
+        // name a file that is not what it says.
+        let ext = path
+            .extension()
+            .map(|e| e.to_string_lossy().to_ascii_lowercase());
+        if *option == "--error-cloud" && ext.as_deref() != Some("ply") {
+            return Err(bad("the error cloud is written as PLY: name it FILE.ply"));
+        }
         match path.parent() {
             Some(dir) if !dir.as_os_str().is_empty() && !dir.is_dir() => {
                 return Err(bad("the folder does not exist"));
@@ -1141,7 +1149,8 @@ pub fn parse_bounds(list: &[String]) -> Result<Vec<f64>, EvaluateError> {
             "--bounds: give at least one bound (e.g. inf,1,0.3,0.1)".into(),
         ));
     }
-    list.iter()
+    let v: Vec<f64> = list
+        .iter()
         .enumerate()
         .map(|(i, s)| {
             let t = s.trim();
@@ -1153,7 +1162,16 @@ pub fn parse_bounds(list: &[String]) -> Result<Vec<f64>, EvaluateError> {
                 ))),
             }
         })
-        .collect()
+        .collect::<Result<_, _>>()?;
+    // A repeated bound would be meshed and scored twice, as two rows of one point.
+    if let Some(i) = (1..v.len()).find(|&i| v[..i].contains(&v[i])) {
+        return Err(EvaluateError::Invalid(format!(
+            "--bounds: item {} `{}`: given twice",
+            i + 1,
+            list[i].trim()
+        )));
+    }
+    Ok(v)
 }
 
 /// Parameters of a sweep.
@@ -2014,6 +2032,10 @@ mod tests {
         }
         let e = parse_bounds(&l(&["1", "-1"])).unwrap_err().to_string();
         assert!(e.contains("item 2") && e.contains("-1"), "{e}");
+        let e = parse_bounds(&l(&["1", "0.5", "1.0"]))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("item 3 `1.0`: given twice"), "{e}");
     }
 
     #[test]
@@ -2062,5 +2084,11 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("--json") && err.contains("nope"), "{err}");
+        // An error cloud named .obj was written as a binary PLY under that name.
+        let err = check_output_paths(&[("--error-cloud", &dir.path().join("x.obj"))])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("name it FILE.ply"), "{err}");
+        assert!(check_output_paths(&[("--error-cloud", &dir.path().join("x.PLY"))]).is_ok());
     }
 }

@@ -667,6 +667,18 @@ pub fn resolve_geometry(
         .map(|(d, _)| (1.0 / d) as f32)
         .collect();
     let (median, auto, footprint) = voxel_scales(&depths, intrinsics)?;
+    if params.voxel_size.is_none() && auto > median {
+        // The auto voxel is at least one pixel's footprint: one wider than the depth itself
+        // means the export's focal length is absurd, not that a --voxel-size was.
+        return Err(Error::Invalid(format!(
+            "the export's intrinsics (fx, fy = {}, {} coarse pixels) give one full-resolution \
+             pixel a footprint of {footprint:.3e} export units at the median depth \
+             ({median:.3e}): wider than the depth itself, so no voxel size fits; check the \
+             export's `intrinsics` (the contract: coarse pixels, 1/8 of the full resolution)",
+            num(intrinsics[0]),
+            num(intrinsics[1])
+        )));
+    }
     let voxel = params.voxel_size.unwrap_or(auto);
     check_voxel(
         voxel,

@@ -168,8 +168,9 @@ pub fn run(a: &EvaluateArgs, quiet: bool) -> Result<ExitCode> {
         print!("{}", report_text(&e.report, input, &a.gt));
         if params.uncertainty_bins > 0 && e.report.accuracy_by_uncertainty.is_none() {
             println!(
-                "accuracy by the estimate's uncertainty: not computed ({} has no finite \
-                 per-vertex `uncertainty`; pvfusion's meshes carry one)",
+                "accuracy by the estimate's uncertainty: not computed ({} carries no usable \
+                 per-vertex `uncertainty`: none, or a non-finite one at a corner of every \
+                 triangle; pvfusion's meshes carry one)",
                 input.display()
             );
         }

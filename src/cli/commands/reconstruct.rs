@@ -68,7 +68,7 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
         let d = DroidFilterOptions::default();
         let thresh = a.filter_thresh.unwrap_or(d.thresh);
         if !(thresh > 0.0 && thresh.is_finite()) {
-            bail!("--filter-thresh must be positive, got {thresh}");
+            bail!("--filter-thresh must be a finite number > 0, got {thresh}");
         }
         let min_count = a.filter_count.unwrap_or(d.min_count);
         if !(1..=6).contains(&min_count) {
@@ -161,7 +161,9 @@ fn params(a: &ReconstructArgs) -> Result<ReconstructParams> {
 /// An optional value that, when given, must be a positive finite number.
 pub(crate) fn positive_or_none(name: &str, v: Option<f64>) -> Result<Option<f64>> {
     match v {
-        Some(x) if !(x > 0.0 && x.is_finite()) => bail!("{name} must be positive, got {x}"),
+        Some(x) if !(x > 0.0 && x.is_finite()) => {
+            bail!("{name} must be a finite number > 0, got {x}")
+        }
         _ => Ok(v),
     }
 }
@@ -379,6 +381,15 @@ pub fn run(a: &ReconstructArgs, quiet: bool, verbose: u8) -> Result<ExitCode> {
                  `pvfusion remesh {} --max-uncertainty inf` meshes everything observed",
                 f.bound_rule,
                 a.out.join("volume.safetensors").display()
+            );
+        } else if f.triangles == 0 {
+            // Keyframes were fused, yet no voxel was observed: their depths missed the
+            // volume's lattice (an export whose intrinsics or scale are off, most likely).
+            eprintln!(
+                "warning: the mesh is empty: {} keyframes were fused but no voxel was \
+                 observed (no pixel's depth fell on the lattice); check the export's \
+                 `intrinsics` and depths, and --voxel-size / --max-depth",
+                f.keyframes
             );
         }
         println!("wrote {} in {}", r.outputs.join(", "), a.out.display());

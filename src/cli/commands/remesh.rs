@@ -31,6 +31,15 @@ fn bounds(a: &RemeshArgs) -> Result<Option<Vec<BoundRule>>> {
     if v.is_empty() {
         bail!("{name}: no bound given");
     }
+    // Each bound names its own mesh file: a repeated one would write (and list) it twice.
+    for (i, b) in v.iter().enumerate() {
+        if v[..i].contains(b) {
+            bail!(
+                "{name} {list}: bound {} is given twice",
+                list.split(',').nth(i).unwrap_or("").trim()
+            );
+        }
+    }
     Ok(Some(v))
 }
 
