@@ -647,6 +647,11 @@ fn remesh_names_its_outputs_and_refuses_bad_targets() {
             "--ascii applies to PLY output",
         ),
         (
+            // Before: a raw "Not a directory (os error 20)".
+            vec!["-o".into(), format!("{}/", rec.join("mesh.ply").display())],
+            "is a file, expected a folder",
+        ),
+        (
             // Before: the same mesh was written, and printed, twice.
             vec!["--max-uncertainty".into(), "1,1".into()],
             "bound 1 is given twice",

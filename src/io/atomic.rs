@@ -210,6 +210,20 @@ impl Staging {
         &self.dir
     }
 
+    /// `e` with the staging folder's paths named as the outputs they become
+    /// (`OUT/.reconstruct.tmp-<pid>/volume.safetensors: File too large` reads
+    /// `OUT/volume.safetensors: File too large`): the staging folder is gone once the run
+    /// has failed, and the user asked for the file in `OUT`.
+    pub fn public_error(&self, e: Error) -> Error {
+        let msg = e.to_string();
+        let staged = format!("{}{}", self.dir.display(), std::path::MAIN_SEPARATOR);
+        if !msg.contains(&staged) {
+            return e;
+        }
+        let public = format!("{}{}", self.out.display(), std::path::MAIN_SEPARATOR);
+        Error::Invalid(msg.replace(&staged, &public))
+    }
+
     /// Moves the staged outputs into the output folder, in the order given: file names, and
     /// folder names ending in `/`, which replace the previous folder of that name whole.
     pub fn commit(self, names: &[String]) -> Result<()> {
@@ -329,6 +343,23 @@ mod tests {
 
     /// A staged set that is dropped without commit (a failed run) leaves the folder as it
     /// was; a commit moves every file in and replaces a folder output whole.
+    #[test]
+    fn staged_errors_name_the_output_not_the_staging_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let staging = Staging::new(dir.path(), "run").unwrap();
+        let e = Error::io(
+            staging.dir().join("volume.safetensors"),
+            std::io::Error::from_raw_os_error(27),
+        );
+        let msg = staging.public_error(e).to_string();
+        let want = dir.path().join("volume.safetensors");
+        assert!(msg.starts_with(&format!("{}:", want.display())), "{msg}");
+        assert!(!msg.contains(".run.tmp-"), "{msg}");
+        // Other errors pass through unchanged.
+        let other = staging.public_error(Error::Invalid("x".into())).to_string();
+        assert_eq!(other, "x");
+    }
+
     #[test]
     fn previous_outputs_reads_only_a_regular_report() {
         let dir = tempfile::tempdir().unwrap();

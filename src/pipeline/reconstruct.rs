@@ -662,37 +662,42 @@ pub fn reconstruct(
     // Every output is staged, then all are moved into `out` together (report.json last).
     let staging = atomic::Staging::new(out, "reconstruct")?;
     let stage = staging.dir();
-    let mut outputs = fusion::write_mesh(stage, &mesh, params.format, params.ascii)?;
-    fusion::write_volume(&stage.join("volume.safetensors"), &volume)?;
-    outputs.push("volume.safetensors".to_string());
-    write_trajectory(&stage.join("trajectory.txt"), &export, &state, &isolated)?;
-    outputs.push("trajectory.txt".to_string());
-    if params.save_depths {
-        let range = fusion_report.depth_range;
-        let full = |k: usize| -> Result<Option<crate::upsample::UpsampledDepth>> {
-            if isolated.contains(&k) {
-                return Ok(None);
+    // Errors name the output folder's file, not the hidden staging folder it was written in.
+    let mut outputs = (|| -> Result<Vec<String>> {
+        let mut outputs = fusion::write_mesh(stage, &mesh, params.format, params.ascii)?;
+        fusion::write_volume(&stage.join("volume.safetensors"), &volume)?;
+        outputs.push("volume.safetensors".to_string());
+        write_trajectory(&stage.join("trajectory.txt"), &export, &state, &isolated)?;
+        outputs.push("trajectory.txt".to_string());
+        if params.save_depths {
+            let range = fusion_report.depth_range;
+            let full = |k: usize| -> Result<Option<crate::upsample::UpsampledDepth>> {
+                if isolated.contains(&k) {
+                    return Ok(None);
+                }
+                Ok(
+                    fusion::keyframe_maps(&export, &state, &cov, k, &params.fusion, range, None)?
+                        .map(|(u, _)| u),
+                )
+            };
+            write_depths(
+                &stage.join("depths.safetensors"),
+                &export,
+                &state,
+                &cov,
+                &full,
+            )?;
+            outputs.push("depths.safetensors".to_string());
+            // σ̂₀ σ_z is the depth std in physical units (σ_z alone is in DROID's information
+            // scale, ~300× larger on the synthetic sequences).
+            let sigma_scale = cov.variance_factor.map_or(1.0, f64::sqrt);
+            if write_previews(&stage.join("previews"), &export, &full, sigma_scale)? > 0 {
+                outputs.push("previews/".to_string());
             }
-            Ok(
-                fusion::keyframe_maps(&export, &state, &cov, k, &params.fusion, range, None)?
-                    .map(|(u, _)| u),
-            )
-        };
-        write_depths(
-            &stage.join("depths.safetensors"),
-            &export,
-            &state,
-            &cov,
-            &full,
-        )?;
-        outputs.push("depths.safetensors".to_string());
-        // σ̂₀ σ_z is the depth std in physical units (σ_z alone is in DROID's information
-        // scale, ~300× larger on the synthetic sequences).
-        let sigma_scale = cov.variance_factor.map_or(1.0, f64::sqrt);
-        if write_previews(&stage.join("previews"), &export, &full, sigma_scale)? > 0 {
-            outputs.push("previews/".to_string());
         }
-    }
+        Ok(outputs)
+    })()
+    .map_err(|e| staging.public_error(e))?;
     stages.push(StageTime::since("write", t));
     outputs.push("report.json".to_string());
 
@@ -725,7 +730,8 @@ pub fn reconstruct(
     };
     let json = serde_json::to_vec_pretty(&report)
         .map_err(|e| Error::Invalid(format!("report.json: {e}")))?;
-    atomic::write_bytes_atomic(&stage.join("report.json"), &json)?;
+    atomic::write_bytes_atomic(&stage.join("report.json"), &json)
+        .map_err(|e| staging.public_error(e))?;
     // A previous run's outputs that this run did not write (another --format, no
     // --save-depths) would sit beside a report that does not describe them: removed — only
     // those the previous report lists, never a user's file that merely has such a name.

@@ -93,7 +93,8 @@ pub fn write_all(
     check_out_dir(out)?;
     mkdir(out)?;
     let staging = crate::io::atomic::Staging::new(out, "synth")?;
-    let mut summary = write_into(sc, staging.dir(), progress)?;
+    let mut summary =
+        write_into(sc, staging.dir(), progress).map_err(|e| staging.public_error(e))?;
     staging.commit(&OUTPUTS.map(String::from))?;
     summary.frontend_path = out.join("frontend.safetensors");
     Ok(summary)

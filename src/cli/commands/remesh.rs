@@ -59,10 +59,21 @@ fn targets(a: &RemeshArgs, bounds: &[BoundRule]) -> Result<Vec<(BoundRule, PathB
         p.extension()
             .map(|e| e.to_string_lossy().to_ascii_lowercase())
     };
+    // `-o NAME/` asks for a folder, whatever NAME looks like.
+    let as_folder = a
+        .output
+        .as_ref()
+        .is_some_and(|p| p.as_os_str().to_string_lossy().ends_with('/'));
+    if let Some(p) = a.output.as_ref().filter(|_| as_folder) {
+        let text = p.as_os_str().to_string_lossy();
+        if std::path::Path::new(text.trim_end_matches('/')).is_file() {
+            bail!("-o {}: is a file, expected a folder", p.display());
+        }
+    }
     let file = a
         .output
         .as_ref()
-        .filter(|p| !p.is_dir() && ext_of(p).is_some());
+        .filter(|p| !as_folder && !p.is_dir() && ext_of(p).is_some());
     if let Some(path) = file {
         let ext = ext_of(path).unwrap_or_default();
         if ext != "ply" && ext != "obj" {
