@@ -547,15 +547,7 @@ fn keyframes_without_images_are_reported() {
         "{out_c}{err_c}"
     );
     let out = dir.path().join("rec");
-    let o = pvfusion()
-        .arg("reconstruct")
-        .arg(&seq)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    let err = stderr(&o);
-    assert_eq!(o.status.code(), Some(0), "{err}");
+    let err = crate::util::reconstruct_warnings(&seq, &out);
     assert!(
         err.contains("keyframe_without_image") && err.contains("2 of 8"),
         "{err}"

@@ -2069,15 +2069,6 @@ fn an_export_whose_depths_observe_no_voxel_says_why_the_mesh_is_empty() {
     x.intrinsics[1] = 1e30;
     crate::util::write(&dir.path().join("x.safetensors"), &x);
     std::fs::rename(dir.path().join("x.safetensors"), &export).unwrap();
-    let out = dir.path().join("rec");
-    let o = pvfusion()
-        .arg("reconstruct")
-        .arg(&seq)
-        .arg("--out")
-        .arg(&out)
-        .output()
-        .unwrap();
-    let err = stderr(&o);
-    assert_eq!(o.status.code(), Some(0), "{err}");
+    let err = crate::util::reconstruct_warnings(&seq, &dir.path().join("rec"));
     assert!(err.contains("no voxel was observed"), "{err}");
 }

@@ -132,6 +132,21 @@ pub fn reconstruct_ok(seq: &Path, out: &Path, extra: &[&str]) -> serde_json::Val
     serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap()
 }
 
+/// Reconstructs `seq` into `out` through the binary, not quiet, requires success and returns
+/// what it wrote on stderr (its warnings).
+pub fn reconstruct_warnings(seq: &Path, out: &Path) -> String {
+    let o = pvfusion()
+        .arg("reconstruct")
+        .arg(seq)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap();
+    let err = stderr(&o);
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    err
+}
+
 /// The faults of `kind` in a report.
 pub fn faults_of<'a>(r: &'a serde_json::Value, kind: &str) -> Vec<&'a serde_json::Value> {
     r["faults"]
