@@ -1055,13 +1055,26 @@ fn a_rerun_leaves_only_its_own_outputs() {
         .unwrap();
     assert_eq!(o.status.code(), Some(2));
     assert!(
-        stderr(&o).contains("previews: a folder that no previous reconstruct run"),
+        stderr(&o).contains("previews: not a previous reconstruct run's output"),
         "{}",
         stderr(&o)
     );
     assert_eq!(
         std::fs::read_to_string(fresh.join("previews/my_figure.png")).unwrap(),
         "mine"
+    );
+    // A report written before reports had a schema is still a previous run's: its stale
+    // outputs go (and its previews/ may be replaced).
+    let old = dir.path().join("old");
+    reconstruct_ok(&seq, &old, &["--format", "both"]);
+    let mut r: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(old.join("report.json")).unwrap()).unwrap();
+    r.as_object_mut().unwrap().remove("schema");
+    std::fs::write(old.join("report.json"), serde_json::to_vec(&r).unwrap()).unwrap();
+    reconstruct_ok(&seq, &old, &[]);
+    assert!(
+        !old.join("mesh.obj").exists(),
+        "a pre-schema run's mesh.obj stayed"
     );
     // Another tool's report.json with an `outputs` list is not a previous run's: before, it
     // got the user's mesh.obj deleted as stale.

@@ -107,47 +107,79 @@ fn synth_refuses_a_foreign_dataset_and_replaces_its_own() {
     );
 }
 
+/// Runs `synth --preset tiny --keyframes 40` into `out` with the signal dispositions `set`
+/// (the test runner's own may be "ignored": a background `cargo test` ignores SIGINT), waits
+/// for its staging folder and sends `signal`; returns the finished process's output.
+#[cfg(unix)]
+fn synth_signalled(
+    out: &std::path::Path,
+    set: &'static [(libc::c_int, libc::sighandler_t)],
+    signal: libc::c_int,
+) -> std::process::Output {
+    use std::os::unix::process::CommandExt;
+    use std::time::{Duration, Instant};
+    let mut cmd = std::process::Command::new(assert_cmd::cargo::cargo_bin("pvfusion"));
+    cmd.args([
+        "-q",
+        "synth",
+        "--preset",
+        "tiny",
+        "--keyframes",
+        "40",
+        "--out",
+    ])
+    .arg(out)
+    .stderr(std::process::Stdio::piped());
+    // SAFETY: signal(2) is async-signal-safe, as pre_exec requires.
+    unsafe {
+        cmd.pre_exec(move || {
+            for &(sig, how) in set {
+                libc::signal(sig, how);
+            }
+            Ok(())
+        });
+    }
+    let mut child = cmd.spawn().unwrap();
+    let staging = |out: &std::path::Path| {
+        std::fs::read_dir(out).ok().is_some_and(|d| {
+            d.flatten()
+                .any(|e| e.file_name().to_string_lossy().starts_with(".synth.tmp-"))
+        })
+    };
+    let t0 = Instant::now();
+    while !staging(out) {
+        assert!(t0.elapsed() < Duration::from_secs(60), "no staging folder");
+        assert!(child.try_wait().unwrap().is_none(), "synth ended first");
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    // SAFETY: kill(2) on our own child's pid.
+    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, signal) }, 0);
+    child.wait_with_output().unwrap()
+}
+
 /// Ctrl-C (SIGINT) or SIGTERM in the middle of writing removes the run's staging folder and
-/// exits with 128 + the signal: before, a hidden `.synth.tmp-<pid>` (or reconstruct's
-/// `.reconstruct.tmp-<pid>`, hundreds of MB) stayed behind until a later successful run into
-/// the same folder.
+/// ends the process by that signal (so a shell sees it as interrupted): before, a hidden
+/// `.synth.tmp-<pid>` (or reconstruct's `.reconstruct.tmp-<pid>`, hundreds of MB) stayed
+/// behind until a later successful run into the same folder.
 #[cfg(unix)]
 #[test]
 fn an_interrupted_run_leaves_no_staging_folder_behind() {
-    use std::time::{Duration, Instant};
-    for (signal, code) in [(libc::SIGINT, 130), (libc::SIGTERM, 143)] {
+    use std::os::unix::process::ExitStatusExt;
+    const DEFAULT: &[(libc::c_int, libc::sighandler_t)] = &[
+        (libc::SIGINT, libc::SIG_DFL),
+        (libc::SIGTERM, libc::SIG_DFL),
+    ];
+    for signal in [libc::SIGINT, libc::SIGTERM] {
         let dir = tempfile::tempdir().unwrap();
         let out = dir.path().join("seq");
-        let mut child = std::process::Command::new(assert_cmd::cargo::cargo_bin("pvfusion"))
-            .args([
-                "-q",
-                "synth",
-                "--preset",
-                "tiny",
-                "--keyframes",
-                "40",
-                "--out",
-            ])
-            .arg(&out)
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
-        let staging = |out: &std::path::Path| {
-            std::fs::read_dir(out).ok().is_some_and(|d| {
-                d.flatten()
-                    .any(|e| e.file_name().to_string_lossy().starts_with(".synth.tmp-"))
-            })
-        };
-        let t0 = Instant::now();
-        while !staging(&out) {
-            assert!(t0.elapsed() < Duration::from_secs(60), "no staging folder");
-            assert!(child.try_wait().unwrap().is_none(), "synth ended first");
-            std::thread::sleep(Duration::from_millis(2));
-        }
-        // SAFETY: kill(2) on our own child's pid.
-        assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, signal) }, 0);
-        let o = child.wait_with_output().unwrap();
-        assert_eq!(o.status.code(), Some(code), "{}", stderr(&o));
+        let o = synth_signalled(&out, DEFAULT, signal);
+        assert_eq!(
+            o.status.signal(),
+            Some(signal),
+            "{:?} {}",
+            o.status,
+            stderr(&o)
+        );
         assert_eq!(stderr(&o).trim(), "error: interrupted");
         let left: Vec<_> = std::fs::read_dir(&out)
             .unwrap()
@@ -156,4 +188,17 @@ fn an_interrupted_run_leaves_no_staging_folder_behind() {
             .collect();
         assert!(left.is_empty(), "{left:?}");
     }
+}
+
+/// A signal the parent set to be ignored (`nohup` ignores SIGHUP) stays ignored: the run
+/// goes on to the end. Before, the blocked-and-waited signal ended it (exit 129).
+#[cfg(unix)]
+#[test]
+fn a_signal_the_parent_ignores_does_not_end_the_run() {
+    const NOHUP: &[(libc::c_int, libc::sighandler_t)] = &[(libc::SIGHUP, libc::SIG_IGN)];
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("seq");
+    let o = synth_signalled(&out, NOHUP, libc::SIGHUP);
+    assert_eq!(o.status.code(), Some(0), "{:?} {}", o.status, stderr(&o));
+    assert!(out.join("frontend.safetensors").is_file());
 }

@@ -110,24 +110,36 @@ fn restore_sigpipe() {
     }
 }
 
-/// Ctrl-C, SIGTERM and SIGHUP end the run as before, but first remove its temporary files
-/// and staging folders (`io::atomic::remove_pending`, which lets a commit in progress
-/// finish), with one `error: interrupted` line and the shell's exit code 128 + signal. The
-/// signals are blocked in every thread and taken by one waiting thread (`sigwait`), so the
-/// cleanup runs as ordinary code, not in a signal handler. A second signal during the
-/// cleanup ends the process at once.
+/// Ctrl-C, SIGTERM and SIGHUP end the run as before — the process dies by the signal, so a
+/// shell stops a loop and systemd sees a signal, as for other tools — but first remove its
+/// temporary files and staging folders (`io::atomic::remove_pending`, which lets a commit in
+/// progress finish) and print one `error: interrupted` line. The signals are blocked in every
+/// thread and taken by one waiting thread (`sigwait`), so the cleanup runs as ordinary code,
+/// not in a signal handler. A signal the parent set to be ignored (`nohup`, `cmd &` in a
+/// script, `trap '' INT`) is left alone and stays ignored. A second signal during the cleanup
+/// ends the process at once.
 fn handle_interrupts() {
     #[cfg(unix)]
     // SAFETY: called in `main` before any other thread exists, so the blocked mask is
-    // inherited by every thread spawned later (rayon's included); the sigset is initialised
-    // by sigemptyset before use; sigwait and _exit are sound from an ordinary thread.
+    // inherited by every thread spawned later (rayon's included); every sigset and sigaction
+    // is zero-initialised and filled by the libc calls before use; sigwait, raise and _exit
+    // are sound from an ordinary thread.
     unsafe {
         let mut set: libc::sigset_t = std::mem::zeroed();
         libc::sigemptyset(&mut set);
+        let mut any = false;
         for sig in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
+            // Blocked, an ignored signal would still be queued and taken by sigwait.
+            let mut old: libc::sigaction = std::mem::zeroed();
+            if libc::sigaction(sig, std::ptr::null(), &mut old) == 0
+                && old.sa_sigaction == libc::SIG_IGN
+            {
+                continue;
+            }
             libc::sigaddset(&mut set, sig);
+            any = true;
         }
-        if libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut()) != 0 {
+        if !any || libc::pthread_sigmask(libc::SIG_BLOCK, &set, std::ptr::null_mut()) != 0 {
             return;
         }
         let waiter = std::thread::Builder::new()
@@ -140,18 +152,37 @@ fn handle_interrupts() {
                 let _ = std::thread::Builder::new().spawn(move || {
                     let mut again: libc::c_int = 0;
                     if libc::sigwait(&set, &mut again) == 0 {
-                        libc::_exit(128 + again);
+                        die_by(again);
                     }
                 });
                 pvfusion::io::atomic::remove_pending();
-                eprintln!("error: interrupted");
-                std::process::exit(128 + sig);
+                // stderr may be gone (a closed terminal gives EIO): never panic here, the
+                // registry stays locked and the process must still end.
+                use std::io::Write;
+                let _ = writeln!(std::io::stderr(), "error: interrupted");
+                die_by(sig);
             });
         if waiter.is_err() {
             // Without the waiting thread the signals would be ignored: restore them.
             libc::pthread_sigmask(libc::SIG_UNBLOCK, &set, std::ptr::null_mut());
         }
     }
+}
+
+/// Ends the process by `sig` with its default action (restored, and unblocked in this
+/// thread), or with exit code 128 + `sig` should the process survive that.
+///
+/// # Safety
+/// Called only on the way out: no destructor runs.
+#[cfg(unix)]
+unsafe fn die_by(sig: libc::c_int) -> ! {
+    libc::signal(sig, libc::SIG_DFL);
+    let mut one: libc::sigset_t = std::mem::zeroed();
+    libc::sigemptyset(&mut one);
+    libc::sigaddset(&mut one, sig);
+    libc::pthread_sigmask(libc::SIG_UNBLOCK, &one, std::ptr::null_mut());
+    libc::raise(sig);
+    libc::_exit(128 + sig)
 }
 
 /// clap's usage error on one line: its first paragraph (the message and, for missing
@@ -171,7 +202,8 @@ pub fn usage_error_line(rendered: &str) -> String {
                 // clap's "use '-- -1'" would make the value a positional argument; an
                 // option's negative value is written `--option=-1`.
                 if l.contains("as a value, use '-- ") {
-                    "tip: to give an option a negative value, write it as --option=-1"
+                    "tip: to give an option a negative value, write it as --option=-1 (a \
+                     negative positional argument goes after --)"
                 } else {
                     l
                 }

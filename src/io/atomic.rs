@@ -73,6 +73,16 @@ where
 {
     let tmp = temp_path_for(path);
     register(&tmp);
+    // Removes the temporary file and its registration however this returns, a panic of
+    // `write` included (an `Ok` renamed it away first).
+    struct Guard<'a>(&'a Path);
+    impl Drop for Guard<'_> {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_file(self.0);
+            unregister(self.0);
+        }
+    }
+    let guard = Guard(&tmp);
     // Errors name the output asked for, not the hidden temporary file beside it.
     let result = (|| {
         let file = File::create(&tmp).map_err(|e| Error::io(path, e))?;
@@ -85,12 +95,10 @@ where
         file.sync_all().map_err(|e| Error::io(path, e))?;
         std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
     })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
-    } else {
+    drop(guard);
+    if result.is_ok() {
         remove_stale_temps(path);
     }
-    unregister(&tmp);
     result
 }
 
@@ -266,7 +274,14 @@ impl Staging {
                 if had {
                     std::fs::rename(&to, &old).map_err(|e| Error::io(&to, e))?;
                 }
-                std::fs::rename(&from, &to).map_err(|e| Error::io(&to, e))?;
+                if let Err(e) = std::fs::rename(&from, &to) {
+                    // Put the previous folder back: the next run would sweep it as a stale
+                    // temporary and the outputs would be neither old nor new.
+                    if had {
+                        let _ = std::fs::rename(&old, &to);
+                    }
+                    return Err(Error::io(&to, e));
+                }
                 if had {
                     let _ = remove_path(&old);
                 }
@@ -288,12 +303,17 @@ impl Staging {
     }
 }
 
-/// The outputs a previous run recorded in `report` (a `report.json` whose `schema` is
-/// `schema`, with an `outputs` list of names), restricted to `known` (the names a run of
-/// this kind writes; folders end in `/`). Empty when there is no such report, it cannot be
-/// read or it is of another schema (a report of some other tool): then nothing counts as
-/// stale, and files of other origin with an output's name are left alone.
-pub fn previous_outputs(report: &Path, schema: &str, known: &[&str]) -> Vec<String> {
+/// The outputs a previous run recorded in `report` (a `report.json` with an `outputs` list
+/// of names that `is_ours` accepts — a schema, or the keys of the writer's reports from
+/// before it had one), restricted to `known` (the names a run of this kind writes; folders
+/// end in `/`). Empty when there is no such report, it cannot be read or it is not ours (a
+/// report of some other tool): then nothing counts as stale, and files of other origin with
+/// an output's name are left alone.
+pub fn previous_outputs(
+    report: &Path,
+    is_ours: impl Fn(&serde_json::Value) -> bool,
+    known: &[&str],
+) -> Vec<String> {
     // Only a regular file is read (a FIFO there would block, /dev/zero never end).
     let Ok(bytes) = crate::io::input::read_regular_file(report) else {
         return Vec::new();
@@ -301,7 +321,7 @@ pub fn previous_outputs(report: &Path, schema: &str, known: &[&str]) -> Vec<Stri
     let Ok(v) = serde_json::from_slice::<serde_json::Value>(&bytes) else {
         return Vec::new();
     };
-    if v.get("schema").and_then(|s| s.as_str()) != Some(schema) {
+    if !is_ours(&v) {
         return Vec::new();
     }
     let Some(list) = v.get("outputs").and_then(|o| o.as_array()) else {
@@ -370,16 +390,17 @@ mod tests {
             br#"{"schema": "s/1", "outputs": ["mesh.ply", "previews/", "other"]}"#,
         )
         .unwrap();
+        let schema = |s: &'static str| move |v: &serde_json::Value| v["schema"] == s;
         assert_eq!(
-            previous_outputs(&report, "s/1", &known),
+            previous_outputs(&report, schema("s/1"), &known),
             ["mesh.ply", "previews/"]
         );
         // Another tool's report with an `outputs` list is not ours.
-        assert!(previous_outputs(&report, "s/2", &known).is_empty());
+        assert!(previous_outputs(&report, schema("s/2"), &known).is_empty());
         std::fs::write(&report, br#"{"outputs": ["mesh.ply"]}"#).unwrap();
-        assert!(previous_outputs(&report, "s/1", &known).is_empty());
+        assert!(previous_outputs(&report, schema("s/1"), &known).is_empty());
         std::fs::remove_file(&report).unwrap();
-        assert!(previous_outputs(&report, "s/1", &known).is_empty());
+        assert!(previous_outputs(&report, schema("s/1"), &known).is_empty());
         #[cfg(unix)]
         {
             // A FIFO would block the read: it counts as no report (nothing is stale).
@@ -390,7 +411,7 @@ mod tests {
             let (r, k) = (report.clone(), known.map(String::from));
             std::thread::spawn(move || {
                 let k: Vec<&str> = k.iter().map(String::as_str).collect();
-                let _ = tx.send(previous_outputs(&r, "s/1", &k));
+                let _ = tx.send(previous_outputs(&r, |_| true, &k));
             });
             let got = rx
                 .recv_timeout(std::time::Duration::from_secs(20))

@@ -177,17 +177,26 @@ impl CheckReport {
     }
 }
 
-/// The export a dataset uses when none is given: `DATASET/frontend.safetensors` — beside
-/// `mav0/` when DATASET is that `mav0/` folder itself.
+/// The export a dataset uses when none is given: `DATASET/frontend.safetensors`. When
+/// DATASET is the `mav0/` folder itself, the sequence folder's export beside it —
+/// `mav0/../frontend.safetensors` — unless only `mav0/frontend.safetensors` exists (where
+/// earlier builds looked).
 pub fn default_frontend(dataset: &Path) -> PathBuf {
-    // A dataset given as its `mav0/` (docs/formats.md) has the export beside that folder.
-    let mav0 = crate::io::euroc::mav0_of(dataset);
-    let root = if mav0 == dataset {
-        dataset.parent().unwrap_or(Path::new(""))
-    } else {
-        dataset
+    const NAME: &str = "frontend.safetensors";
+    if crate::io::euroc::mav0_of(dataset) != dataset {
+        return dataset.join(NAME);
+    }
+    // `seq/mav0` → `seq/…`; `mav0`, `.`, `..` have no usable parent: go up explicitly.
+    let beside = match (dataset.parent(), dataset.file_name()) {
+        (Some(p), Some(_)) if !p.as_os_str().is_empty() => p.join(NAME),
+        _ => dataset.join("..").join(NAME),
     };
-    root.join("frontend.safetensors")
+    let inside = dataset.join(NAME);
+    if !beside.exists() && inside.exists() {
+        inside
+    } else {
+        beside
+    }
 }
 
 /// One line when the export path is not a file — "PATH: not found", "PATH: is a folder,
@@ -529,6 +538,21 @@ pub(crate) fn nearest_within(stamps: &[u64], t: u64, tol: u64) -> Option<usize> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_default_export_of_a_mav0_argument_is_the_sequence_folders() {
+        let dir = tempfile::tempdir().unwrap();
+        let seq = dir.path().join("seq");
+        std::fs::create_dir_all(seq.join("mav0/cam0")).unwrap();
+        let mav0 = seq.join("mav0");
+        assert_eq!(default_frontend(&seq), seq.join("frontend.safetensors"));
+        assert_eq!(default_frontend(&mav0), seq.join("frontend.safetensors"));
+        // Where earlier builds looked, when only that one exists.
+        std::fs::write(mav0.join("frontend.safetensors"), b"x").unwrap();
+        assert_eq!(default_frontend(&mav0), mav0.join("frontend.safetensors"));
+        std::fs::write(seq.join("frontend.safetensors"), b"x").unwrap();
+        assert_eq!(default_frontend(&mav0), seq.join("frontend.safetensors"));
+    }
 
     #[test]
     fn a_missing_or_folder_export_names_the_option_that_gave_it() {

@@ -896,12 +896,14 @@ pub fn fuse(
 
 /// Heap bytes of a volume's blocks (the arrays of every block and its entry), counting the
 /// colour array of every block whether or not it is allocated yet ([`crate::tsdf::Block`]
-/// allocates it on the first coloured update): an upper bound, in O(1) — except for the
-/// colour-average weights (2 KiB per coloured block), which exist only after a keyframe
-/// without an image and are not counted.
+/// allocates it on the first coloured update), and the colour-average weights (2 KiB per
+/// block) once the volume tracks them (after a keyframe without an image, or with pixels
+/// outside the raw image): an upper bound, in O(1).
 pub fn volume_bytes(volume: &Volume) -> u64 {
+    // sdf, weight, q and the colour (3); the colour-average weight while it is tracked.
+    let floats = if volume.tracks_color_weight() { 7 } else { 6 };
     let per_block = std::mem::size_of::<crate::tsdf::Block>()
-        + crate::tsdf::BLOCK_VOXELS * 6 * std::mem::size_of::<f32>()
+        + crate::tsdf::BLOCK_VOXELS * floats * std::mem::size_of::<f32>()
         + 32;
     (volume.blocks().len() as u64).saturating_mul(per_block as u64)
 }

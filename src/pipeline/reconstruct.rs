@@ -98,6 +98,20 @@ pub struct CovarianceSummary {
 /// that name before its `outputs` are removed as stale.
 pub const REPORT_SCHEMA: &str = "pvfusion-reconstruct/1";
 
+/// Whether a parsed `report.json` is one of ours: its `schema` is [`REPORT_SCHEMA`], or it
+/// has none and carries the keys every report had before the schema existed (a folder
+/// written by an earlier version keeps its stale outputs cleaned up).
+pub fn is_reconstruct_report(v: &serde_json::Value) -> bool {
+    match v.get("schema") {
+        Some(s) => s == REPORT_SCHEMA,
+        None => [
+            "version", "dataset", "frontend", "inputs", "params", "ba", "fusion", "outputs",
+        ]
+        .iter()
+        .all(|k| v.get(k).is_some()),
+    }
+}
+
 /// The content of `report.json`.
 #[derive(Clone, Debug, Serialize)]
 pub struct ReconstructReport {
@@ -528,20 +542,24 @@ pub fn reconstruct(
         crate::pipeline::check::scan_keyframe_images(&ds, &export.timestamps)
             .map_err(Error::Invalid)?;
     }
-    // `previews/` is committed whole, replacing the folder there: refused now, before any
-    // work, when that folder is not a previous run's (its report does not list it), so a
-    // user's files in it are never deleted.
+    // `previews/` is committed whole, replacing what is there: refused now, before any
+    // work, when that is not a previous run's folder (its report does not list it), so a
+    // user's files in it, or a file of that name, are never deleted.
     let previews = out.join("previews");
     if params.save_depths
-        && previews.is_dir()
-        && !atomic::previous_outputs(&out.join("report.json"), REPORT_SCHEMA, &OUTPUT_NAMES)
-            .iter()
-            .any(|n| n == "previews/")
+        && std::fs::symlink_metadata(&previews).is_ok()
+        && !atomic::previous_outputs(
+            &out.join("report.json"),
+            is_reconstruct_report,
+            &OUTPUT_NAMES,
+        )
+        .iter()
+        .any(|n| n == "previews/")
     {
         return Err(Error::Invalid(format!(
-            "{}: a folder that no previous reconstruct run into --out wrote (its report.json \
-             does not list it); --save-depths would replace it whole: move it or choose \
-             another --out",
+            "{}: not a previous reconstruct run's output (the report.json in --out does not \
+             list it); --save-depths would replace it whole: move it or choose another \
+             --out",
             previews.display()
         )));
     }
@@ -735,7 +753,11 @@ pub fn reconstruct(
     // A previous run's outputs that this run did not write (another --format, no
     // --save-depths) would sit beside a report that does not describe them: removed — only
     // those the previous report lists, never a user's file that merely has such a name.
-    let stale = atomic::previous_outputs(&out.join("report.json"), REPORT_SCHEMA, &OUTPUT_NAMES);
+    let stale = atomic::previous_outputs(
+        &out.join("report.json"),
+        is_reconstruct_report,
+        &OUTPUT_NAMES,
+    );
     staging.commit_replacing(&report.outputs, &stale)?;
     Ok(report)
 }
@@ -868,8 +890,8 @@ fn sigma_stats(state: &BaState, cov: &Covariance) -> SigmaStats {
 /// Writes colour-mapped previews of every reconstructed keyframe's depth and uncertainty
 /// (like the paper's Fig. 2): `previews/<timestamp>_depth.png` (near = warm, far = blue)
 /// and `previews/<timestamp>_sigma.png` (the relative depth std in physical units,
-/// `sigma_scale · σ_z / z` with `sigma_scale = σ̂₀` (the BA's variance of unit weight, 1
-/// without redundancy), on a log scale, 0.1 % black … 100 % white; invalid pixels red).
+/// `sigma_scale · σ_z / z` with `sigma_scale = σ̂₀`, the square root of the BA's variance
+/// of unit weight σ̂₀² (1 without redundancy), on a log scale, 0.1 % black … 100 % white; invalid pixels red).
 /// Returns the number of keyframes written.
 pub fn write_previews(
     dir: &Path,

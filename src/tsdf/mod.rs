@@ -457,6 +457,12 @@ impl Volume {
         i
     }
 
+    /// Whether the volume keeps separate colour-average weights (2 KiB per coloured block,
+    /// during fusion only): since a frame without colour, or with masked pixels.
+    pub fn tracks_color_weight(&self) -> bool {
+        self.track_color_weight
+    }
+
     /// Whether any integrated frame carried colour (or it was set explicitly).
     pub fn has_color(&self) -> bool {
         self.has_color
