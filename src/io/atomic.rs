@@ -39,11 +39,23 @@ pub fn remove_pending() {
     let commit = COMMIT.lock();
     let pending = PENDING.lock();
     if let Ok(mut pending) = pending {
-        for p in pending.drain(..) {
-            // A writer may still be adding a file to a staging folder: try again once.
-            if remove_path(&p).is_err() {
-                let _ = remove_path(&p);
+        let paths: Vec<PathBuf> = pending.drain(..).collect();
+        // Writers that had registered a file before the lock was taken may still be adding
+        // it (or creating a folder) inside a staging folder while it is removed; each can
+        // finish at most that one step, then blocks on the registry. So: remove, wait a
+        // little, and go again until nothing is left (a few passes at most).
+        for pass in 0..20 {
+            let mut left = false;
+            for p in &paths {
+                if std::fs::symlink_metadata(p).is_ok() {
+                    let _ = remove_path(p);
+                    left |= std::fs::symlink_metadata(p).is_ok();
+                }
             }
+            if !left && pass >= 1 {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
         }
         std::mem::forget(pending);
     }

@@ -1340,6 +1340,7 @@ pub(crate) mod tests {
         }
         let mask: Vec<bool> = (0..w * h).map(|i| i % w >= w / 2).collect();
         let img2 = image::RgbImage::from_pixel(w as u32, h as u32, image::Rgb([200, 200, 200]));
+        let mut kernels = Vec::new();
         for simd in [false, true] {
             let mut vol = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
             vol.set_simd(simd);
@@ -1367,7 +1368,25 @@ pub(crate) mod tests {
                     "simd {simd}: {c:?}"
                 );
             }
+            kernels.push(vol);
         }
+        // Both kernels give the same volume, bit for bit, colours included.
+        let bits = |v: &Volume| -> Vec<u32> {
+            v.blocks()
+                .iter()
+                .flat_map(|b| {
+                    let c = (0..BLOCK_VOXELS).flat_map(|i| b.color_at(i));
+                    b.sdf
+                        .iter()
+                        .chain(b.weight.iter())
+                        .copied()
+                        .chain(c)
+                        .collect::<Vec<_>>()
+                })
+                .map(f32::to_bits)
+                .collect()
+        };
+        assert_eq!(bits(&kernels[0]), bits(&kernels[1]));
         // Seen only through masked pixels: once integration ends, mid-grey, not black.
         let mut vol = Volume::new(VolumeParams::new(0.05, 0.2)).unwrap();
         vol.integrate(&DepthFrame {
