@@ -395,6 +395,16 @@ pub(crate) fn keyframe_image<'a>(ds: &'a EurocDataset, stamps: &[u64], t: i64) -
     ds.images().get(i).map(|(_, p)| p.as_path())
 }
 
+/// [`keyframe_image`] when its file is there (a regular file): the image the keyframe's
+/// colour comes from. `None` also when the listed file is absent, a folder or a FIFO.
+pub(crate) fn keyframe_image_file<'a>(
+    ds: &'a EurocDataset,
+    stamps: &[u64],
+    t: i64,
+) -> Option<&'a Path> {
+    keyframe_image(ds, stamps, t).filter(|p| p.is_file())
+}
+
 /// The problem when fewer than half of the keyframes match a cam0 image (the export of
 /// another sequence, most likely); `reconstruct` refuses such a pair too.
 pub fn image_mismatch_problem(frontend: &Path, n: usize, unmatched: usize) -> Option<String> {
@@ -411,13 +421,12 @@ pub fn image_mismatch_problem(frontend: &Path, n: usize, unmatched: usize) -> Op
 fn match_keyframes(ds: &EurocDataset, x: &FrontendExport, report: &mut CheckReport) {
     let unmatched = keyframes_without_image(ds, &x.timestamps);
     let stamps = image_stamps(ds);
-    let absent = x
+    // As reconstruct counts them: a listed image whose file is missing gives no colour.
+    report.keyframes_with_image = x
         .timestamps
         .iter()
-        .filter(|&&t| keyframe_image(ds, &stamps, t).is_some_and(|p| !p.is_file()))
+        .filter(|&&t| keyframe_image_file(ds, &stamps, t).is_some())
         .count();
-    // As reconstruct counts them: a listed image whose file is missing gives no colour.
-    report.keyframes_with_image = x.n - unmatched.len() - absent;
     for &t in &x.timestamps {
         if let Ok(t) = u64::try_from(t) {
             if ds.world_from_cam_at(t, StampMatch::default()).is_some() {
@@ -502,12 +511,9 @@ pub(crate) fn keyframe_gray(
     stamps: &[u64],
     t: i64,
 ) -> Result<KeyframeGray, String> {
-    let Some(path) = keyframe_image(ds, stamps, t) else {
+    let Some(path) = keyframe_image_file(ds, stamps, t) else {
         return Ok(KeyframeGray::Missing);
     };
-    if !path.is_file() {
-        return Ok(KeyframeGray::Missing);
-    }
     let [w, h] = ds.cam0().camera.resolution;
     let (iw, ih) = image::image_dimensions(path)
         .map_err(|e| format!("{}: cannot read image: {e}", path.display()))?;
