@@ -1142,6 +1142,11 @@ impl BoundKind {
     }
 }
 
+/// The index of the first element equal to an earlier one (a bound given twice), if any.
+pub fn first_repeat<T: PartialEq>(v: &[T]) -> Option<usize> {
+    (1..v.len()).find(|&i| v[..i].contains(&v[i]))
+}
+
 /// Parses the `--bounds` list: numbers `> 0` or `inf` (no filtering), in the given order.
 pub fn parse_bounds(list: &[String]) -> Result<Vec<f64>, EvaluateError> {
     if list.is_empty() {
@@ -1164,7 +1169,7 @@ pub fn parse_bounds(list: &[String]) -> Result<Vec<f64>, EvaluateError> {
         })
         .collect::<Result<_, _>>()?;
     // A repeated bound would be meshed and scored twice, as two rows of one point.
-    if let Some(i) = (1..v.len()).find(|&i| v[..i].contains(&v[i])) {
+    if let Some(i) = first_repeat(&v) {
         return Err(EvaluateError::Invalid(format!(
             "--bounds: item {} `{}`: given twice",
             i + 1,

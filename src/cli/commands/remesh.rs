@@ -32,13 +32,11 @@ fn bounds(a: &RemeshArgs) -> Result<Option<Vec<BoundRule>>> {
         bail!("{name}: no bound given");
     }
     // Each bound names its own mesh file: a repeated one would write (and list) it twice.
-    for (i, b) in v.iter().enumerate() {
-        if v[..i].contains(b) {
-            bail!(
-                "{name} {list}: bound {} is given twice",
-                list.split(',').nth(i).unwrap_or("").trim()
-            );
-        }
+    if let Some(i) = pvfusion::pipeline::evaluate::first_repeat(&v) {
+        bail!(
+            "{name} {list}: bound {} is given twice",
+            list.split(',').nth(i).unwrap_or("").trim()
+        );
     }
     Ok(Some(v))
 }
